@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Install dtpro with its dev extras into ./.venv and run the whole test suite.
+# This is the README's test command and what CI runs; it needs nothing installed beforehand
+# except python3 (>= 3.10) with venv and pip.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+# torch is pinned in pyproject (train extra) to the CPU build; see README "Installing".
+.venv/bin/pip install --quiet -e '.[dev]'
+.venv/bin/ruff check .
+exec .venv/bin/pytest -q "$@"
