@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 DEFAULT_DATA_DIR = os.environ.get("DTPRO_DATA_DIR", "datasets")
 
@@ -61,7 +62,7 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
         formatter_class=_Formatter,
         description="Generate a dataset deterministically from a seed and compute its reference scores.\n"
         "Writes <out-dir>/<dataset-id>.hdf5 (D4RL layout) and a .json sidecar. Interrupted runs resume\n"
-        "from the finished chunks in <out-dir>/.<dataset-id>.chunks/.",
+        "from the finished chunks in <out-dir>/.chunks/ (shared by the dense and sparse variants).",
     )
     mk.add_argument("dataset_id", help="dataset id, e.g. maze2d-umaze-dense, maze2d-medium-sparse")
     mk.add_argument("--steps", type=int, default=None, help="number of transitions (default: the dataset's own, 1M for umaze)")
@@ -80,6 +81,101 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
     info.set_defaults(func=_cmd_data_info)
 
 
+# ------------------------------------------------------------------------------------- training
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", default="maze2d-umaze-dense", help="dataset id in --data-dir, or a path")
+    p.add_argument("--data-dir", default=DEFAULT_DATA_DIR, help="where dataset ids are looked up")
+    p.add_argument("--method", choices=("dtpro", "dt"), default="dtpro", help="DT-Pro or the plain-DT baseline")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default=None, help="budget preset: cpu, paper, smoke (training/config.py)")
+    p.add_argument("--config", default=None, help="a JSON file of config overrides")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any TrainConfig field, e.g. --set n_subgoals=8 (repeatable)")
+    p.add_argument("--run-dir", default="", help="run folder (default runs/<dataset>/<method>-s<seed>)")
+
+
+def _resolve_config(args: argparse.Namespace):
+    from training.config import build_config
+
+    return build_config(
+        dataset=args.dataset,
+        preset=args.preset,
+        config_file=args.config,
+        overrides=args.overrides,
+        data_dir=args.data_dir,
+        method=args.method,
+        seed=args.seed,
+        run_dir=args.run_dir or None,
+    )
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    cfg = _resolve_config(args)
+    if args.print_config:
+        print(json.dumps(cfg.to_dict(), indent=2))
+        return 0
+    from training.pipeline import train_and_record
+
+    result = train_and_record(cfg, write_ledger=not args.no_ledger)
+    print(json.dumps({k: result[k] for k in ("dataset", "method", "seed", "normalized_score", "return_mean", "wall_s", "run_dir")}))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from training.evaluate import env_id_of, evaluate_actor, reference_scores
+    from training.torch_actor import TorchActor
+    from training.trainer import load_run
+
+    art = load_run(args.run_dir)
+    actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None)
+    target = args.target_return if args.target_return is not None else art.target_return
+    out, _ = evaluate_actor(
+        actor, art.normalizer, env_id_of(art.dataset, art.cfg), args.episodes or art.cfg.eval_episodes,
+        args.seed if args.seed is not None else art.cfg.eval_seed, target, reference_scores(art.dataset),
+    )
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _cmd_results(args: argparse.Namespace) -> int:
+    from training import ledger
+
+    rows = ledger.load(Path(args.ledger))
+    table = ledger.render_table(rows)
+    print(table)
+    if args.readme:
+        changed = ledger.update_readme(Path(args.readme), table)
+        print(f"{args.readme}: {'updated' if changed else 'already up to date'}", file=sys.stderr)
+    return 0
+
+
+def _add_training(sub: argparse._SubParsersAction) -> None:
+    tr = sub.add_parser(
+        "train",
+        help="train DT-Pro (plan search, plan coding, policy) or plain DT; evaluate; append to the ledger",
+        formatter_class=_Formatter,
+        description="Resolves a TrainConfig (defaults < training/configs/<dataset>.json < --preset < --config < --set),\n"
+        "trains with resumable checkpoints in --run-dir, evaluates the last checkpoint on the shared\n"
+        "evaluation env and appends the result to benchmarks/ledger.jsonl.",
+    )
+    _add_config_args(tr)
+    tr.add_argument("--no-ledger", action="store_true", help="do not append the result to the ledger")
+    tr.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("eval", help="evaluate a trained run directory on the evaluation env", formatter_class=_Formatter)
+    ev.add_argument("run_dir", help="a run folder written by dtpro train")
+    ev.add_argument("--episodes", type=int, default=None, help="episodes (default: the run's eval_episodes)")
+    ev.add_argument("--seed", type=int, default=None, help="first evaluation seed (default: the run's eval_seed)")
+    ev.add_argument("--target-return", type=float, default=None, help="target return in reward units (default: the run's)")
+    ev.set_defaults(func=_cmd_eval)
+
+    rs = sub.add_parser("results", help="rebuild the results table from the ledger", formatter_class=_Formatter)
+    rs.add_argument("--ledger", default="benchmarks/ledger.jsonl", help="ledger file")
+    rs.add_argument("--readme", default=None, help="also rewrite the table between the markers in this file (e.g. README.md)")
+    rs.set_defaults(func=_cmd_results)
+
+
 # --------------------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -90,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="cmd", required=True)
     _add_data(sub)
+    _add_training(sub)
     return parser
 
 

@@ -1,0 +1,147 @@
+"""Load a policy bundle with onnxruntime only (no torch), refusing anything inconsistent.
+
+Checks, in order, each failure a :class:`BundleError` naming the bundle and what is wrong:
+the folder and ``manifest.json`` exist and parse; the manifest has every field with the right type
+(pydantic); every listed file exists and its sha256 matches; onnxruntime can open it; the graph's
+input and output names and static dims match the manifest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+from pydantic import ValidationError
+
+from serving.manifest import Manifest, OnnxFile
+
+MANIFEST = "manifest.json"
+
+
+class BundleError(RuntimeError):
+    def __init__(self, bundle: str | Path, problem: str) -> None:
+        self.bundle, self.problem = str(bundle), problem
+        super().__init__(f"bundle {bundle}: {problem}")
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_manifest(folder: str | Path) -> Manifest:
+    root = Path(folder)
+    if not root.is_dir():
+        raise BundleError(root, "no such folder")
+    mpath = root / MANIFEST
+    if not mpath.is_file():
+        raise BundleError(root, f"{MANIFEST} is missing")
+    try:
+        raw = json.loads(mpath.read_text())
+    except json.JSONDecodeError as exc:
+        raise BundleError(root, f"{MANIFEST} is not valid JSON ({exc})") from exc
+    try:
+        return Manifest.model_validate(raw)
+    except ValidationError as exc:
+        issues = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()
+        )
+        raise BundleError(root, f"{MANIFEST} is invalid: {issues}") from exc
+
+
+def session_options(intra_op_threads: int = 1, inter_op_threads: int = 1) -> ort.SessionOptions:
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = intra_op_threads
+    so.inter_op_num_threads = inter_op_threads
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return so
+
+
+def _open(root: Path, spec: OnnxFile, so: ort.SessionOptions) -> ort.InferenceSession:
+    path = root / spec.file
+    if not path.is_file():
+        raise BundleError(root, f"{spec.file} is listed in the manifest but missing")
+    digest = sha256_file(path)
+    if digest != spec.sha256:
+        raise BundleError(root, f"{spec.file} sha256 {digest[:12]}… does not match the manifest's {spec.sha256[:12]}… (edited or corrupt)")
+    try:
+        sess = ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises several private exception types
+        raise BundleError(root, f"{spec.file} cannot be loaded by onnxruntime ({exc})") from exc
+    got_in = [(i.name, i.shape) for i in sess.get_inputs()]
+    want_in = [t.name for t in spec.inputs]
+    if [n for n, _ in got_in] != want_in:
+        raise BundleError(root, f"{spec.file} inputs {[n for n, _ in got_in]} differ from the manifest's {want_in}")
+    for (name, shape), t in zip(got_in, spec.inputs):
+        static = [d for d in t.shape if isinstance(d, int)]
+        got_static = [d for d in shape if isinstance(d, int)]
+        if static != got_static:
+            raise BundleError(root, f"{spec.file} input {name} has shape {shape}, manifest says {t.shape}")
+    got_out = [o.name for o in sess.get_outputs()]
+    if got_out != [t.name for t in spec.outputs]:
+        raise BundleError(root, f"{spec.file} outputs {got_out} differ from the manifest's {[t.name for t in spec.outputs]}")
+    return sess
+
+
+@dataclass
+class Bundle:
+    """A loaded, verified bundle; ``plan``/``act`` make it an Actor for :mod:`training.rollout`."""
+
+    path: Path
+    manifest: Manifest
+    policy: ort.InferenceSession
+    encoder: ort.InferenceSession | None
+    decoder: ort.InferenceSession | None
+
+    # ---- the Actor interface (same contract as training.torch_actor.TorchActor)
+    @property
+    def context_length(self) -> int:
+        return self.manifest.context_length
+
+    @property
+    def max_timestep(self) -> int:
+        return self.manifest.max_timestep
+
+    @property
+    def plan_dim(self) -> int:
+        return self.manifest.plan_dim
+
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+        assert self.encoder is not None, "plain-DT bundles have no plan encoder"
+        return self.encoder.run(None, {"states": states_norm.astype(np.float32), "rtg": rtg_scaled.astype(np.float32)})[0]
+
+    def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
+        feeds = {
+            "rtg": rtg.astype(np.float32, copy=False),
+            "states": states.astype(np.float32, copy=False),
+            "plans": plans.astype(np.float32, copy=False),
+            "actions": actions.astype(np.float32, copy=False),
+            "timesteps": timesteps.astype(np.int64, copy=False),
+            "attention_mask": attention_mask.astype(np.float32, copy=False),
+        }
+        return self.policy.run(None, feeds)[0]
+
+    # ---- unit conversions, from the manifest (no torch, no training import)
+    def normalize_states(self, obs: np.ndarray) -> np.ndarray:
+        m = self.manifest
+        return ((np.asarray(obs, np.float32) - np.asarray(m.state_mean, np.float32)) / np.asarray(m.state_std, np.float32)).astype(np.float32)
+
+    def scale_rtg(self, rtg: np.ndarray | float) -> np.ndarray:
+        return (np.asarray(rtg, np.float64) / self.manifest.rtg_scale).astype(np.float32)
+
+
+def load_bundle(folder: str | Path, intra_op_threads: int = 1, load_decoder: bool = False) -> Bundle:
+    root = Path(folder)
+    m = read_manifest(root)
+    so = session_options(intra_op_threads)
+    policy = _open(root, m.policy, so)
+    encoder = _open(root, m.plan_encoder, so) if m.plan_encoder is not None else None
+    decoder = _open(root, m.plan_decoder, so) if (load_decoder and m.plan_decoder is not None) else None
+    return Bundle(root, m, policy, encoder, decoder)

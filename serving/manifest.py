@@ -1,0 +1,91 @@
+"""The policy-bundle manifest (SPEC §4): everything needed to act, nothing implicit.
+
+A bundle is a folder ``exported_models/<name>/`` with ``plan_encoder.onnx`` (DT-Pro only),
+``policy.onnx``, optionally ``plan_decoder.onnx``, and ``manifest.json`` validated by
+:class:`Manifest`. Torch-free: the serving install loads this.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+FORMAT_VERSION = 1
+
+
+class TensorSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    shape: list[int | str]  # "batch" marks the dynamic axis
+    dtype: Literal["float32", "int64"]
+
+
+class OnnxFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    file: str
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    inputs: list[TensorSpec]
+    outputs: list[TensorSpec]
+    opset: int
+    quantization: Literal["none", "int8-dynamic"] = "none"
+
+
+class Manifest(BaseModel):
+    """Validated ``manifest.json``. Unknown keys are refused so a typo cannot pass silently."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format_version: Literal[1]
+    name: str
+    version: str
+    method: Literal["dtpro", "dt"]
+    env_id: str  # the evaluation env (a dataset id of training.envs, e.g. maze2d-umaze-dense)
+    dataset_id: str
+    obs_dim: int = Field(gt=0)
+    act_dim: int = Field(gt=0)
+    plan_dim: int = Field(ge=0)  # 0 for plain DT
+    context_length: int = Field(gt=0)
+    tokens_per_step: int
+    token_layout: list[str]  # e.g. ["rtg", "state", "plan", "action"]
+    action_read_token: str  # the token whose output is the action
+    max_timestep: int = Field(gt=0)  # timesteps are clamped to max_timestep - 1
+    max_episode_steps: int = Field(gt=0)
+    state_mean: list[float]
+    state_std: list[float]
+    rtg_scale: float = Field(gt=0)
+    action_low: list[float]
+    action_high: list[float]
+    default_target_return: float
+    reward_scale: float = 1.0  # rewards as reported by the env are multiplied by this before RTG bookkeeping
+    policy: OnnxFile
+    plan_encoder: OnnxFile | None = None
+    plan_decoder: OnnxFile | None = None
+    training_config_hash: str
+    training_config: dict[str, Any]
+    evaluation: dict[str, Any]  # measured scores: normalized_score_mean/std, episodes, seeds, command
+    created: str
+    dtpro_version: str
+    git_rev: str
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Manifest:
+        problems = []
+        if len(self.state_mean) != self.obs_dim or len(self.state_std) != self.obs_dim:
+            problems.append(f"state_mean/state_std must have obs_dim={self.obs_dim} entries")
+        if any(s <= 0 for s in self.state_std):
+            problems.append("state_std entries must be > 0")
+        if len(self.action_low) != self.act_dim or len(self.action_high) != self.act_dim:
+            problems.append(f"action_low/action_high must have act_dim={self.act_dim} entries")
+        if any(lo > hi for lo, hi in zip(self.action_low, self.action_high)):
+            problems.append("action_low must be <= action_high")
+        if self.method == "dtpro" and (self.plan_encoder is None or self.plan_dim == 0):
+            problems.append("a dtpro bundle needs plan_encoder and plan_dim > 0")
+        if len(self.token_layout) != self.tokens_per_step:
+            problems.append("token_layout must list tokens_per_step tokens")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    def files(self) -> list[OnnxFile]:
+        return [f for f in (self.policy, self.plan_encoder, self.plan_decoder) if f is not None]

@@ -1,0 +1,35 @@
+"""Serving, the evaluation env and the acting code must import without torch installed."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+BLOCK_TORCH = """
+import sys
+class _NoTorch:
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ImportError("torch is blocked in this test")
+sys.meta_path.insert(0, _NoTorch())
+"""
+
+
+def test_torch_free_modules_import_without_torch():
+    modules = [
+        "serving.bundle",
+        "serving.manifest",
+        "training.cli",
+        "training.rollout",
+        "training.features",
+        "training.scoring",
+        "training.envs.maze2d",
+        "training.data.loading",
+    ]
+    code = BLOCK_TORCH + "\n".join(f"import {m}" for m in modules) + "\nprint('ok')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "torch" not in subprocess.run(
+        [sys.executable, "-c", BLOCK_TORCH + "import training.cli, sys; training.cli.build_parser(); print(sorted(m for m in sys.modules if m.startswith('torch')))"],
+        capture_output=True, text=True,
+    ).stdout.replace("[]", "")

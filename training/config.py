@@ -1,0 +1,212 @@
+"""Every hyper-parameter of a run in one typed config (CORL style), saved beside each checkpoint.
+
+Defaults are the paper's (Tables 4–5); per-dataset overrides live as small JSON files in
+``training/configs/<dataset-id>.json`` and a preset (``--preset cpu``) scales the step budgets so a
+meaningful run fits this project's 2-core machines. Precedence, lowest to highest:
+defaults < dataset file < preset < ``--config FILE`` < ``--set key=value`` flags.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+
+@dataclass
+class TrainConfig:
+    # ---- run
+    dataset: str = "maze2d-umaze-dense"  # dataset id (in data_dir) or a path to a .hdf5 / Minari folder
+    data_dir: str = "datasets"  # where dataset ids are looked up (env DTPRO_DATA_DIR)
+    method: str = "dtpro"  # "dtpro" (plan token) or "dt" (the same policy with the plan token off)
+    seed: int = 0  # seeds torch, numpy sampling and evaluation resets
+    run_dir: str = ""  # empty: runs/<dataset>/<method>-s<seed>
+    num_threads: int = 0  # torch intra-op threads; 0 = torch's default (all cores)
+
+    # ---- returns and normalisation
+    rtg_scale: float = 1000.0  # R̂ is divided by this before it enters a network (DT: 1000 for MuJoCo)
+    max_timestep: int = 1000  # size of the timestep embedding; timesteps are clamped below it
+
+    # ---- plan search (stage 0)
+    subgoal_method: str = "rtg"  # "rtg" (Alg. 1 RTG decay), "random" or "fixed" (ablations §5.3.1)
+    n_subgoals: int = 5  # n in Alg. 1; the paper uses 5–10
+    fixed_interval: int = 0  # steps between subgoals for "fixed"; 0 = spread over the rest of the episode
+
+    # ---- plan coding (stage 1)
+    plan_dim: int = 16  # z dimension: 16 for MuJoCo, 4 for Maze2d (App. C.4)
+    encoder_hidden: int = 128  # plan-encoder MLP width
+    encoder_layers: int = 2  # hidden layers of the plan-encoder MLP
+    decoder_embed: int = 128  # plan-decoder width (Table 5)
+    decoder_layers: int = 2  # plan-decoder Transformer layers (Table 5)
+    decoder_heads: int = 16  # plan-decoder heads (Table 5)
+    plan_dropout: float = 0.1  # dropout in encoder and decoder (Table 5)
+    contrastive_weight: float = 0.1  # η in L_PC = L_Pre + η·L_Reg; 0 turns the regularizer off
+    temperature: float = 0.1  # τ of the InfoNCE regularizer (paper: 0.05 / 0.1 / 0.2)
+    stage1_steps: int = 20_000  # optimizer steps of plan coding
+    stage1_batch_size: int = 128  # Table 5
+    stage1_lr: float = 1e-4  # Table 5
+    stage1_weight_decay: float = 1e-4
+    stage1_warmup_steps: int = 1_000  # linear LR warm-up
+
+    # ---- policy (stage 2)
+    context_length: int = 20  # K, steps in the window (Table 4)
+    embed_dim: int = 128  # Table 4
+    n_layers: int = 4  # Table 4
+    n_heads: int = 4  # Table 4
+    dropout: float = 0.1  # embedding/attention/residual dropout (Table 4)
+    plan_token_mode: str = "separate"  # "separate" (4 tokens/step, the paper) or "fused" (z added to S)
+    stage2_steps: int = 100_000  # optimizer steps of the policy
+    batch_size: int = 256  # Table 4
+    lr: float = 1e-4  # Table 4
+    weight_decay: float = 1e-4  # Table 4
+    warmup_steps: int = 10_000  # Table 4 prints 1e5, as long as the whole run; DT's own 1e4 is used
+    grad_clip: float = 0.25  # Table 4
+    bf16: bool = False  # bf16 autocast on CPU; kept only where it measures faster at the same loss
+
+    # ---- evaluation
+    target_return: float = 0.0  # in reward units; 0 = the dataset's best episode return (SPEC §3)
+    eval_episodes: int = 20  # episodes per evaluation (run as one vectorised batch)
+    eval_seed: int = 1_000  # evaluation env seeds are eval_seed + episode index, fixed across runs
+    eval_every: int = 0  # policy steps between evaluations during training; 0 = only at the end
+    log_every: int = 200  # steps between progress lines
+    checkpoint_every: int = 2_000  # steps between resumable checkpoints
+
+    extra: dict[str, Any] = field(default_factory=dict)  # free-form notes carried into the ledger
+
+    # ------------------------------------------------------------------ helpers
+    def validate(self) -> None:
+        choices = {
+            "method": ("dtpro", "dt"),
+            "subgoal_method": ("rtg", "random", "fixed"),
+            "plan_token_mode": ("separate", "fused"),
+        }
+        for key, allowed in choices.items():
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"config {key}={getattr(self, key)!r}: expected one of {allowed}")
+        for key in ("n_subgoals", "plan_dim", "context_length", "stage2_steps", "batch_size", "stage1_batch_size"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"config {key}={getattr(self, key)}: must be >= 1")
+        if self.embed_dim % self.n_heads or self.decoder_embed % self.decoder_heads:
+            raise ValueError("config: embed_dim must be divisible by n_heads (and decoder_embed by decoder_heads)")
+        if self.rtg_scale <= 0:
+            raise ValueError("config rtg_scale must be > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def hash(self, include_seed: bool = True) -> str:
+        """Short hash of everything that changes the trained model (not paths or logging).
+
+        ``include_seed=False`` gives the *variant*: runs that differ only by seed share it, which
+        is how the results table groups seeds.
+        """
+        d = self.to_dict()
+        for k in ("run_dir", "data_dir", "num_threads", "log_every", "checkpoint_every", "eval_every", "extra"):
+            d.pop(k, None)
+        if not include_seed:
+            d.pop("seed")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(known))
+        if unknown:
+            raise ValueError(f"unknown config keys: {unknown}")
+        return cls(**d)
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+# Presets scale budgets, never architecture: a CPU run is the paper's model trained for fewer steps.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # A meaningful maze2d-umaze run in well under an hour on 2 cores (see docs/training.md).
+    "cpu": {
+        "stage1_steps": 3_000,
+        "stage1_warmup_steps": 300,
+        "stage2_steps": 6_000,
+        "batch_size": 64,
+        "warmup_steps": 600,
+        "eval_episodes": 20,
+        "checkpoint_every": 1_000,
+    },
+    # For tests: a few steps on tiny data.
+    "smoke": {
+        "stage1_steps": 5,
+        "stage1_warmup_steps": 1,
+        "stage1_batch_size": 16,
+        "stage2_steps": 5,
+        "batch_size": 8,
+        "warmup_steps": 1,
+        "eval_episodes": 2,
+        "log_every": 1,
+        "checkpoint_every": 3,
+        "embed_dim": 32,
+        "n_layers": 1,
+        "n_heads": 2,
+        "decoder_embed": 32,
+        "decoder_layers": 1,
+        "decoder_heads": 2,
+        "encoder_hidden": 32,
+    },
+}
+
+
+def _coerce(template: Any, text: str) -> Any:
+    if isinstance(template, bool):
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"expected a boolean, got {text!r}")
+    if isinstance(template, int):
+        return int(float(text)) if "e" in text.lower() else int(text)
+    if isinstance(template, float):
+        return float(text)
+    if isinstance(template, dict):
+        return json.loads(text)
+    return text
+
+
+def build_config(
+    dataset: str | None = None,
+    preset: str | None = None,
+    config_file: str | Path | None = None,
+    overrides: list[str] | None = None,
+    **kwargs: Any,
+) -> TrainConfig:
+    """Resolve a config from defaults, the dataset's file, a preset, a file and ``key=value`` flags."""
+    d = TrainConfig().to_dict()
+    ds = dataset or kwargs.get("dataset") or d["dataset"]
+    ds_file = CONFIG_DIR / f"{Path(str(ds)).stem}.json"
+    if ds_file.is_file():
+        d.update(json.loads(ds_file.read_text()))
+    d["dataset"] = ds
+    if preset:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+        d.update(PRESETS[preset])
+    if config_file:
+        d.update(json.loads(Path(config_file).read_text()))
+    d.update({k: v for k, v in kwargs.items() if v is not None})
+    for item in overrides or []:
+        if "=" not in item:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        key, value = item.split("=", 1)
+        if key not in d:
+            raise ValueError(f"--set {key}: unknown config key")
+        d[key] = _coerce(d[key], value)
+    cfg = TrainConfig.from_dict(d)
+    cfg.validate()
+    return cfg

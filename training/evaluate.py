@@ -1,0 +1,77 @@
+"""Policy evaluation on the shared evaluation env, with fixed seeds and normalised scores.
+
+Seeds are ``eval_seed + i`` for episode i, the same for every run and method, so DT and DT-Pro
+face the same start cells. All episodes run in one lockstep batch: one model call per env step.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from training.config import TrainConfig
+from training.data.dataset import OfflineDataset
+from training.features import Normalizer
+from training.rollout import Actor, EpisodeResults, run_episodes
+from training.scoring import normalized_score
+
+
+def env_id_of(ds: OfflineDataset, cfg: TrainConfig | None = None) -> str:
+    """The dataset id whose evaluation env scores this dataset (from its sidecar, else its name)."""
+    from pathlib import Path
+
+    return str(ds.metadata.get("dataset_id") or Path(cfg.dataset if cfg else ds.source).stem)
+
+
+def make_envs(dataset_id: str, n: int) -> list[Any]:
+    from training.envs.maze2d import make_eval_env
+
+    return [make_eval_env(dataset_id) for _ in range(n)]
+
+
+def reference_scores(ds: OfflineDataset) -> tuple[float, float] | None:
+    lo, hi = ds.metadata.get("ref_min_score"), ds.metadata.get("ref_max_score")
+    if lo is None or hi is None:
+        return None
+    return float(lo), float(hi)
+
+
+def evaluate_actor(
+    actor: Actor,
+    norm: Normalizer,
+    dataset_id: str,
+    n_episodes: int,
+    eval_seed: int,
+    target_return: float,
+    refs: tuple[float, float] | None,
+    record_actions: bool = False,
+) -> tuple[dict[str, Any], EpisodeResults]:
+    envs = make_envs(dataset_id, n_episodes)
+    space = envs[0].action_space
+    seeds = [eval_seed + i for i in range(n_episodes)]
+    res = run_episodes(actor, norm, envs, seeds, target_return, space.low, space.high, record_actions)
+    for env in envs:
+        env.close()
+    out: dict[str, Any] = {
+        "dataset_id": dataset_id,
+        "target_return": float(target_return),
+        **res.summary(),
+        "returns": res.returns.round(4).tolist(),
+    }
+    if refs is not None:
+        scores = np.asarray(normalized_score(res.returns, *refs))
+        out["normalized_score_mean"] = float(scores.mean())
+        out["normalized_score_std"] = float(scores.std())
+        out["ref_min_score"], out["ref_max_score"] = refs
+    return out, res
+
+
+def evaluate_run(policy, coder, norm: Normalizer, ds: OfflineDataset, cfg: TrainConfig, target: float) -> dict[str, Any]:
+    from training.torch_actor import TorchActor
+
+    actor = TorchActor(policy, coder.encoder if coder is not None else None)
+    out, _ = evaluate_actor(
+        actor, norm, env_id_of(ds, cfg), cfg.eval_episodes, cfg.eval_seed, target, reference_scores(ds)
+    )
+    return out

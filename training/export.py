@@ -1,0 +1,178 @@
+"""`dtpro export`: a trained run → a policy bundle (SPEC §4) that serving loads with onnxruntime.
+
+``policy.onnx`` is :class:`LastActionPolicy`: a full left-padded window of K steps with its
+attention mask in, the last step's action out, the final layer computing only the position that is
+read. The mask makes the first K−1 steps of an episode exact (padding never reaches a real token),
+and the batch axis is dynamic so a server can run many episodes in one call.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import shutil
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from serving.bundle import load_bundle, sha256_file
+from serving.manifest import FORMAT_VERSION, Manifest
+from training.ledger import git_rev
+from training.models.decision_transformer import LastActionPolicy
+from training.trainer import RunArtifacts
+
+OPSET = 18
+POLICY_INPUTS = ["rtg", "states", "plans", "actions", "timesteps", "attention_mask"]
+
+
+def _export(module: torch.nn.Module, args: tuple[torch.Tensor, ...], names: list[str], out_names: list[str], path: Path) -> None:
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            args,
+            str(path),
+            input_names=names,
+            output_names=out_names,
+            opset_version=OPSET,
+            dynamo=True,
+            dynamic_shapes={n: {0: batch} for n in names},
+            external_data=False,
+        )
+
+
+class _Encoder(torch.nn.Module):
+    def __init__(self, encoder: torch.nn.Module):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, states: torch.Tensor, rtg: torch.Tensor) -> torch.Tensor:
+        return self.encoder(states, rtg)
+
+
+class _Decoder(torch.nn.Module):
+    def __init__(self, decoder: torch.nn.Module):
+        super().__init__()
+        self.decoder = decoder
+
+    def forward(self, z: torch.Tensor, subgoal_rtg: torch.Tensor) -> torch.Tensor:
+        return self.decoder.decode_autoregressive(z, subgoal_rtg)
+
+
+def _spec(name: str, shape: list[int | str], dtype: str) -> dict[str, Any]:
+    return {"name": name, "shape": shape, "dtype": dtype}
+
+
+def export_bundle(
+    art: RunArtifacts,
+    out_dir: str | Path,
+    name: str,
+    evaluation: dict[str, Any],
+    max_episode_steps: int,
+    action_low: np.ndarray,
+    action_high: np.ndarray,
+    include_decoder: bool = False,
+    skip_final_layer: bool = True,
+) -> Path:
+    """Write ``out_dir`` (replacing it) with the ONNX files and a manifest, then verify it loads."""
+    cfg, policy = art.cfg, art.policy.eval()
+    out = Path(out_dir)
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    k, obs_dim, act_dim = cfg.context_length, art.dataset.obs_dim, art.dataset.act_dim
+    plan_dim = int(policy.plan_dim or 0)
+    p_in = max(plan_dim, 1)  # DT bundles keep the plans input (width 1, ignored) so all share one signature
+
+    b = 2
+    window = (
+        torch.zeros(b, k, 1),
+        torch.zeros(b, k, obs_dim),
+        torch.zeros(b, k, p_in),
+        torch.zeros(b, k, act_dim),
+        torch.zeros(b, k, dtype=torch.int64),
+        torch.ones(b, k),
+    )
+    _export(LastActionPolicy(policy, skip_final_layer), window, POLICY_INPUTS, ["action"], tmp / "policy.onnx")
+    files: dict[str, Any] = {
+        "policy": {
+            "file": "policy.onnx",
+            "inputs": [
+                _spec("rtg", ["batch", k, 1], "float32"),
+                _spec("states", ["batch", k, obs_dim], "float32"),
+                _spec("plans", ["batch", k, p_in], "float32"),
+                _spec("actions", ["batch", k, act_dim], "float32"),
+                _spec("timesteps", ["batch", k], "int64"),
+                _spec("attention_mask", ["batch", k], "float32"),
+            ],
+            "outputs": [_spec("action", ["batch", act_dim], "float32")],
+        }
+    }
+    if art.coder is not None:
+        enc = _Encoder(art.coder.encoder.eval())
+        _export(enc, (torch.zeros(b, obs_dim), torch.zeros(b, 1)), ["states", "rtg"], ["plan"], tmp / "plan_encoder.onnx")
+        files["plan_encoder"] = {
+            "file": "plan_encoder.onnx",
+            "inputs": [_spec("states", ["batch", obs_dim], "float32"), _spec("rtg", ["batch", 1], "float32")],
+            "outputs": [_spec("plan", ["batch", plan_dim], "float32")],
+        }
+        if include_decoder:
+            n = cfg.n_subgoals
+            dec = _Decoder(art.coder.decoder.eval())
+            _export(dec, (torch.zeros(b, plan_dim), torch.zeros(b, n)), ["z", "subgoal_rtg"], ["subgoal_states"], tmp / "plan_decoder.onnx")
+            files["plan_decoder"] = {
+                "file": "plan_decoder.onnx",
+                "inputs": [_spec("z", ["batch", plan_dim], "float32"), _spec("subgoal_rtg", ["batch", n], "float32")],
+                "outputs": [_spec("subgoal_states", ["batch", n, obs_dim], "float32")],
+            }
+    for spec in files.values():
+        spec["sha256"] = sha256_file(tmp / spec["file"])
+        spec["opset"] = OPSET
+
+    layout = ["rtg", "state", "plan", "action"] if policy.plan_token_mode == "separate" else (
+        ["rtg", "state+plan", "action"] if policy.plan_token_mode == "fused" else ["rtg", "state", "action"]
+    )
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        dtpro_version = version("dtpro")
+    except PackageNotFoundError:
+        dtpro_version = "0+unknown"
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "name": name,
+        "version": cfg.hash(),
+        "method": cfg.method,
+        "env_id": str(art.dataset.metadata.get("dataset_id") or Path(cfg.dataset).stem),
+        "dataset_id": str(art.dataset.metadata.get("dataset_id") or Path(cfg.dataset).stem),
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "plan_dim": plan_dim,
+        "context_length": k,
+        "tokens_per_step": policy.tokens_per_step,
+        "token_layout": layout,
+        "action_read_token": layout[policy.action_read_offset],
+        "max_timestep": cfg.max_timestep,
+        "max_episode_steps": int(max_episode_steps),
+        **{k2: v for k2, v in art.normalizer.to_dict().items()},
+        "action_low": [float(x) for x in action_low],
+        "action_high": [float(x) for x in action_high],
+        "default_target_return": float(art.target_return),
+        **files,
+        "training_config_hash": cfg.hash(),
+        "training_config": cfg.to_dict(),
+        "evaluation": evaluation,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "dtpro_version": dtpro_version,
+        "git_rev": git_rev(),
+    }
+    Manifest.model_validate(manifest)  # fail here, not in the server, if export wrote nonsense
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    load_bundle(tmp)  # hashes, names and shapes check out
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.replace(out)
+    return out

@@ -1,0 +1,376 @@
+"""The DT-Pro policy: a Decision Transformer that conditions each action on a latent plan z_t.
+
+One file, plain PyTorch, in the spirit of nanoGPT's ``model.py``. Paper: §4.3, Algorithm 4,
+Table 4 (4 layers, embed 128, 4 heads, dropout 0.1, ReLU, context K = 20).
+
+Token layout (``plan_token_mode``), per environment step t, in this order:
+
+- ``"separate"`` (DT-Pro):  (R̂_t, S_t, z_t, a_t)  -> 4 tokens/step, a_t read at the z_t token.
+- ``"fused"`` (ablation):   (R̂_t, S_t + z_t, a_t) -> 3 tokens/step, a_t read at the S_t token;
+  z_t's embedding is *added* to the state embedding, so the sequence is as long as plain DT's
+  (tests the paper's "marginal cost" claim without the extra token).
+- ``"off"`` (plain DT):     (R̂_t, S_t, a_t)       -> 3 tokens/step, a_t read at the S_t token.
+
+"off" is literally this module without ``embed_plan``: every other parameter, the blocks, the heads
+and the masking are shared code, so the DT baseline cannot differ by accident. With the same seed
+the shared parameters are even initialised identically (``embed_plan`` is created after them).
+
+Each token gets the same learned timestep embedding as its step (DT style; there is no separate
+positional embedding), then LayerNorm + dropout, then pre-LN GPT blocks with causal self-attention
+over the interleaved sequence. Since a_t's token comes after the token a_t is read from, the action
+at step t sees R̂_≤t, S_≤t, z_≤t and a_<t only.
+
+Masking: a boolean ``allowed`` (B, 1, L, L) = causal & key-is-real, OR-ed with the diagonal so that
+every row (also a padding query's row) has at least one allowed key and softmax never sees an
+all -inf row (no NaN). Padded steps' raw inputs are replaced by zeros before embedding, so arbitrary
+garbage (even NaN/inf) in padding cannot leak into real positions through 0 * inf.
+
+Export notes (ONNX, opset 17+, dynamic batch): no data-dependent Python control flow in
+``forward``; every branch is on constructor flags or static shapes. Timesteps are clamped to
+[0, max_timestep - 1] so an out-of-range step cannot make the ONNX Gather fail at serving time.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+PlanTokenMode = Literal["separate", "fused", "off"]
+AttnImpl = Literal["matmul", "sdpa"]
+
+
+class CausalSelfAttention(nn.Module):
+    """Multi-head self-attention with an explicit boolean mask (True = may attend).
+
+    Two interchangeable paths over the *same* parameters: ``"matmul"`` (softmax(QKᵀ/√d + mask) V,
+    written out) and ``"sdpa"`` (``F.scaled_dot_product_attention``). The implementation is an
+    attribute, so one set of weights can be benchmarked or exported either way.
+    """
+
+    def __init__(self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl):
+        super().__init__()
+        assert embed_dim % n_heads == 0, "n_heads must divide embed_dim"
+        self.n_heads = n_heads
+        self.head_dim = embed_dim // n_heads
+        self.qkv = nn.Linear(embed_dim, 3 * embed_dim)
+        self.proj = nn.Linear(embed_dim, embed_dim)
+        self.attn_dropout = nn.Dropout(dropout)
+        self.resid_dropout = nn.Dropout(dropout)
+        self.dropout = dropout
+        self.attn_impl: AttnImpl = attn_impl
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, _ = x.shape
+        return x.view(b, n, self.n_heads, self.head_dim).transpose(1, 2)  # (B, H, n, hd)
+
+    def forward(
+        self, x: torch.Tensor, allowed: torch.Tensor, query_index: int | None = None
+    ) -> torch.Tensor:
+        """x (B, L, E), allowed (B, 1, L, L) bool -> (B, Lq, E).
+
+        ``query_index`` (a Python int, static for export) computes only that one query position;
+        causality means its keys/values are positions 0..query_index, so the rest is not computed.
+        """
+        q, k, v = self.qkv(x).split(x.size(-1), dim=-1)
+        if query_index is not None:
+            q = q[:, query_index : query_index + 1]
+            k = k[:, : query_index + 1]
+            v = v[:, : query_index + 1]
+            allowed = allowed[:, :, query_index : query_index + 1, : query_index + 1]
+        q, k, v = self._heads(q), self._heads(k), self._heads(v)
+        if self.attn_impl == "sdpa":
+            y = F.scaled_dot_product_attention(
+                q, k, v, attn_mask=allowed, dropout_p=self.dropout if self.training else 0.0
+            )
+        else:
+            att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(self.head_dim))
+            # -inf is safe: the diagonal is always allowed, so no row is entirely masked.
+            att = att.masked_fill(~allowed, float("-inf"))
+            att = self.attn_dropout(torch.softmax(att, dim=-1))
+            y = att @ v
+        b, _, n, _ = y.shape
+        y = y.transpose(1, 2).reshape(b, n, self.n_heads * self.head_dim)
+        return self.resid_dropout(self.proj(y))
+
+
+class MLP(nn.Module):
+    def __init__(self, embed_dim: int, dropout: float, activation: str):
+        super().__init__()
+        self.fc = nn.Linear(embed_dim, 4 * embed_dim)
+        self.act = {"relu": nn.ReLU(), "gelu": nn.GELU()}[activation]
+        self.proj = nn.Linear(4 * embed_dim, embed_dim)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dropout(self.proj(self.act(self.fc(x))))
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block (GPT-2 / nanoGPT)."""
+
+    def __init__(
+        self, embed_dim: int, n_heads: int, dropout: float, activation: str, attn_impl: AttnImpl
+    ):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(embed_dim)
+        self.attn = CausalSelfAttention(embed_dim, n_heads, dropout, attn_impl)
+        self.ln_2 = nn.LayerNorm(embed_dim)
+        self.mlp = MLP(embed_dim, dropout, activation)
+
+    def forward(
+        self, x: torch.Tensor, allowed: torch.Tensor, query_index: int | None = None
+    ) -> torch.Tensor:
+        # With query_index only that position is carried through the residual stream; its
+        # keys/values still come from the (layer-normed) full prefix.
+        resid = x if query_index is None else x[:, query_index : query_index + 1]
+        x = resid + self.attn(self.ln_1(x), allowed, query_index)
+        return x + self.mlp(self.ln_2(x))
+
+
+class DecisionTransformer(nn.Module):
+    """DT-Pro policy (``plan_token_mode="separate"``), its fused ablation, or plain DT (``"off"``).
+
+    Inputs of :meth:`forward` (K ≤ ``context_length``; steps are left-padded to K):
+      rtg (B, K, 1) scaled returns-to-go; states (B, K, obs_dim) normalized; plans (B, K, plan_dim)
+      latent plans z from the frozen plan encoder (ignored / may be None when "off");
+      actions (B, K, act_dim); timesteps (B, K) int64 episode steps;
+      attention_mask (B, K), 1 = real step, 0 = padding (None = all real).
+    Output: action_preds (B, K, act_dim). The action head is Linear + tanh, so predictions lie in
+    (-1, 1): actions of all our environments are bounded to [-1, 1] (the caller rescales otherwise).
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        plan_dim: int | None,
+        context_length: int = 20,
+        max_timestep: int = 1000,
+        embed_dim: int = 128,
+        n_layers: int = 4,
+        n_heads: int = 4,
+        dropout: float = 0.1,
+        activation: str = "relu",
+        plan_token_mode: PlanTokenMode = "separate",
+        attn_impl: AttnImpl = "sdpa",
+    ):
+        super().__init__()
+        if plan_token_mode not in ("separate", "fused", "off"):
+            raise ValueError(f"plan_token_mode must be separate|fused|off, got {plan_token_mode!r}")
+        if plan_token_mode != "off" and not plan_dim:
+            raise ValueError(f"plan_token_mode={plan_token_mode!r} needs a positive plan_dim")
+        if activation not in ("relu", "gelu"):
+            raise ValueError(f"activation must be relu|gelu, got {activation!r}")
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.plan_dim = plan_dim if plan_token_mode != "off" else None
+        self.context_length, self.max_timestep = context_length, max_timestep
+        self.plan_token_mode: PlanTokenMode = plan_token_mode
+        self.tokens_per_step = 4 if plan_token_mode == "separate" else 3
+        # Index (within a step) of the token whose output predicts a_t.
+        self.action_read_offset = 2 if plan_token_mode == "separate" else 1
+
+        self.embed_timestep = nn.Embedding(max_timestep, embed_dim)
+        self.embed_return = nn.Linear(1, embed_dim)
+        self.embed_state = nn.Linear(obs_dim, embed_dim)
+        self.embed_action = nn.Linear(act_dim, embed_dim)
+        self.embed_ln = nn.LayerNorm(embed_dim)
+        self.drop = nn.Dropout(dropout)
+        self.blocks = nn.ModuleList(
+            Block(embed_dim, n_heads, dropout, activation, attn_impl) for _ in range(n_layers)
+        )
+        self.ln_f = nn.LayerNorm(embed_dim)
+        self.action_head = nn.Linear(embed_dim, act_dim)
+
+        n_tokens = context_length * self.tokens_per_step
+        # Not persistent: derived from shapes, and the state_dict of "off" must equal that of
+        # "separate" minus the plan embedding.
+        ones = torch.ones(n_tokens, n_tokens, dtype=torch.bool)
+        self.register_buffer("causal", torch.tril(ones), persistent=False)
+        # A constant rather than torch.eye in forward: onnxruntime has no bool EyeLike kernel.
+        self.register_buffer("diag", torch.eye(n_tokens, dtype=torch.bool), persistent=False)
+        self.apply(self._init_weights)
+        # Created (and its RNG draws taken) after everything shared, so that for a given seed DT
+        # and DT-Pro start from identical shared weights.
+        self.embed_plan: nn.Linear | None = None
+        if self.plan_dim is not None:
+            self.embed_plan = nn.Linear(self.plan_dim, embed_dim)
+            self._init_weights(self.embed_plan)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        # GPT-2 / minGPT init, as used by the original DT code.
+        if isinstance(module, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            if isinstance(module, nn.Linear) and module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.LayerNorm):
+            nn.init.ones_(module.weight)
+            nn.init.zeros_(module.bias)
+
+    def set_attn_impl(self, attn_impl: AttnImpl) -> None:
+        """Switch every block between the plain-matmul and the SDPA attention path."""
+        if attn_impl not in ("matmul", "sdpa"):
+            raise ValueError(f"attn_impl must be matmul|sdpa, got {attn_impl!r}")
+        for block in self.blocks:
+            block.attn.attn_impl = attn_impl
+
+    # -- the shared trunk -------------------------------------------------------------------
+
+    def _embed(
+        self,
+        rtg: torch.Tensor,
+        states: torch.Tensor,
+        plans: torch.Tensor | None,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        attention_mask: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Token sequence (B, K*T, E) and attention mask ``allowed`` (B, 1, K*T, K*T)."""
+        b, k = states.shape[0], states.shape[1]
+        t_per = self.tokens_per_step
+        if k > self.context_length:  # a static shape check, fine under export
+            raise ValueError(f"window of {k} steps > context_length={self.context_length}")
+        if attention_mask is None:
+            real = torch.ones(b, k, dtype=torch.bool, device=states.device)
+        else:
+            real = attention_mask > 0
+        r3 = real.unsqueeze(-1)
+
+        # Zero the padding's raw values: garbage there must not produce inf/NaN that would
+        # survive a zero attention weight (0 * inf = NaN).
+        def clean(x: torch.Tensor) -> torch.Tensor:
+            return torch.where(r3, x, torch.zeros_like(x))
+
+        t = torch.where(real, timesteps, torch.zeros_like(timesteps))
+        time = self.embed_timestep(t.clamp(0, self.max_timestep - 1))
+        tok_r = self.embed_return(clean(rtg)) + time
+        tok_s = self.embed_state(clean(states)) + time
+        tok_a = self.embed_action(clean(actions)) + time
+        if self.embed_plan is not None:
+            assert plans is not None, f"plan_token_mode={self.plan_token_mode!r} needs plans"
+            tok_z = self.embed_plan(clean(plans))
+            if self.plan_token_mode == "separate":
+                tokens = (tok_r, tok_s, tok_z + time, tok_a)
+            else:  # fused: z rides on the state token
+                tokens = (tok_r, tok_s + tok_z, tok_a)
+        else:
+            tokens = (tok_r, tok_s, tok_a)
+        # (B, K, T, E) -> (B, K*T, E): step-major interleaving r_0 s_0 [z_0] a_0 r_1 ...
+        x = torch.stack(tokens, dim=2).reshape(b, k * t_per, -1)
+        x = self.drop(self.embed_ln(x))
+
+        n = k * t_per
+        key_real = r3.expand(b, k, t_per).reshape(b, 1, n)
+        allowed = self.causal[:n, :n] & (key_real | self.diag[:n, :n])  # (B, n, n)
+        return x, allowed.unsqueeze(1)
+
+    def forward(
+        self,
+        rtg: torch.Tensor,
+        states: torch.Tensor,
+        plans: torch.Tensor | None,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """-> action_preds (B, K, act_dim); see the class docstring for shapes."""
+        b, k = states.shape[0], states.shape[1]
+        x, allowed = self._embed(rtg, states, plans, actions, timesteps, attention_mask)
+        for block in self.blocks:
+            x = block(x, allowed)
+        x = self.ln_f(x).reshape(b, k, self.tokens_per_step, -1)[:, :, self.action_read_offset]
+        return torch.tanh(self.action_head(x))
+
+    @torch.no_grad()
+    def predict_last_action(
+        self,
+        rtg: torch.Tensor,
+        states: torch.Tensor,
+        plans: torch.Tensor | None,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        skip_final_layer: bool = True,
+    ) -> torch.Tensor:
+        """Action for the window's last step -> (B, act_dim). a_{K-1} itself may be anything.
+
+        With ``skip_final_layer`` the last block computes only the one position that is read (the
+        last step's z token, or S token when fused/off): the other positions of the final layer
+        feed nothing. Outputs equal ``forward(...)[:, -1]`` up to float rounding.
+        """
+        if not skip_final_layer:
+            return self.forward(rtg, states, plans, actions, timesteps, attention_mask)[:, -1]
+        x, allowed = self._embed(rtg, states, plans, actions, timesteps, attention_mask)
+        for block in self.blocks[:-1]:
+            x = block(x, allowed)
+        read = x.shape[1] - self.tokens_per_step + self.action_read_offset
+        x = self.blocks[-1](x, allowed, query_index=read)  # (B, 1, E)
+        return torch.tanh(self.action_head(self.ln_f(x[:, 0])))
+
+    # -- training helpers ---------------------------------------------------------------------
+
+    def loss(
+        self,
+        rtg: torch.Tensor,
+        states: torch.Tensor,
+        plans: torch.Tensor | None,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Eq. 5: mean squared action error over real (unpadded) steps."""
+        pred = self.forward(rtg, states, plans, actions, timesteps, attention_mask)
+        err = ((pred - actions) ** 2).mean(dim=-1)
+        if attention_mask is None:
+            return err.mean()
+        w = (attention_mask > 0).to(err.dtype)
+        return (err * w).sum() / w.sum().clamp_min(1.0)
+
+    def configure_optimizers(
+        self, weight_decay: float, lr: float, betas: tuple[float, float] = (0.9, 0.999)
+    ) -> torch.optim.AdamW:
+        """AdamW with decay on Linear weights only (not biases, LayerNorm or embeddings)."""
+        decay, no_decay = [], []
+        for module in self.modules():
+            for name, p in module.named_parameters(recurse=False):
+                if isinstance(module, nn.Linear) and name == "weight":
+                    decay.append(p)
+                else:
+                    no_decay.append(p)
+        groups = [
+            {"params": decay, "weight_decay": weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+        ]
+        return torch.optim.AdamW(groups, lr=lr, betas=betas)
+
+
+class LastActionPolicy(nn.Module):
+    """Export wrapper: ``forward`` = ``predict_last_action`` (what ``policy.onnx`` serves).
+
+    Always takes ``plans`` so that every mode has the same input signature; "off" ignores it.
+    """
+
+    def __init__(self, model: DecisionTransformer, skip_final_layer: bool = True):
+        super().__init__()
+        self.model = model
+        self.skip_final_layer = skip_final_layer
+        # Mirror the model's mode: torch.onnx.export restores the *wrapper's* mode recursively
+        # afterwards, which would otherwise flip an eval-mode model back into training mode.
+        self.train(model.training)
+
+    def forward(
+        self,
+        rtg: torch.Tensor,
+        states: torch.Tensor,
+        plans: torch.Tensor,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        attention_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        return self.model.predict_last_action(
+            rtg, states, plans, actions, timesteps, attention_mask, self.skip_final_layer
+        )

@@ -1,0 +1,338 @@
+"""Plan coding (paper §4.2, Algorithm 3, Table 5): plan encoder, decoder, contrastive regularizer.
+
+- :class:`PlanEncoder` f_θ: MLP (normalized S_t, scaled R̂_t) -> latent plan z_t.
+- :class:`PlanDecoder` g_φ: small Transformer decoder. Its queries are the subgoal sequence
+  (teacher-forced), its cross-attention keys/values come from z_t, and it predicts the normalized
+  subgoal states S^{g_i}. It trains the encoder and is kept for plan visualisation, never to act.
+- :func:`contrastive_plan_loss`: InfoNCE over trajectories (Eq. 3, made exact).
+- :class:`PlanCoder`: encoder + decoder with L_PC = L_Pre + η·L_Reg (Eq. 4).
+
+Normalization of states and scaling of returns are done by the caller (dataset statistics); every
+tensor here is already normalized/scaled. Plain PyTorch, export-friendly.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+AttnImpl = Literal["matmul", "sdpa"]
+
+
+def _init_weights(module: nn.Module) -> None:
+    # Same GPT-2 style init as the policy.
+    if isinstance(module, nn.Linear):
+        nn.init.normal_(module.weight, mean=0.0, std=0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.LayerNorm):
+        nn.init.ones_(module.weight)
+        nn.init.zeros_(module.bias)
+
+
+def _adamw(model: nn.Module, weight_decay: float, lr: float, betas: tuple[float, float]):
+    """AdamW à la nanoGPT: decay Linear weights only (not biases, LayerNorm, embeddings)."""
+    decay, no_decay = [], []
+    for module in model.modules():
+        for name, p in module.named_parameters(recurse=False):
+            (decay if isinstance(module, nn.Linear) and name == "weight" else no_decay).append(p)
+    groups = [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
+    return torch.optim.AdamW(groups, lr=lr, betas=betas)
+
+
+# -- encoder ---------------------------------------------------------------------------------
+
+
+class PlanEncoder(nn.Module):
+    """f_θ: concat(state_norm (..., obs_dim), rtg_scaled (..., 1)) -> z (..., plan_dim).
+
+    ``n_layers`` hidden layers of width ``hidden`` with ReLU and dropout, then a linear output (no
+    activation: z is unconstrained; the contrastive loss uses cosine similarity, so only its
+    direction matters there). Works for any leading shape, e.g. (B, K, ·) windows.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        plan_dim: int,
+        hidden: int = 128,
+        n_layers: int = 2,
+        dropout: float = 0.1,
+    ):
+        super().__init__()
+        layers: list[nn.Module] = []
+        d_in = obs_dim + 1
+        for _ in range(n_layers):
+            layers += [nn.Linear(d_in, hidden), nn.ReLU(), nn.Dropout(dropout)]
+            d_in = hidden
+        layers.append(nn.Linear(d_in, plan_dim))
+        self.net = nn.Sequential(*layers)
+        self.obs_dim, self.plan_dim = obs_dim, plan_dim
+        self.apply(_init_weights)
+
+    def forward(self, states_norm: torch.Tensor, rtg_scaled: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([states_norm, rtg_scaled], dim=-1))
+
+
+# -- decoder ---------------------------------------------------------------------------------
+
+
+class Attention(nn.Module):
+    """Multi-head attention of queries x_q over keys/values x_kv with an optional bool mask.
+
+    ``attn_impl`` selects written-out matmul attention or ``F.scaled_dot_product_attention``.
+    """
+
+    def __init__(self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl):
+        super().__init__()
+        assert embed_dim % n_heads == 0, "n_heads must divide embed_dim"
+        self.n_heads, self.head_dim = n_heads, embed_dim // n_heads
+        self.q = nn.Linear(embed_dim, embed_dim)
+        self.kv = nn.Linear(embed_dim, 2 * embed_dim)
+        self.proj = nn.Linear(embed_dim, embed_dim)
+        self.attn_dropout = nn.Dropout(dropout)
+        self.resid_dropout = nn.Dropout(dropout)
+        self.dropout = dropout
+        self.attn_impl: AttnImpl = attn_impl
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, _ = x.shape
+        return x.view(b, n, self.n_heads, self.head_dim).transpose(1, 2)
+
+    def forward(
+        self, x_q: torch.Tensor, x_kv: torch.Tensor, allowed: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        q = self._heads(self.q(x_q))
+        k, v = (self._heads(t) for t in self.kv(x_kv).split(x_q.size(-1), dim=-1))
+        if self.attn_impl == "sdpa":
+            y = F.scaled_dot_product_attention(
+                q, k, v, attn_mask=allowed, dropout_p=self.dropout if self.training else 0.0
+            )
+        else:
+            att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(self.head_dim))
+            if allowed is not None:
+                att = att.masked_fill(~allowed, float("-inf"))  # diagonal always allowed
+            y = self.attn_dropout(torch.softmax(att, dim=-1)) @ v
+        b, _, n, _ = y.shape
+        return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(b, n, -1)))
+
+
+class DecoderBlock(nn.Module):
+    """Pre-LN decoder block: causal self-attention, cross-attention to memory, ReLU MLP."""
+
+    def __init__(self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(embed_dim)
+        self.self_attn = Attention(embed_dim, n_heads, dropout, attn_impl)
+        self.ln_2 = nn.LayerNorm(embed_dim)
+        self.cross_attn = Attention(embed_dim, n_heads, dropout, attn_impl)
+        self.ln_3 = nn.LayerNorm(embed_dim)
+        self.mlp = nn.Sequential(
+            nn.Linear(embed_dim, 4 * embed_dim),
+            nn.ReLU(),
+            nn.Linear(4 * embed_dim, embed_dim),
+            nn.Dropout(dropout),
+        )
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, causal: torch.Tensor) -> torch.Tensor:
+        h = self.ln_1(x)
+        x = x + self.self_attn(h, h, causal)
+        x = x + self.cross_attn(self.ln_2(x), memory)
+        return x + self.mlp(self.ln_3(x))
+
+
+class PlanDecoder(nn.Module):
+    """g_φ: predicts subgoal states from z and the subgoal RTGs (Eq. 1), teacher-forced.
+
+    Query token i (1-based, i = 1..n) is
+        q_i = W_r R̂^{g_i} + prev_i + p_i,
+        prev_1 = learned start embedding,  prev_i = W_p [R̂^{g_{i-1}}, S^{g_{i-1}}]  (i > 1),
+    with p_i a learned subgoal-index embedding. Causal self-attention over the n queries lets
+    query i see tokens 1..i, i.e. exactly (R̂^{g_i}, ζ^{i-1}) with ζ^{i-1} = (R̂^{g_1}, S^{g_1},
+    ..., R̂^{g_{i-1}}, S^{g_{i-1}}), never S^{g_i} itself nor anything later.
+
+    Memory (cross-attention keys/values, "K = V = z_t"): z is projected by one Linear to
+    ``n_memory`` tokens of width ``embed_dim``. Default 1 token: z itself is the whole memory, and
+    cross-attention reduces to a learned per-layer linear read-out of z added to every query
+    (softmax over one key is 1); ``n_memory > 1`` gives the attention something to choose between.
+
+    Table 5: 2 layers, embed 128, 16 heads, dropout 0.1, ReLU.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        plan_dim: int,
+        n_subgoals: int,
+        embed_dim: int = 128,
+        n_layers: int = 2,
+        n_heads: int = 16,
+        dropout: float = 0.1,
+        n_memory: int = 1,
+        attn_impl: AttnImpl = "sdpa",
+    ):
+        super().__init__()
+        if embed_dim % n_heads:
+            raise ValueError(f"n_heads={n_heads} must divide embed_dim={embed_dim}")
+        self.obs_dim, self.plan_dim, self.n_subgoals = obs_dim, plan_dim, n_subgoals
+        self.embed_dim, self.n_memory = embed_dim, n_memory
+        self.embed_target_rtg = nn.Linear(1, embed_dim)
+        self.embed_prev = nn.Linear(1 + obs_dim, embed_dim)
+        self.start = nn.Parameter(torch.zeros(embed_dim))
+        self.pos = nn.Parameter(torch.zeros(n_subgoals, embed_dim))
+        self.z_to_memory = nn.Linear(plan_dim, n_memory * embed_dim)
+        self.drop = nn.Dropout(dropout)
+        self.blocks = nn.ModuleList(
+            DecoderBlock(embed_dim, n_heads, dropout, attn_impl) for _ in range(n_layers)
+        )
+        self.ln_f = nn.LayerNorm(embed_dim)
+        self.head = nn.Linear(embed_dim, obs_dim)
+        self.register_buffer(
+            "causal",
+            torch.tril(torch.ones(n_subgoals, n_subgoals, dtype=torch.bool)),
+            persistent=False,
+        )
+        self.apply(_init_weights)
+        nn.init.normal_(self.start, std=0.02)
+        nn.init.normal_(self.pos, std=0.02)
+
+    def forward(
+        self, z: torch.Tensor, subgoal_rtg: torch.Tensor, subgoal_states: torch.Tensor
+    ) -> torch.Tensor:
+        """z (B, plan_dim), subgoal_rtg (B, n), subgoal_states (B, n, obs_dim) -> (B, n, obs_dim).
+
+        ``subgoal_states[:, n-1]`` is never used (no query comes after the last subgoal).
+        """
+        b, n = subgoal_rtg.shape
+        rtg = subgoal_rtg.unsqueeze(-1)
+        prev = self.embed_prev(torch.cat([rtg, subgoal_states], dim=-1))[:, : n - 1]
+        start = self.start.expand(b, 1, self.embed_dim)
+        x = self.embed_target_rtg(rtg) + torch.cat([start, prev], dim=1) + self.pos[:n]
+        x = self.drop(x)
+        memory = self.z_to_memory(z).view(b, self.n_memory, self.embed_dim)
+        causal = self.causal[:n, :n]
+        for block in self.blocks:
+            x = block(x, memory, causal)
+        return self.head(self.ln_f(x))
+
+    def decode_autoregressive(self, z: torch.Tensor, subgoal_rtg: torch.Tensor) -> torch.Tensor:
+        """Decode the plan without ground-truth subgoals: S^{g_i} predicted from the decoder's own
+        earlier predictions (for plan visualisation). -> (B, n, obs_dim).
+
+        n teacher-forced passes; pass i fills slot i. Because query i only reads slots < i, the
+        not-yet-filled (zero) slots never matter. n is static, so this unrolls under export.
+        """
+        b, n = subgoal_rtg.shape
+        states = z.new_zeros(b, n, self.obs_dim)
+        for i in range(n):
+            pred = self.forward(z, subgoal_rtg, states)
+            states = torch.cat([states[:, :i], pred[:, i : i + 1], states[:, i + 1 :]], dim=1)
+        return states
+
+
+# -- contrastive regularizer -------------------------------------------------------------------
+
+
+def contrastive_plan_loss(
+    z_t: torch.Tensor, z_next: torch.Tensor, traj_ids: torch.Tensor, temperature: float
+) -> torch.Tensor:
+    """InfoNCE over trajectories (the exact form of the paper's garbled Eq. 3).
+
+    For a batch of B samples, anchor k has plan z_t[k] (step t of trajectory traj_ids[k]) and
+    positive z_next[k] (the plan at step t+1 of the same trajectory). Negatives are z_next[m] for
+    every m with traj_ids[m] != traj_ids[k]; samples of the same trajectory (other steps) are
+    neither positives nor negatives. With s(a, b) = cos(a, b) / τ:
+
+        N_k    = {m : traj_ids[m] != traj_ids[k]}
+        ℓ_k    = -log( exp(s(z_t[k], z_next[k]))
+                       / (exp(s(z_t[k], z_next[k])) + Σ_{m∈N_k} exp(s(z_t[k], z_next[m]))) )
+        L_Reg  = mean of ℓ_k over the anchors with N_k non-empty   (0 if there are none)
+
+    Differences from the printed Eq. 3: the temperature divides the similarity (it is printed as a
+    factor of the denominator) and the positive is part of the denominator (standard InfoNCE, as
+    in Algorithm 3's ``positive / (positive + negative_sum)``). Anchors without negatives (the
+    whole batch from one trajectory) are masked out; the result is finite, never NaN.
+    """
+    a = F.normalize(z_t, dim=-1, eps=1e-8)
+    p = F.normalize(z_next, dim=-1, eps=1e-8)
+    logits = (a @ p.T) / temperature  # (B, B); row k: anchor k against every z_next[m]
+    other = traj_ids.unsqueeze(0) != traj_ids.unsqueeze(1)  # other[k, m]: m is a negative of k
+    eye = torch.eye(logits.shape[0], dtype=torch.bool, device=logits.device)
+    # The diagonal (the positive) is always kept, so no row is all -inf.
+    logits = logits.masked_fill(~(other | eye), float("-inf"))
+    per_anchor = torch.logsumexp(logits, dim=1) - logits.diagonal()  # = -log softmax(positive)
+    has_neg = other.any(dim=1).to(per_anchor.dtype)
+    return (per_anchor * has_neg).sum() / has_neg.sum().clamp_min(1.0)
+
+
+# -- the whole module ----------------------------------------------------------------------------
+
+
+class PlanCoder(nn.Module):
+    """Encoder + decoder trained jointly with L_PC = L_Pre + η·L_Reg (Eq. 4).
+
+    L_Pre: MSE between predicted and true normalized subgoal states (mean over B, n, obs_dim).
+    L_Reg: :func:`contrastive_plan_loss` between z(S_t, R̂_t) and z(S_{t+1}, R̂_{t+1}). For an
+    episode's last step the caller passes the step itself as "next". ``eta=0`` switches the
+    regularizer off (ablation); it is then still reported, computed without gradient.
+    The paper gives no η; 0.1 is our default (L_Reg ~ log B is larger than L_Pre at start).
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        plan_dim: int,
+        n_subgoals: int,
+        eta: float = 0.1,
+        temperature: float = 0.1,
+        encoder_hidden: int = 128,
+        encoder_layers: int = 2,
+        decoder_embed_dim: int = 128,
+        decoder_layers: int = 2,
+        decoder_heads: int = 16,
+        n_memory: int = 1,
+        dropout: float = 0.1,
+        attn_impl: AttnImpl = "sdpa",
+    ):
+        super().__init__()
+        self.eta, self.temperature = eta, temperature
+        self.encoder = PlanEncoder(obs_dim, plan_dim, encoder_hidden, encoder_layers, dropout)
+        self.decoder = PlanDecoder(
+            obs_dim,
+            plan_dim,
+            n_subgoals,
+            decoder_embed_dim,
+            decoder_layers,
+            decoder_heads,
+            dropout,
+            n_memory,
+            attn_impl,
+        )
+
+    def encode(self, states_norm: torch.Tensor, rtg_scaled: torch.Tensor) -> torch.Tensor:
+        return self.encoder(states_norm, rtg_scaled)
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """batch: states_norm (B, obs_dim), rtg_scaled (B, 1), subgoal_rtg_scaled (B, n),
+        subgoal_states_norm (B, n, obs_dim), next_states_norm (B, obs_dim),
+        next_rtg_scaled (B, 1), traj_ids (B,) -> {"loss", "l_pre", "l_reg"}."""
+        z = self.encoder(batch["states_norm"], batch["rtg_scaled"])
+        pred = self.decoder(z, batch["subgoal_rtg_scaled"], batch["subgoal_states_norm"])
+        l_pre = F.mse_loss(pred, batch["subgoal_states_norm"])
+        with torch.set_grad_enabled(self.eta > 0 and torch.is_grad_enabled()):
+            z_next = self.encoder(batch["next_states_norm"], batch["next_rtg_scaled"])
+            l_reg = contrastive_plan_loss(z, z_next, batch["traj_ids"], self.temperature)
+        loss = l_pre + self.eta * l_reg if self.eta > 0 else l_pre
+        return {"loss": loss, "l_pre": l_pre.detach(), "l_reg": l_reg.detach()}
+
+    def configure_optimizers(
+        self, weight_decay: float, lr: float, betas: tuple[float, float] = (0.9, 0.999)
+    ) -> torch.optim.AdamW:
+        return _adamw(self, weight_decay, lr, betas)

@@ -1,0 +1,147 @@
+"""Acting in an environment, torch-free: the context window and the episode loop.
+
+One code path acts for offline evaluation (torch models), for ONNX bundles and for the server's
+reference behaviour, so "the served action equals the evaluated action" is a property of shared
+code, not of two implementations kept in step by hand.
+
+Per step t of an episode (SPEC §3, §5):
+  1. R̂_t = target_return − Σ_{i<t} r_i   (reward units; scaled only when fed to a network)
+  2. z_t = f_θ(norm(S_t), R̂_t / rtg_scale)   — one-step replanning (DT-Pro only)
+  3. append (R̂_t, S_t, z_t, a_t = 0, t) to the window of the last K steps
+  4. a_t = policy(window)  (reads the z_t token, or S_t for plain DT), clipped to the action bounds
+  5. write a_t into the window's last slot
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from training.features import Normalizer
+
+
+class Actor(Protocol):
+    """What acting needs from a trained model, whatever runs it (torch or onnxruntime)."""
+
+    context_length: int
+    max_timestep: int
+    plan_dim: int  # 0 for plain DT
+
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+        """(B, obs_dim), (B, 1) -> z (B, plan_dim)."""
+
+    def act(
+        self,
+        rtg: np.ndarray,
+        states: np.ndarray,
+        plans: np.ndarray,
+        actions: np.ndarray,
+        timesteps: np.ndarray,
+        attention_mask: np.ndarray,
+    ) -> np.ndarray:
+        """A batch of left-padded windows -> the last step's action (B, act_dim)."""
+
+
+class ContextWindow:
+    """Left-padded windows of the last K steps for B episodes at once (numpy arrays)."""
+
+    def __init__(self, batch: int, context_length: int, obs_dim: int, act_dim: int, plan_dim: int):
+        b, k = batch, context_length
+        self.rtg = np.zeros((b, k, 1), np.float32)
+        self.states = np.zeros((b, k, obs_dim), np.float32)
+        self.plans = np.zeros((b, k, max(plan_dim, 1)), np.float32)
+        self.actions = np.zeros((b, k, act_dim), np.float32)
+        self.timesteps = np.zeros((b, k), np.int64)
+        self.mask = np.zeros((b, k), np.float32)
+
+    def push(self, rtg_scaled: np.ndarray, states_norm: np.ndarray, plans: np.ndarray | None, timesteps: np.ndarray) -> None:
+        """Shift every window left by one step and write the new step (action 0) at the end."""
+        for arr in (self.rtg, self.states, self.plans, self.actions, self.timesteps, self.mask):
+            arr[:, :-1] = arr[:, 1:]
+        self.rtg[:, -1, 0] = rtg_scaled.reshape(-1)
+        self.states[:, -1] = states_norm
+        self.plans[:, -1] = 0.0 if plans is None else plans
+        self.actions[:, -1] = 0.0
+        self.timesteps[:, -1] = timesteps
+        self.mask[:, -1] = 1.0
+
+    def set_last_action(self, actions: np.ndarray) -> None:
+        self.actions[:, -1] = actions
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "rtg": self.rtg,
+            "states": self.states,
+            "plans": self.plans,
+            "actions": self.actions,
+            "timesteps": self.timesteps,
+            "attention_mask": self.mask,
+        }
+
+
+@dataclass
+class EpisodeResults:
+    returns: np.ndarray  # (E,) undiscounted return per episode
+    lengths: np.ndarray  # (E,)
+    seeds: list[int]
+    actions: list[np.ndarray] = field(default_factory=list)  # per episode (T, act_dim), if recorded
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "return_mean": float(self.returns.mean()),
+            "return_std": float(self.returns.std()),
+            "n_episodes": int(self.returns.size),
+            "length_mean": float(self.lengths.mean()),
+            "seeds": self.seeds,
+        }
+
+
+def run_episodes(
+    actor: Actor,
+    normalizer: Normalizer,
+    envs: list[Any],
+    seeds: list[int],
+    target_return: float,
+    action_low: np.ndarray,
+    action_high: np.ndarray,
+    record_actions: bool = False,
+) -> EpisodeResults:
+    """Run one episode in each env (in lockstep, one batched model call per step)."""
+    b = len(envs)
+    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds)]).astype(np.float32)
+    obs_dim = obs.shape[1]
+    act_dim = int(np.prod(envs[0].action_space.shape))
+    window = ContextWindow(b, actor.context_length, obs_dim, act_dim, actor.plan_dim)
+    rtg = np.full(b, float(target_return), np.float64)
+    returns = np.zeros(b, np.float64)
+    lengths = np.zeros(b, np.int64)
+    alive = np.ones(b, bool)
+    recorded: list[list[np.ndarray]] = [[] for _ in range(b)]
+    t = 0
+    while alive.any():
+        states_norm = normalizer.states(obs)
+        rtg_scaled = normalizer.rtg(rtg)[:, None]
+        plans = actor.plan(states_norm, rtg_scaled) if actor.plan_dim else None
+        window.push(rtg_scaled, states_norm, plans, np.full(b, min(t, actor.max_timestep - 1)))
+        action = actor.act(**window.arrays())
+        action = np.clip(action, action_low, action_high).astype(np.float32)
+        window.set_last_action(action)
+        for i in np.flatnonzero(alive):
+            o, r, term, trunc, _ = envs[i].step(action[i])
+            if record_actions:
+                recorded[i].append(action[i].copy())
+            returns[i] += r
+            lengths[i] += 1
+            rtg[i] -= r
+            obs[i] = o
+            if term or trunc:
+                alive[i] = False
+        t += 1
+    return EpisodeResults(
+        returns=returns,
+        lengths=lengths,
+        seeds=list(seeds),
+        actions=[np.asarray(a) for a in recorded] if record_actions else [],
+    )

@@ -1,0 +1,105 @@
+"""Training batches for both stages, gathered with numpy fancy indexing (no Python loop per sample).
+
+Everything a network sees is prepared once per run in :class:`PreparedData`: normalised states,
+scaled returns-to-go, in-episode timesteps and (for DT-Pro) the frozen encoder's plans. Inference
+applies the very same transforms (:mod:`training.features`), so training and serving cannot drift.
+
+Policy windows are **left-padded**: a window ends at a uniformly drawn step e and holds the
+``K`` steps ``e-K+1 .. e`` of e's episode, positions before the episode start being padding with
+mask 0. That is exactly the window an agent has at step e of an episode, so the first K−1 steps of
+every episode are trained as they will be run (DT's gym code pads this way too).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from training.data.dataset import OfflineDataset
+from training.features import Normalizer
+from training.plan_search import SubgoalDataset
+
+
+@dataclass
+class PreparedData:
+    """Per-step arrays, all of length N, in network units."""
+
+    states: np.ndarray  # (N, obs_dim) float32, normalised
+    rtg: np.ndarray  # (N,) float32, scaled
+    actions: np.ndarray  # (N, act_dim) float32
+    timesteps: np.ndarray  # (N,) int64, index within the episode, clamped to max_timestep-1
+    episode_start: np.ndarray  # (N,) int64, first row of each step's episode
+    episode_end: np.ndarray  # (N,) int64, one past the last row of each step's episode
+    episode_id: np.ndarray  # (N,) int64
+
+    @classmethod
+    def build(cls, ds: OfflineDataset, norm: Normalizer, rtg: np.ndarray, max_timestep: int) -> PreparedData:
+        starts, ends = ds.episode_bounds()
+        lengths = ends - starts
+        ep_start = np.repeat(starts, lengths)
+        ep_end = np.repeat(ends, lengths)
+        t = np.arange(ds.n_steps, dtype=np.int64) - ep_start
+        return cls(
+            states=norm.states(ds.observations),
+            rtg=norm.rtg(rtg),
+            actions=ds.actions.astype(np.float32),
+            timesteps=np.minimum(t, max_timestep - 1),
+            episode_start=ep_start,
+            episode_end=ep_end,
+            episode_id=np.repeat(np.arange(starts.size, dtype=np.int64), lengths),
+        )
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.states.shape[0])
+
+
+def sample_policy_batch(
+    data: PreparedData, plans: np.ndarray | None, batch_size: int, context_length: int, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """``batch_size`` left-padded windows of ``context_length`` steps ending at random steps."""
+    k = context_length
+    end = rng.integers(0, data.n_steps, size=batch_size)
+    idx = end[:, None] - (k - 1) + np.arange(k)[None, :]  # (B, K)
+    mask = idx >= data.episode_start[end][:, None]
+    idx = np.where(mask, idx, end[:, None])  # padded slots read a real row, then get zeroed
+    m = mask.astype(np.float32)
+    batch = {
+        "rtg": data.rtg[idx][..., None] * m[..., None],
+        "states": data.states[idx] * m[..., None],
+        "actions": data.actions[idx] * m[..., None],
+        "timesteps": data.timesteps[idx] * mask,
+        "attention_mask": m,
+    }
+    if plans is not None:
+        batch["plans"] = plans[idx] * m[..., None]
+    return batch
+
+
+def sample_plan_batch(
+    data: PreparedData, subgoals: SubgoalDataset, norm: Normalizer, batch_size: int, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """Steps for plan coding: the step itself, its n subgoals, and step t+1 for the regularizer.
+
+    Steps are drawn among those that have a successor in their episode, so every anchor has a
+    true positive pair (z_t, z_{t+1}).
+    """
+    i = _sample_non_last(data, batch_size, rng)
+    nxt = i + 1
+    return {
+        "states_norm": data.states[i],
+        "rtg_scaled": data.rtg[i][:, None],
+        "subgoal_rtg_scaled": norm.rtg(subgoals.subgoal_rtg[i]),
+        "subgoal_states_norm": norm.states(subgoals.subgoal_states[i]),
+        "next_states_norm": data.states[nxt],
+        "next_rtg_scaled": data.rtg[nxt][:, None],
+        "traj_ids": data.episode_id[i],
+    }
+
+
+def _sample_non_last(data: PreparedData, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+    valid = np.flatnonzero(np.arange(data.n_steps) + 1 < data.episode_end)
+    if valid.size == 0:  # every episode has length 1: fall back to the steps themselves
+        return rng.integers(0, data.n_steps, size=batch_size)
+    return valid[rng.integers(0, valid.size, size=batch_size)]

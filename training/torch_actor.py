@@ -1,0 +1,39 @@
+"""The torch implementation of :class:`training.rollout.Actor` (eval mode, no grad)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from training.models.decision_transformer import DecisionTransformer
+from training.models.plan_coder import PlanEncoder
+
+
+class TorchActor:
+    def __init__(self, policy: DecisionTransformer, encoder: PlanEncoder | None, skip_final_layer: bool = True):
+        self.policy = policy.eval()
+        self.encoder = encoder.eval() if encoder is not None else None
+        self.context_length = policy.context_length
+        self.max_timestep = policy.max_timestep
+        self.plan_dim = int(policy.plan_dim or 0)
+        self.skip_final_layer = skip_final_layer
+
+    @torch.no_grad()
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+        assert self.encoder is not None
+        z = self.encoder(torch.from_numpy(states_norm), torch.from_numpy(rtg_scaled))
+        return z.numpy()
+
+    @torch.no_grad()
+    def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
+        t = torch.from_numpy
+        out = self.policy.predict_last_action(
+            t(rtg),
+            t(states),
+            t(plans) if self.plan_dim else None,
+            t(actions),
+            t(timesteps),
+            t(attention_mask),
+            skip_final_layer=self.skip_final_layer,
+        )
+        return out.numpy()

@@ -1,0 +1,327 @@
+"""A DT-Pro (or DT) run, end to end: plan search → plan coding → frozen-plan policy → evaluation.
+
+Each stage is a plain optimisation loop with resumable checkpoints: a killed run started again with
+the same run directory continues from the last checkpoint with the same RNG streams, so a resumed
+run ends with the same weights as an uninterrupted one. The run directory holds:
+
+  config.json      the resolved TrainConfig (and its hash)
+  stage1.pt        plan coder (encoder + decoder) + optimiser + RNG state; "done" when finished
+  plans.npy        z for every dataset step from the frozen encoder (computed once)
+  stage2.pt        policy + optimiser + RNG state
+  metrics.jsonl    one line per logged step and per evaluation
+  result.json      final evaluation and wall time per stage (also appended to the ledger)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from training.config import TrainConfig
+from training.data.dataset import OfflineDataset
+from training.data.loading import load_dataset
+from training.features import Normalizer
+from training.models.decision_transformer import DecisionTransformer
+from training.models.plan_coder import PlanCoder
+from training.plan_search import build_subgoal_dataset
+from training.sequence_data import PreparedData, sample_plan_batch, sample_policy_batch
+
+
+@dataclass
+class RunArtifacts:
+    cfg: TrainConfig
+    run_dir: Path
+    dataset: OfflineDataset
+    normalizer: Normalizer
+    policy: DecisionTransformer
+    coder: PlanCoder | None
+    target_return: float
+    wall_s: dict[str, float] = field(default_factory=dict)
+    losses: dict[str, list[float]] = field(default_factory=dict)
+
+
+class Logger:
+    """Progress lines with rate and ETA to stdout, and every record to metrics.jsonl."""
+
+    def __init__(self, run_dir: Path, quiet: bool = False):
+        self.path = run_dir / "metrics.jsonl"
+        self.quiet = quiet
+
+    def record(self, rec: dict[str, Any]) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+    def line(self, text: str) -> None:
+        if not self.quiet:
+            print(text, flush=True)
+
+
+def _fmt_eta(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def _warmup(step: int, warmup_steps: int) -> float:
+    return min(1.0, (step + 1) / max(1, warmup_steps))
+
+
+def _optimize(
+    name: str,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    n_steps: int,
+    warmup_steps: int,
+    grad_clip: float,
+    step_fn: Callable[[np.random.Generator], dict[str, torch.Tensor]],
+    ckpt_path: Path,
+    rng: np.random.Generator,
+    log: Logger,
+    cfg: TrainConfig,
+    on_checkpoint: Callable[[int], None] | None = None,
+) -> list[float]:
+    """Run ``n_steps`` of ``step_fn`` (returns a dict with "loss") with checkpoint/resume."""
+    base_lrs = [g["lr"] for g in optimizer.param_groups]
+    start = 0
+    if ckpt_path.is_file():
+        ck = torch.load(ckpt_path, weights_only=False)
+        model.load_state_dict(ck["model"])
+        optimizer.load_state_dict(ck["optimizer"])
+        rng.bit_generator.state = ck["rng_numpy"]
+        torch.set_rng_state(ck["rng_torch"])
+        start = int(ck["step"])
+        if start < n_steps:
+            log.line(f"[{name}] resuming from step {start}/{n_steps}")
+    losses: list[float] = []
+    model.train()
+    t0 = time.perf_counter()
+    last_t, last_step = t0, start
+    for step in range(start, n_steps):
+        for g, lr in zip(optimizer.param_groups, base_lrs):
+            g["lr"] = lr * _warmup(step, warmup_steps)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            out = step_fn(rng)
+        optimizer.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        if grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        optimizer.step()
+        loss = float(out["loss"].detach())
+        losses.append(loss)
+        done = step + 1
+        if done % cfg.log_every == 0 or done == n_steps:
+            now = time.perf_counter()
+            rate = (done - last_step) / max(now - last_t, 1e-9)
+            extras = {k: float(v.detach()) for k, v in out.items() if k != "loss"}
+            log.record({"stage": name, "step": done, "loss": loss, **extras, "steps_per_s": rate})
+            extra_txt = " ".join(f"{k} {v:.4f}" for k, v in extras.items())
+            log.line(
+                f"[{name}] step {done}/{n_steps} loss {loss:.4f} {extra_txt} "
+                f"{rate:.1f} steps/s ETA {_fmt_eta((n_steps - done) / max(rate, 1e-9))}"
+            )
+            last_t, last_step = now, done
+        if done % cfg.checkpoint_every == 0 or done == n_steps:
+            _save_checkpoint(ckpt_path, model, optimizer, rng, done, done == n_steps)
+            if on_checkpoint is not None:
+                on_checkpoint(done)
+    model.eval()
+    return losses
+
+
+def _save_checkpoint(path: Path, model, optimizer, rng, step: int, done: bool) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    torch.save(
+        {
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "rng_numpy": rng.bit_generator.state,
+            "rng_torch": torch.get_rng_state(),
+            "step": step,
+            "done": done,
+        },
+        tmp,
+    )
+    tmp.replace(path)  # atomic: a kill mid-save never leaves a truncated checkpoint
+
+
+def _to_torch(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
+
+
+def build_plan_coder(cfg: TrainConfig, obs_dim: int) -> PlanCoder:
+    return PlanCoder(
+        obs_dim=obs_dim,
+        plan_dim=cfg.plan_dim,
+        n_subgoals=cfg.n_subgoals,
+        eta=cfg.contrastive_weight,
+        temperature=cfg.temperature,
+        encoder_hidden=cfg.encoder_hidden,
+        encoder_layers=cfg.encoder_layers,
+        decoder_embed_dim=cfg.decoder_embed,
+        decoder_layers=cfg.decoder_layers,
+        decoder_heads=cfg.decoder_heads,
+        dropout=cfg.plan_dropout,
+    )
+
+
+def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> DecisionTransformer:
+    dtpro = cfg.method == "dtpro"
+    return DecisionTransformer(
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        plan_dim=cfg.plan_dim if dtpro else None,
+        context_length=cfg.context_length,
+        max_timestep=cfg.max_timestep,
+        embed_dim=cfg.embed_dim,
+        n_layers=cfg.n_layers,
+        n_heads=cfg.n_heads,
+        dropout=cfg.dropout,
+        plan_token_mode=cfg.plan_token_mode if dtpro else "off",
+    )
+
+
+@torch.no_grad()
+def encode_all(coder: PlanCoder, data: PreparedData, chunk: int = 65_536) -> np.ndarray:
+    """z for every dataset step from the frozen encoder, in eval mode (dropout off)."""
+    coder.eval()
+    out = []
+    for s in range(0, data.n_steps, chunk):
+        states = torch.from_numpy(data.states[s : s + chunk])
+        rtg = torch.from_numpy(data.rtg[s : s + chunk, None])
+        out.append(coder.encoder(states, rtg).numpy())
+    return np.concatenate(out).astype(np.float32)
+
+
+def default_run_dir(cfg: TrainConfig) -> Path:
+    return Path("runs") / Path(cfg.dataset).stem / f"{cfg.method}-s{cfg.seed}"
+
+
+def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
+    """Train both stages (or just the policy for plain DT); resumes from ``run_dir`` if present."""
+    cfg.validate()
+    run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    saved = run_dir / "config.json"
+    if saved.is_file():
+        old = TrainConfig.load(saved)
+        if old.hash() != cfg.hash():
+            raise ValueError(
+                f"{run_dir} holds a run with a different config (hash {old.hash()} vs {cfg.hash()}); "
+                "use another run_dir or delete it"
+            )
+    cfg.save(saved)
+    log = Logger(run_dir, quiet)
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    wall: dict[str, float] = {}
+    losses: dict[str, list[float]] = {}
+
+    t = time.perf_counter()
+    ds = load_dataset(cfg.dataset, cfg.data_dir)
+    stats = ds.stats()
+    norm = Normalizer(stats.state_mean, stats.state_std, cfg.rtg_scale)
+    rtg = ds.returns_to_go()
+    data = PreparedData.build(ds, norm, rtg, cfg.max_timestep)
+    target = cfg.target_return or float(stats.episode_returns.max())
+    wall["load_s"] = time.perf_counter() - t
+    log.line(
+        f"[data] {ds.source}: {ds.n_steps} steps, {stats.n_episodes} episodes, "
+        f"return mean {stats.episode_returns.mean():.1f} max {stats.episode_returns.max():.1f}; "
+        f"target return {target:.1f}"
+    )
+
+    coder = None
+    plans = None
+    if cfg.method == "dtpro":
+        t = time.perf_counter()
+        subgoals = build_subgoal_dataset(
+            ds, cfg.n_subgoals, method=cfg.subgoal_method, seed=cfg.seed, rtg=rtg,
+            fixed_interval=cfg.fixed_interval or None,
+        )
+        wall["plan_search_s"] = time.perf_counter() - t
+        log.line(f"[plan search] {cfg.subgoal_method}, n={cfg.n_subgoals}: {wall['plan_search_s']:.2f} s")
+
+        t = time.perf_counter()
+        torch.manual_seed(cfg.seed)
+        coder = build_plan_coder(cfg, ds.obs_dim)
+        opt = coder.configure_optimizers(cfg.stage1_weight_decay, cfg.stage1_lr)
+        rng1 = np.random.default_rng([cfg.seed, 1])
+
+        def plan_step(rng: np.random.Generator) -> dict[str, torch.Tensor]:
+            batch = _to_torch(sample_plan_batch(data, subgoals, norm, cfg.stage1_batch_size, rng))
+            return coder.loss(batch)
+
+        losses["stage1"] = _optimize(
+            "plan coding", coder, opt, cfg.stage1_steps, cfg.stage1_warmup_steps, cfg.grad_clip,
+            plan_step, run_dir / "stage1.pt", rng1, log, cfg,
+        )
+        wall["stage1_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        plans_file = run_dir / "plans.npy"
+        plans = encode_all(coder, data)
+        np.save(plans_file, plans)
+        wall["encode_s"] = time.perf_counter() - t
+        # Stage 2 must not touch the encoder: no gradients, eval mode (dropout off) for good.
+        for p in coder.parameters():
+            p.requires_grad_(False)
+        coder.eval()
+
+    t = time.perf_counter()
+    torch.manual_seed(cfg.seed)
+    policy = build_policy(cfg, ds.obs_dim, ds.act_dim)
+    opt = policy.configure_optimizers(cfg.weight_decay, cfg.lr)
+    rng2 = np.random.default_rng([cfg.seed, 2])
+
+    def policy_step(rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        b = _to_torch(sample_policy_batch(data, plans, cfg.batch_size, cfg.context_length, rng))
+        loss = policy.loss(b["rtg"], b["states"], b.get("plans"), b["actions"], b["timesteps"], b["attention_mask"])
+        return {"loss": loss}
+
+    eval_hook = None
+    if cfg.eval_every:
+        from training.evaluate import evaluate_run
+
+        def eval_hook(step: int) -> None:
+            if step % cfg.eval_every == 0 and step < cfg.stage2_steps:
+                res = evaluate_run(policy, coder, norm, ds, cfg, target)
+                log.record({"stage": "eval", "step": step, **res})
+                log.line(f"[eval] step {step}: normalized {res.get('normalized_score_mean', float('nan')):.1f}")
+                policy.train()
+
+    losses["stage2"] = _optimize(
+        "policy", policy, opt, cfg.stage2_steps, cfg.warmup_steps, cfg.grad_clip,
+        policy_step, run_dir / "stage2.pt", rng2, log, cfg, on_checkpoint=eval_hook,
+    )
+    wall["stage2_s"] = time.perf_counter() - t
+    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, wall, losses)
+
+
+def load_run(run_dir: str | Path) -> RunArtifacts:
+    """Rebuild a finished run's models and normaliser from its directory (for eval and export)."""
+    run_dir = Path(run_dir)
+    cfg = TrainConfig.load(run_dir / "config.json")
+    ds = load_dataset(cfg.dataset, cfg.data_dir)
+    stats = ds.stats()
+    norm = Normalizer(stats.state_mean, stats.state_std, cfg.rtg_scale)
+    target = cfg.target_return or float(stats.episode_returns.max())
+    coder = None
+    if cfg.method == "dtpro":
+        coder = build_plan_coder(cfg, ds.obs_dim)
+        coder.load_state_dict(torch.load(run_dir / "stage1.pt", weights_only=False)["model"])
+        coder.eval()
+    policy = build_policy(cfg, ds.obs_dim, ds.act_dim)
+    policy.load_state_dict(torch.load(run_dir / "stage2.pt", weights_only=False)["model"])
+    policy.eval()
+    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target)
