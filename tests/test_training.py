@@ -133,7 +133,7 @@ def test_policy_windows_are_left_padded_within_one_episode(tiny_dataset):
 
 def test_config_layers_and_validation(tmp_path):
     cfg = build_config(dataset=DATASET, preset="cpu", overrides=["n_subgoals=7", "bf16=true"])
-    assert cfg.n_subgoals == 7 and cfg.bf16 is True and cfg.stage2_steps == 6_000
+    assert cfg.n_subgoals == 7 and cfg.bf16 is True and cfg.stage2_steps == 4_000
     assert cfg.plan_dim == 4, "maze2d's per-dataset file sets plan_dim 4 (App. C.4)"
     with pytest.raises(ValueError, match="unknown config key"):
         build_config(dataset=DATASET, overrides=["n_subgoal=7"])

@@ -116,6 +116,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return 0
     from training.pipeline import train_and_record
 
+    if sys.argv[1:2] == ["train"]:
+        cfg.extra.setdefault("command", " ".join(["dtpro", *sys.argv[1:]]))
     result = train_and_record(cfg, write_ledger=not args.no_ledger)
     print(json.dumps({k: result[k] for k in ("dataset", "method", "seed", "normalized_score", "return_mean", "wall_s", "run_dir")}))
     return 0
@@ -176,6 +178,121 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
     rs.set_defaults(func=_cmd_results)
 
 
+# --------------------------------------------------------------------------------------- export
+def _cmd_export(args: argparse.Namespace) -> int:
+    import shlex
+
+    from training.export import export_and_evaluate
+
+    command = "dtpro export " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["export"] else ""
+    out = Path(args.out) if args.out else Path("exported_models") / args.name
+    manifest = export_and_evaluate(
+        args.run_dir, out, args.name, eval_episodes=args.episodes, include_decoder=args.decoder,
+        command=command or f"dtpro export {args.run_dir} --name {args.name}",
+    )
+    ev = manifest["evaluation"]
+    print(f"wrote {out}: normalized score (onnxruntime) {ev.get('normalized_score_mean', float('nan')):.1f} "
+          f"± {ev.get('normalized_score_std', float('nan')):.1f} over {ev['n_episodes']} episodes")
+    return 0
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    ex = sub.add_parser(
+        "export",
+        help="export a trained run to an ONNX policy bundle (evaluated with onnxruntime)",
+        formatter_class=_Formatter,
+        description="Writes plan_encoder.onnx, policy.onnx (optionally plan_decoder.onnx) and manifest.json,\n"
+        "verifies the bundle loads, evaluates it with onnxruntime on the evaluation env and stores that\n"
+        "score and the command in the manifest.",
+    )
+    ex.add_argument("run_dir", help="a run folder written by dtpro train")
+    ex.add_argument("--name", required=True, help="bundle name (folder under exported_models/)")
+    ex.add_argument("--out", default=None, help="output folder (default exported_models/<name>)")
+    ex.add_argument("--episodes", type=int, default=100, help="evaluation episodes for the manifest's score")
+    ex.add_argument("--decoder", action="store_true", help="also export the plan decoder (plan visualisation)")
+    ex.set_defaults(func=_cmd_export)
+
+
+# -------------------------------------------------------------------------------------- serving
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from serving.settings import ServerSettings
+
+    overrides = {k: v for k, v in vars(args).items() if k in ServerSettings.model_fields}
+    try:
+        settings = ServerSettings(**overrides)  # flags over DTPRO_* env over defaults
+    except ValidationError as exc:
+        print(f"error: invalid server settings:\n{exc}", file=sys.stderr)
+        return 2
+    from serving.server import serve
+
+    return serve(settings)
+
+
+def _cmd_drive(args: argparse.Namespace) -> int:
+    import httpx
+
+    from serving.client import DTProError
+    from serving.driver import drive
+
+    try:
+        report = drive(args.url, args.episodes, args.seed, args.model, args.target_return,
+                       api_key=args.api_key or os.environ.get("DTPRO_API_KEY") or None, timeout=args.timeout)
+    except (DTProError, httpx.TransportError) as exc:
+        print(f"error: {args.url}: {exc}", file=sys.stderr)
+        return 2
+    summary = report.summary()
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _add_serving(sub: argparse._SubParsersAction) -> None:
+    import typing
+
+    # pydantic-settings only (no torch, no onnxruntime): the flags are generated from the settings
+    # model so that every setting is a flag, with its default and env var in --help
+    from serving.settings import ServerSettings
+
+    sv = sub.add_parser(
+        "serve",
+        help="serve policy bundles over HTTP (FastAPI + uvicorn, onnxruntime only)",
+        formatter_class=_Formatter,
+        description="Loads every bundle in --models-dir, warms it, and serves the episode API (SPEC §5).\n"
+        "Each flag overrides its DTPRO_* environment variable. OpenAPI docs at /docs.",
+    )
+    for name, f in ServerSettings.model_fields.items():
+        default = f.get_default(call_default_factory=True)
+        shown = ",".join(default) if isinstance(default, list) else default
+        shown = "none" if shown in (None, "") else shown
+        choices = typing.get_args(f.annotation) if typing.get_origin(f.annotation) is typing.Literal else None
+        sv.add_argument(
+            "--" + name.replace("_", "-"), dest=name, default=argparse.SUPPRESS, choices=choices,
+            metavar=None if choices else name.upper(),
+            help=f"{f.description} (default: {shown}; env DTPRO_{name.upper()})",
+        )
+    sv.set_defaults(func=_cmd_serve)
+
+    dr = sub.add_parser(
+        "drive",
+        help="run gymnasium evaluation episodes against a running server; print return and normalized score",
+        formatter_class=_Formatter,
+        description="Gets the model's env_id from GET /v1/models, runs episodes seed, seed+1, … on its\n"
+        "evaluation env, one step request per env step.",
+    )
+    dr.add_argument("--url", default="http://127.0.0.1:8000", help="server base URL")
+    dr.add_argument("--episodes", type=int, default=1, help="number of episodes")
+    dr.add_argument("--seed", type=int, default=0, help="seed of the first episode's reset")
+    dr.add_argument("--model", default=None, help="model name (default: the server's default model)")
+    dr.add_argument("--target-return", type=float, default=None, help="target return (default: the model's)")
+    dr.add_argument("--api-key", default=None, help="API key (default: env DTPRO_API_KEY)")
+    dr.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in seconds")
+    dr.add_argument("--json-out", default=None, help="also write the full report (every episode) to this JSON file")
+    dr.set_defaults(func=_cmd_drive)
+
+
 # --------------------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -187,6 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="cmd", required=True)
     _add_data(sub)
     _add_training(sub)
+    _add_export(sub)
+    _add_serving(sub)
     return parser
 
 

@@ -128,18 +128,29 @@ class TrainConfig:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
 
-# Presets scale budgets, never architecture: a CPU run is the paper's model trained for fewer steps.
+# Presets scale budgets. "cpu" also halves the widths: the paper's 128-wide, 4-layer policy costs
+# ~250 ms per B=64 step on 2 cores (benchmarks/bench_policy_throughput.py), i.e. hours per run;
+# a 64-wide, 3-layer policy is ~5x cheaper and ample for 4-dim Maze2d. DT and DT-Pro share it.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     # A meaningful maze2d-umaze run in well under an hour on 2 cores (see docs/training.md).
     "cpu": {
-        "stage1_steps": 3_000,
-        "stage1_warmup_steps": 300,
-        "stage2_steps": 6_000,
+        # 5k policy steps instead of 100k: the learning rates go up 3x so a short run still learns
+        "stage1_steps": 2_000,
+        "stage1_lr": 3e-4,
+        "stage1_warmup_steps": 200,
+        "lr": 3e-4,
+        "stage2_steps": 4_000,
         "batch_size": 64,
-        "warmup_steps": 600,
-        "eval_episodes": 20,
-        "checkpoint_every": 1_000,
+        "embed_dim": 64,
+        "n_layers": 3,
+        "n_heads": 4,
+        "decoder_embed": 64,
+        "decoder_heads": 8,
+        "warmup_steps": 500,
+        "eval_episodes": 50,
+        "checkpoint_every": 500,
+        "log_every": 100,
     },
     # For tests: a few steps on tiny data.
     "smoke": {

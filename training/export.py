@@ -176,3 +176,42 @@ def export_bundle(
     shutil.rmtree(out, ignore_errors=True)
     tmp.replace(out)
     return out
+
+
+def export_and_evaluate(
+    run_dir: str | Path,
+    out_dir: str | Path,
+    name: str,
+    eval_episodes: int = 100,
+    include_decoder: bool = False,
+    command: str = "",
+) -> dict[str, Any]:
+    """Export a run, then score the *bundle* (onnxruntime) and record that in its manifest."""
+    from training.envs.maze2d import get_spec, make_eval_env
+    from training.evaluate import env_id_of, evaluate_actor, reference_scores
+    from training.features import Normalizer
+    from training.trainer import load_run
+
+    art = load_run(run_dir)
+    env_id = env_id_of(art.dataset, art.cfg)
+    env = make_eval_env(env_id)
+    low, high = env.action_space.low, env.action_space.high
+    env.close()
+    out = export_bundle(
+        art, out_dir, name, {"status": "pending"}, get_spec(env_id).max_episode_steps, low, high, include_decoder
+    )
+    bundle = load_bundle(out)
+    norm = Normalizer.from_dict(bundle.manifest.model_dump())
+    ev, _ = evaluate_actor(
+        bundle, norm, env_id, eval_episodes, art.cfg.eval_seed, art.target_return, reference_scores(art.dataset)
+    )
+    ev.pop("returns", None)
+    ev["runtime"] = "onnxruntime"
+    ev["command"] = command
+    ev["train_command"] = art.cfg.extra.get("command", "")
+    mpath = out / "manifest.json"
+    manifest = json.loads(mpath.read_text())
+    manifest["evaluation"] = ev
+    Manifest.model_validate(manifest)
+    mpath.write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest

@@ -11,26 +11,40 @@ Exactness contract: :func:`subgoal_indices` returns exactly what the literal tra
 :func:`subgoal_indices_naive` returns, including every tie, because both compute the target as the
 float64 product ``λ_i * R̂_t`` and the distance as the float64 ``abs(R̂_j - target)``.
 
-How the fast search works (``_search_chunk``), per episode and all n·T queries at once:
+How the fast search works. Episodes are classified by the shape of their RTG and searched in
+batches (chunks of consecutive episodes of one shape, each episode followed by a "gap" slot that
+keeps every lookup inside its own episode), all n·T queries of a chunk at once with numpy:
 
-1. Sort the episode's values (stable, so equal values keep time order). For a target x, the future
-   value closest to x from above is the smallest value ≥ x whose index is > t; from below, the largest
-   value < x whose index is > t. Rounding is monotone, so ``abs(v - x)`` computed in float64 is
-   non-decreasing in v above x and non-increasing below it: these two candidates carry the minimum.
-2. "The first position at or after P in sorted order whose time index is > t" is answered by binary
-   lifting over a sparse table of running maxima of the time indices (O(log T) per query, vectorised);
-   most queries are answered by the very first position and skip the descent. Because equal values
-   sit in time order, the position found is also the earliest future occurrence of that value. The
-   below side uses the order "value descending, time ascending" for the same reason.
-3. Of the two candidates the smaller distance wins, the earlier index on an exact tie.
-4. The only way the answer could differ from the oracle is a rounding collision: two DIFFERENT values
-   whose float64 distances to x are equal (e.g. ``1e-20 - (-1)`` and ``2e-20 - (-1)`` both round to
-   1.0). It is detected by comparing with the next distinct value beyond each candidate, and the few
-   queries concerned are answered by the naive scan, so the result is exact in every case.
+* Non-increasing RTG (non-negative rewards, the common case; ``_search_non_increasing``): the
+  values below a target x form a tail of the episode, so one ``np.searchsorted`` per episode gives
+  p = the first step with R̂_p < x. The closest future value below x is at q = max(p, t + 1); the
+  closest from above is R̂_{q-1} when q − 1 > t, taken at the start of its run of equal values
+  (zero rewards make plateaus), clipped to t + 1. It comes first in time, so it wins distance ties.
+* Non-decreasing RTG (non-positive rewards) is the same search on −R̂, which yields bit-identical
+  distances and targets, hence the same indices.
+* Anything else (``_search_general``): sort the episode's values stably, so equal values keep time
+  order. The closest future value from above is the smallest value ≥ x that occurs after t; from
+  below, the largest value < x that occurs after t. "The first position at or after P in sorted
+  order whose time is > t" is usually P itself or a few positions on, else found by binary
+  lifting over a sparse table of running maxima of the times (O(log T)). Because equal values sit
+  in time order, that position is also the earliest future occurrence of its value; the below
+  side uses the order (value descending, time ascending) for the same reason. The smaller
+  distance wins, the earlier step on an exact tie.
 
-Worst case O(n·T·log T) time and O(T·log T) memory per episode; typical datasets (most queries
-resolved at step 2's first position) run at a few hundred nanoseconds per step. Episodes are
-processed in chunks of consecutive episodes so that the vectorised work stays cache-sized.
+Why two candidates suffice: rounding is monotone, so the float64 ``abs(v - x)`` is non-decreasing
+in v above x and non-increasing below it. The one way the result could still differ from the
+oracle is a rounding collision: two DIFFERENT values at the same float64 distance from x (e.g.
+``1e-20 - (-1)`` and ``2e-20 - (-1)`` both round to 1.0), where the oracle picks the earlier of the
+two and the exact-nearest logic might not. An episode whose distinct values are all further apart
+than 2^-49·max|R̂| cannot have one (``_collision_possible``); in the others every query is checked
+against the next distinct value beyond its candidates and the few colliding queries are answered by
+the naive scan. So the result equals the oracle in every case, float ties included.
+
+Cost: O(n·T·log T) per episode in the worst case (plus O(T) per colliding query). In practice,
+with n = 10 on one core: about 0.3 s of CPU per million steps of non-increasing RTG and 0.5 s for
+non-monotone RTG, against about 25-30 s for the naive search (benchmarks/bench_plan_search.py).
+Many very short episodes cost more (per-episode numpy calls: ~1.5 s per million steps of episodes
+of 1-19 steps). Memory: O(n·T) per chunk plus O(T·log T) for the tables of a general episode.
 
 Ablation variants of the paper's §5.3.1 have the same output shape: :func:`random_subgoal_indices`
 and :func:`fixed_interval_subgoal_indices`. :func:`build_subgoal_dataset` applies any of the three to
@@ -41,7 +55,6 @@ and subgoal states.
 from __future__ import annotations
 
 import math
-import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,7 +77,7 @@ def _check_rtg(rtg: np.ndarray, name: str = "rtg") -> np.ndarray:
     """Return ``rtg`` as a 1-D float64 array, raising ValueError for anything unusable."""
     arr = np.asarray(rtg)
     if arr.ndim != 1:
-        raise ValueError(f"{name} must be a 1-D array of one episode's returns-to-go, got shape {arr.shape}")
+        raise ValueError(f"{name} must be a 1-D array of returns-to-go, got shape {arr.shape}")
     if arr.size == 0:
         raise ValueError(f"{name} is empty: an episode has at least one step")
     if arr.dtype.kind not in "biuf":
@@ -80,15 +93,11 @@ def _check_rtg(rtg: np.ndarray, name: str = "rtg") -> np.ndarray:
 
 def _positive_int(value: object, name: str) -> int:
     """``value`` as an int >= 1 (Python or numpy integer, not bool), else ValueError naming it."""
-    try:
-        if isinstance(value, bool):
-            raise TypeError
-        number = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}") from None
-    if number < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {number}")
-    return number
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value}")
+    return int(value)
 
 
 def _check_length(length: object) -> int:
@@ -141,11 +150,11 @@ _NON_INCREASING, _NON_DECREASING, _GENERAL = 0, 1, 2
 
 def _episode_shapes(values: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Per episode: _NON_INCREASING, _NON_DECREASING (checked second) or _GENERAL."""
-    step = np.diff(values)
-    inside = np.ones(step.size, dtype=bool)
-    inside[ends[:-1] - 1] = False  # the difference across a boundary belongs to no episode
-    ups = np.concatenate([[0], np.cumsum(inside & (step > 0))])
-    downs = np.concatenate([[0], np.cumsum(inside & (step < 0))])
+    inside = np.ones(max(values.size - 1, 0), dtype=bool)
+    inside[ends[:-1] - 1] = False  # the step across a boundary belongs to no episode
+    # compare, don't subtract: huge values would overflow
+    ups = np.concatenate([[0], np.cumsum(inside & (values[1:] > values[:-1]))])
+    downs = np.concatenate([[0], np.cumsum(inside & (values[1:] < values[:-1]))])
     # episode [s, e) owns the differences s .. e-2
     n_up = ups[ends - 1] - ups[starts]
     n_down = downs[ends - 1] - downs[starts]
@@ -157,7 +166,7 @@ def _rtg_search(values: np.ndarray, starts: np.ndarray, ends: np.ndarray, n: int
 
     Returns GLOBAL indices (N, n) into ``values``. Episodes of one shape are grouped into chunks of
     about ``_CHUNK_QUERIES / n`` steps; a chunk lays its episodes out with one gap slot after each
-    (value +inf, see the chunk searches), which keeps every lookup inside the right episode.
+    (see the chunk searches), which keeps every lookup inside the right episode.
     """
     lam = decay_factors(n)
     out = np.empty((values.size, n), dtype=np.int64)
@@ -165,20 +174,36 @@ def _rtg_search(values: np.ndarray, starts: np.ndarray, ends: np.ndarray, n: int
         return out
     shapes = _episode_shapes(values, starts, ends)
     per_chunk = max(1, _CHUNK_QUERIES // n)
-    for shape in (_NON_INCREASING, _NON_DECREASING, _GENERAL):
-        episodes = np.flatnonzero(shapes == shape)
-        k = 0
-        while k < episodes.size:
-            k_end, steps = k + 1, int(ends[episodes[k]] - starts[episodes[k]])
-            while k_end < episodes.size:
-                more = int(ends[episodes[k_end]] - starts[episodes[k_end]])
-                if steps + more > per_chunk:
-                    break
-                steps += more
-                k_end += 1
-            _run_chunk(values, starts[episodes[k:k_end]], ends[episodes[k:k_end]], shape, lam, out)
-            k = k_end
+    # Distances between values near ±1.8e308 overflow to inf, exactly as in the oracle; the
+    # collision check then hands those queries to the naive scan, so the warning is just noise.
+    with np.errstate(over="ignore"):
+        for shape in (_NON_INCREASING, _NON_DECREASING, _GENERAL):
+            _search_shape(values, starts, ends, shapes, shape, per_chunk, lam, out)
     return out
+
+
+def _search_shape(
+    values: np.ndarray,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    shapes: np.ndarray,
+    shape: int,
+    per_chunk: int,
+    lam: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Search all episodes of one shape, in chunks of at most ``per_chunk`` steps (or one episode)."""
+    episodes = np.flatnonzero(shapes == shape)
+    lengths = (ends - starts)[episodes].tolist()
+    k = 0
+    while k < episodes.size:
+        k_end, steps = k + 1, lengths[k]
+        while k_end < episodes.size and steps + lengths[k_end] <= per_chunk:
+            steps += lengths[k_end]
+            k_end += 1
+        chunk = episodes[k:k_end]
+        _run_chunk(values, starts[chunk], ends[chunk], shape, lam, out)
+        k = k_end
 
 
 def _run_chunk(
@@ -194,12 +219,9 @@ def _run_chunk(
     first = np.concatenate([[0], np.cumsum(length + 1)[:-1]])  # padded start of each episode
     gap = first + length
     size = int(gap[-1]) + 1
-    offset = np.repeat(starts - first, length + 1)  # padded position -> global row
-    real = np.ones(size, dtype=bool)
-    real[gap] = False
-    rows = np.flatnonzero(real)
     buf = np.zeros(size)
-    buf[rows] = values[rows + offset[rows]]
+    for s, e, lo in zip(starts.tolist(), ends.tolist(), first.tolist()):
+        buf[lo : lo + e - s] = values[s:e]
     if shape == _NON_DECREASING:
         # Mirror: -R̂ is non-increasing, and -(λ·R̂_t) and |(-R̂_j) - (-x)| are exactly the negated /
         # identical floats, so the chosen indices (ties included) are the same.
@@ -208,11 +230,10 @@ def _run_chunk(
     search = _search_general if shape == _GENERAL else _search_non_increasing
     res = search(buf, first, length, lam)  # (n, size) in padded positions
     res[:, gap - 1] = gap - 1  # the last step of an episode is its own subgoal
-    found = res[:, rows].T + offset[rows, None]
-    if np.all(starts[1:] == ends[:-1]):
-        out[starts[0] : ends[-1]] = found  # the chunk is one contiguous block of the dataset
-    else:
-        out[rows + offset[rows]] = found
+    by_row = res.T
+    # Per-episode strided copies beat one fancy-indexed gather of the whole chunk by ~4x.
+    for s, e, lo in zip(starts.tolist(), ends.tolist(), first.tolist()):
+        np.add(by_row[lo : lo + e - s], s - lo, out=out[s:e])
 
 
 def _collision_possible(values: np.ndarray, first: np.ndarray, length: np.ndarray) -> np.ndarray:
@@ -266,7 +287,9 @@ def _search_non_increasing(
         seg = a[lo:hi]
         # Rows of keys λ_i·R̂_t in time order are descending, the order numpy's searchsorted
         # handles fastest (it narrows its upper bound from the previous key).
-        n_below[:, lo:hi] = np.searchsorted(seg[::-1].copy(), lam[:, None] * seg)
+        ascending = seg[::-1].copy()
+        n_below[:-1, lo:hi] = np.searchsorted(ascending, lam[:-1, None] * seg)
+        n_below[-1, lo:hi] = np.searchsorted(ascending, 0.0)  # λ_n = 0: every target is ±0
     # Distances are taken with their known sign (R̂_{q-1} >= x > R̂_q), which equals the oracle's
     # abs() exactly; a gap slot reads -inf, so "no value below x" gives the distance +inf.
     a_gap = _with_gaps(a, gap, -np.inf)
@@ -310,37 +333,49 @@ def _search_non_increasing(
     return res
 
 
-def _lifting_tables(order: np.ndarray, levels: int, sentinel: int) -> list[np.ndarray]:
-    """tables[k][p] = max(order[p : p + 2**k]), padded with ``sentinel`` (> every query's t)."""
-    pad = np.full((1 << levels) + 1, sentinel, dtype=np.int64)
-    tables = [np.concatenate([order, pad])]
+def _lifting_tables(order: np.ndarray, levels: int, sentinel: int) -> np.ndarray:
+    """tables[k, p] = max(order[p : p + 2**k]), padded with ``sentinel`` (> every query's t).
+
+    One (levels + 1, len + pad) array: O(T log T), the biggest structure of a long episode, so
+    int32 for chunks of a million positions or more (int64 below: lookups need no cast).
+    """
+    dtype = np.int64 if sentinel < (1 << 20) else np.int32
+    width = order.size + (1 << levels) + 1
+    tables = np.full((levels + 1, width), sentinel, dtype=dtype)
+    tables[0, : order.size] = order
     for k in range(1, levels + 1):
-        prev, half = tables[-1], 1 << (k - 1)
-        cur = prev.copy()
-        np.maximum(prev[:-half], prev[half:], out=cur[:-half])
-        tables.append(cur)
+        half = 1 << (k - 1)
+        np.maximum(tables[k - 1, :-half], tables[k - 1, half:], out=tables[k, :-half])
     return tables
 
 
 def _first_after(
-    tables: list[np.ndarray], pos: np.ndarray, t: np.ndarray
+    tables: np.ndarray, pos: np.ndarray, t: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """For queries (n, cols) starting at sorted positions ``pos`` with times ``t`` (cols,): the first
     position >= pos whose time index tables[0][.] is > t, and that time index.
 
-    Queries whose start already qualifies (the common case) skip the binary lifting, which skips
-    2**k positions whenever all of them are at or before t; it can never pass a gap slot, whose time
-    index is larger than every t of its episode.
+    Most queries are answered by their start; of the rest, most by one of the next few positions
+    (probed one at a time); the remainder uses binary lifting: skip 2**k positions while all of
+    them are at or before t, for k from high to low. A gap slot, whose time is larger than every t
+    of its episode, bounds every search.
     """
     j = tables[0][pos]
     todo = np.flatnonzero(j <= t)
-    if todo.size:
-        flat_pos, flat_j = pos.reshape(-1), j.reshape(-1)
-        p, tt = flat_pos[todo], t[todo % t.size]
-        for k in range(len(tables) - 1, -1, -1):
-            p += (tables[k][p] <= tt) << k
-        flat_pos[todo] = p
-        flat_j[todo] = tables[0][p]
+    if todo.size == 0:
+        return pos, j
+    flat_pos, flat_j = pos.reshape(-1), j.reshape(-1)
+    p, tt = flat_pos[todo], t[todo % t.size]
+    for _ in range(3):
+        p += tables[0][p] <= tt  # one step further while still at or before t
+    far = np.flatnonzero(tables[0][p] <= tt)
+    if far.size:
+        q, q_t = p[far], tt[far]
+        for k in range(tables.shape[0] - 1, -1, -1):
+            q += (tables[k][q] <= q_t).astype(np.int64) << k
+        p[far] = q
+    flat_pos[todo] = p
+    flat_j[todo] = tables[0][p]
     return pos, j
 
 
@@ -365,7 +400,8 @@ def _search_general(
         ordered = seg[order]
         asc[lo:hi] = order + lo
         # descending key rows are searchsorted's fastest order (see _search_non_increasing)
-        n_below[:, lo:hi] = np.searchsorted(ordered, lam[:, None] * ordered[::-1])[:, ::-1]
+        n_below[:-1, lo:hi] = np.searchsorted(ordered, lam[:-1, None] * ordered[::-1])[:, ::-1]
+        n_below[-1, lo:hi] = np.searchsorted(ordered, 0.0)  # λ_n = 0: every target is ±0
     sv = a[asc]  # sorted values, 0.0 at the gap slots (finite targets there)
     # Distances with their known sign (R̂ above >= x > R̂ below), equal to the oracle's abs();
     # a gap slot reads +inf above and -inf below, so a missing candidate has distance +inf.
@@ -390,7 +426,8 @@ def _search_general(
     desc = np.empty(size, dtype=np.int64)
     desc[desc_pos] = asc
 
-    levels = max(0, int(length.max()).bit_length() - 1)  # 2**(levels+1) > longest episode
+    # 2**(levels+1) > longest episode + 1: a search never goes further (the gap slots stop it)
+    levels = max(0, int(length.max() + 1).bit_length() - 1)
     up = _lifting_tables(asc, levels, sentinel=size)
     down = _lifting_tables(desc, levels, sentinel=size)
 
@@ -537,7 +574,9 @@ def build_subgoal_dataset(
     else:
         values = _check_rtg(rtg, name="rtg override")
         if values.size != dataset.n_steps:
-            raise ValueError(f"rtg override has {values.size} rows but the dataset has {dataset.n_steps}")
+            raise ValueError(
+                f"rtg override has {values.size} rows but the dataset has {dataset.n_steps}"
+            )
 
     if method == "rtg":
         # One batched pass over all episodes (the same code subgoal_indices runs on one episode).

@@ -1,0 +1,255 @@
+"""Training-step speed of the DT-Pro policy: attention path x precision x torch.compile.
+
+Measures forward+backward of ``DecisionTransformer`` (Table 4 size: embed 128, 4 layers, 4 heads,
+K = 20, B = 64, token mode "separate") on this CPU and prints every variant's time as a ratio to the
+plain-matmul fp32 eager baseline measured in the same run. The machine is shared and noisy (two
+threads on two cores collapse when anything else runs), so variants are timed in many short
+interleaved rounds and both the best and the median round are kept; a second, independent instance
+of the baseline ("matmul-fp32-eager-again") is the noise control: its ratio should be ~1.
+
+Then it trains each precision/path for ``--curve-steps`` steps from the same initial weights on the
+same synthetic batches and compares the loss curves with fp32 matmul's, so a faster variant is only
+recommended if it learns the same.
+
+    .venv/bin/python benchmarks/bench_attention.py   # -> benchmarks/results/attention.json
+    .venv/bin/python benchmarks/bench_attention.py --no-compile --rounds 3   # quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from training.models.decision_transformer import DecisionTransformer  # noqa: E402
+
+OBS, ACT, PLAN = 17, 6, 16  # walker2d-sized
+
+
+def make_model(impl: str, mode: str = "separate", dropout: float = 0.1) -> DecisionTransformer:
+    torch.manual_seed(0)
+    return DecisionTransformer(
+        OBS,
+        ACT,
+        PLAN if mode != "off" else None,
+        context_length=20,
+        embed_dim=128,
+        n_layers=4,
+        n_heads=4,
+        dropout=dropout,
+        plan_token_mode=mode,
+        attn_impl=impl,
+    )
+
+
+def make_batch(b: int, k: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    """A learnable synthetic task: a_t = tanh(W s_t + U z_t + c R̂_t); some windows left-padded."""
+    w = torch.randn(OBS, ACT, generator=torch.Generator().manual_seed(123)) / OBS**0.5
+    u = torch.randn(PLAN, ACT, generator=torch.Generator().manual_seed(124)) / PLAN**0.5
+    states = torch.randn(b, k, OBS, generator=gen)
+    plans = torch.randn(b, k, PLAN, generator=gen)
+    rtg = torch.rand(b, k, 1, generator=gen)
+    actions = torch.tanh(states @ w + plans @ u + rtg)
+    mask = torch.ones(b, k, dtype=torch.long)
+    n_pad = torch.randint(0, k, (b,), generator=gen) * (torch.rand(b, generator=gen) < 0.25)
+    for row, p in enumerate(n_pad.tolist()):
+        mask[row, :p] = 0
+    t0 = torch.randint(0, 900, (b, 1), generator=gen)
+    return {
+        "rtg": rtg,
+        "states": states,
+        "plans": plans,
+        "actions": actions,
+        "timesteps": t0 + torch.arange(k),
+        "attention_mask": mask,
+    }
+
+
+def autocast(dtype: str):
+    if dtype == "bf16":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    return nullcontext()
+
+
+def step_fn(model: DecisionTransformer, dtype: str, compiled: bool):
+    loss_fn = torch.compile(model.loss) if compiled else model.loss
+
+    def step(batch: dict[str, torch.Tensor]) -> float:
+        with autocast(dtype):
+            loss = loss_fn(**batch)
+        loss.backward()
+        return loss.item()
+
+    return step
+
+
+def time_variants(variants: dict, batch, rounds: int, iters: int) -> dict[str, list[float]]:
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    for _ in range(rounds):
+        for name, (model, step) in variants.items():
+            t = time.perf_counter()
+            for _ in range(iters):
+                step(batch)
+                model.zero_grad(set_to_none=True)
+            times[name].append((time.perf_counter() - t) / iters * 1e3)
+    return times
+
+
+def loss_curve(impl: str, dtype: str, steps: int, batches) -> list[float]:
+    model = make_model(impl, dropout=0.0).train()  # no dropout: only the numerics differ
+    opt = model.configure_optimizers(weight_decay=1e-4, lr=1e-4, betas=(0.9, 0.999))
+    step = step_fn(model, dtype, compiled=False)
+    curve = []
+    for i in range(steps):
+        curve.append(step(batches[i % len(batches)]))
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.25)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+    return curve
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--context", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=30)
+    ap.add_argument("--iters", type=int, default=1, help="steps per variant per round")
+    ap.add_argument("--curve-steps", type=int, default=100)
+    ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "attention.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    gen = torch.Generator().manual_seed(0)
+    batch = make_batch(args.batch, args.context, gen)
+
+    specs = [(impl, dt, False) for dt in ("fp32", "bf16") for impl in ("matmul", "sdpa")]
+    specs += [("off", "fp32", False), ("fused", "fp32", False)]  # token-mode cost, sdpa fp32
+    specs += [("again", "fp32", False)]  # a second baseline: the noise control, ratio should be ~1
+    if not args.no_compile:
+        specs += [(impl, dt, True) for dt in ("fp32", "bf16") for impl in ("matmul", "sdpa")]
+    variants, compile_s = {}, {}
+    for impl, dt, comp in specs:
+        if impl == "again":
+            name, model = "matmul-fp32-eager-again", make_model("matmul").train()
+        elif impl in ("off", "fused"):
+            name, model = f"sdpa-{dt}-eager-mode={impl}", make_model("sdpa", mode=impl).train()
+        else:
+            name, model = f"{impl}-{dt}-{'compile' if comp else 'eager'}", make_model(impl).train()
+        step = step_fn(model, dt, comp)
+        t = time.perf_counter()
+        try:
+            for _ in range(3):  # warm-up (and compilation)
+                step(batch)
+                model.zero_grad(set_to_none=True)
+        except Exception as e:  # torch.compile may not work on every machine
+            print(f"{name}: skipped ({type(e).__name__}: {str(e)[:200]})")
+            continue
+        compile_s[name] = time.perf_counter() - t
+        variants[name] = (model, step)
+        print(f"{name}: ready (warm-up {compile_s[name]:.1f} s)", flush=True)
+
+    time_variants(variants, batch, rounds=1, iters=2)  # settle allocator/threads, discarded
+    times = time_variants(variants, batch, args.rounds, args.iters)
+    base_name = "matmul-fp32-eager"
+    base = statistics.median(times[base_name])
+    results = {}
+    print(f"\nforward+backward, B={args.batch} K={args.context}, {args.threads} threads")
+    base_min = min(times[base_name])
+    print(f"ratio = time / {base_name}; median and best of {args.rounds} interleaved rounds")
+    print(f"{'variant':32s} {'median ms':>10s} {'ratio':>7s} {'best ms':>9s} {'ratio':>7s}")
+    for name, ts in times.items():
+        med, best = statistics.median(ts), min(ts)
+        print(f"{name:32s} {med:10.2f} {med / base:7.3f} {best:9.2f} {best / base_min:7.3f}")
+        results[name] = {
+            "best_ms": best,
+            "best_ratio_vs_base": best / base_min,
+            "median_ms": med,
+            "ms_per_round": ts,
+            "ratio_vs_base": med / base,
+            "warmup_s": compile_s[name],
+        }
+
+    # Inference: predict_last_action with/without skipping the final layer's unused positions,
+    # interleaved per round, best round kept (ms per call).
+    infer = {}
+    print("\ninference predict_last_action (eval, no grad, fp32), best ms per call")
+    for impl in ("matmul", "sdpa"):
+        model = make_model(impl).eval()
+        for b in (1, args.batch):
+            x = {k: v[:b] for k, v in batch.items()}
+            calls = 20 if b == 1 else 3
+            ts: dict[str, list[float]] = {"full": [], "skip": []}
+            for _ in range(args.rounds):
+                for key in ts:
+                    t = time.perf_counter()
+                    for _ in range(calls):
+                        model.predict_last_action(**x, skip_final_layer=key == "skip")
+                    ts[key].append((time.perf_counter() - t) / calls * 1e3)
+            row = {key: min(v) for key, v in ts.items()}
+            row["ratio_skip_vs_full"] = row["skip"] / row["full"]
+            infer[f"{impl}-B{b}"] = row
+            print(
+                f"{impl:7s} B={b:<3d} full {row['full']:8.2f}  skip {row['skip']:8.2f}"
+                f"  ratio {row['ratio_skip_vs_full']:.3f}"
+            )
+
+    # Loss curves from identical initial weights and batches.
+    batches = [make_batch(args.batch, args.context, gen) for _ in range(20)]
+    curves = {
+        f"{impl}-{dt}": loss_curve(impl, dt, args.curve_steps, batches)
+        for impl in ("matmul", "sdpa")
+        for dt in ("fp32", "bf16")
+    }
+    ref = curves["matmul-fp32"]
+    curve_cmp = {}
+    print(f"\nloss over {args.curve_steps} steps (AdamW 1e-4, clip 0.25, no dropout)")
+    for name, c in curves.items():
+        rel = max(abs(a - b) / abs(b) for a, b in zip(c, ref, strict=True))
+        curve_cmp[name] = {
+            "first": c[0],
+            "last": c[-1],
+            "max_rel_diff_vs_matmul_fp32": rel,
+            "curve": c,
+        }
+        print(f"{name:14s} first {c[0]:.5f} last {c[-1]:.5f} max rel diff vs fp32 {rel:.2e}")
+
+    record = {
+        "benchmark": "bench_attention",
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "threads": args.threads,
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        },
+        "config": vars(args)
+        | {
+            "obs_dim": OBS,
+            "act_dim": ACT,
+            "plan_dim": PLAN,
+            "embed_dim": 128,
+            "n_layers": 4,
+            "n_heads": 4,
+        },
+        "baseline": base_name,
+        "timings": results,
+        "inference": infer,
+        "loss_curves": curve_cmp,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=2))
+    print(f"\nwrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""The FastAPI app factory and its lifespan.
+
+``create_app(settings)`` builds an app that, on startup, loads every bundle of the models folder
+(a bad bundle refuses to start, naming it), warms each, creates the episode store, the thread pool
+onnxruntime runs in and the expiry sweep; ``/readyz`` turns ready only after all of that, and turns
+not-ready again when shutdown begins. Run it with ``dtpro serve`` or
+``uvicorn --factory serving.app:create_app``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
+
+from fastapi import FastAPI
+
+from serving.dependencies import Runtime
+from serving.episode_service import EpisodeService
+from serving.episode_store import EpisodeState, EpisodeStore, InProcessEpisodeStore
+from serving.errors import install_error_handlers
+from serving.metrics import Metrics
+from serving.middleware import BodyLimitMiddleware
+from serving.model_registry import ModelRegistry
+from serving.routes import api, probes
+from serving.settings import ServerSettings
+
+log = logging.getLogger("dtpro.serving")
+
+DESCRIPTION = """\
+Serves DT-Pro / Decision Transformer policy bundles: one context window per episode, one action per step.
+
+Every error is `{"error": {"code": str, "message": str}}`. A retried step (same index, same body)
+returns the same action; any other index than the next is a 409.
+"""
+
+
+def _make_store(settings: ServerSettings, metrics: Metrics) -> EpisodeStore:
+    def on_evict(_: EpisodeState, reason: str) -> None:
+        metrics.evictions.labels(reason=reason).inc()
+
+    if settings.store == "memory":
+        return InProcessEpisodeStore(settings.max_episodes, settings.episode_ttl_s, on_evict=on_evict)
+    raise ValueError(f"unknown episode store {settings.store!r}")  # pragma: no cover - settings validates it
+
+
+async def _sweep_forever(store: EpisodeStore, interval_s: float) -> None:
+    while True:
+        await asyncio.sleep(interval_s)
+        try:
+            n = await store.sweep()
+            if n:
+                log.info("evicted %d expired episodes", n)
+        except Exception:  # the sweep must outlive a bad round (e.g. a store hiccup)
+            log.exception("episode sweep failed")
+
+
+def create_app(settings: ServerSettings | None = None) -> FastAPI:
+    settings = settings or ServerSettings()
+    metrics = Metrics()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        models_dir = settings.resolved_models_dir()
+        # loading verifies hashes and builds sessions (seconds for big bundles): off the loop
+        registry = await asyncio.to_thread(
+            ModelRegistry.load_dir, models_dir, settings.default_model, settings.ort_intra_op_threads
+        )
+        executor = ThreadPoolExecutor(settings.worker_threads, thread_name_prefix="dtpro-ort")
+        store = _make_store(settings, metrics)
+        service = EpisodeService(registry, store, metrics, executor, settings.episode_ttl_s)
+        rt = Runtime(registry, store, service)
+        app.state.runtime = rt
+        try:
+            await asyncio.get_running_loop().run_in_executor(executor, registry.warm_up, settings.warmup_runs)
+            for info in registry.infos():
+                metrics.model_info.labels(model=info.name, version=info.version, method=info.method,
+                                          env_id=info.env_id, default=str(info.is_default).lower()).set(1)
+            rt.background.append(asyncio.create_task(_sweep_forever(store, settings.sweep_interval_s)))
+            rt.ready = True
+            metrics.ready.set(1)
+            log.info("serving %s from %s (default %s)", ", ".join(sorted(registry.models)), models_dir, registry.default)
+            yield
+        finally:
+            rt.ready = False  # /readyz fails first, so a load balancer drains us during shutdown
+            metrics.ready.set(0)
+            for task in rt.background:
+                task.cancel()
+            await asyncio.gather(*rt.background, return_exceptions=True)
+            await store.close()
+            executor.shutdown(wait=True, cancel_futures=True)
+
+    app = FastAPI(
+        title="dtpro policy server",
+        version=_version(),
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = metrics
+    app.state.runtime = None
+    install_error_handlers(app, metrics.count_error)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, on_reject=metrics.count_error)
+    app.include_router(api)
+    app.include_router(probes)
+    return app
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("dtpro")
+    except PackageNotFoundError:
+        return "0+unknown"

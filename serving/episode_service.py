@@ -1,0 +1,186 @@
+"""Episode lifecycle and step semantics (SPEC §5), independent of HTTP.
+
+A step, under the episode's lock:
+
+1. idempotency: the index of the last answered step with the same body returns the stored response;
+   with a different body it is a ``step_conflict``; any index but the next is ``step_out_of_order``;
+2. validation against the model: obs_dim finite float32 values, a finite reward;
+3. R̂_t = R̂_{t−1} − reward_scale·r_{t−1} (step 0 starts at the target return and ignores its reward);
+4. in the thread pool: z_t = plan(norm(S_t), R̂_t/rtg_scale), the window with the new step, the
+   policy, the clip — exactly :func:`training.rollout.run_episodes` at batch 1;
+5. commit: the ring, the RTG, the counters and the idempotency record change only now, after the
+   model answered, so a failed or cancelled step leaves the episode as it was (and a retry recomputes
+   the very same action: inference is deterministic).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import math
+import secrets
+import time
+from concurrent.futures import Executor
+
+import numpy as np
+
+from serving.episode_store import Clock, EpisodeNotFound, EpisodeState, EpisodeStore, StoreFull
+from serving.errors import ApiError, ErrorCode
+from serving.metrics import Metrics
+from serving.model_registry import LoadedModel, ModelRegistry
+from serving.schemas import (
+    CreateEpisodeRequest,
+    EpisodeCreated,
+    EpisodeStatus,
+    EpisodeSummary,
+    StepRequest,
+    StepResponse,
+)
+
+
+def request_hash(req: StepRequest) -> str:
+    """A digest of the step body as parsed (so ``1`` and ``1.0`` are the same body)."""
+    canon = json.dumps([req.step, [float(x) for x in req.observation], float(req.reward)], allow_nan=True)
+    return hashlib.sha256(canon.encode()).hexdigest()
+
+
+def _not_found(episode_id: str) -> ApiError:
+    shown = episode_id if len(episode_id) <= 64 else episode_id[:64] + "…"
+    return ApiError(ErrorCode.episode_not_found, f"no live episode {shown!r} (never created, ended, or expired)")
+
+
+def _check_observation(model: LoadedModel, values: list[float]) -> np.ndarray:
+    """The observation as float32 normalized state, or a 422 saying what is wrong with it."""
+    m = model.manifest
+    if len(values) != m.obs_dim:
+        raise ApiError(ErrorCode.invalid_observation, f"observation has {len(values)} values; model {model.name!r} expects obs_dim={m.obs_dim}")
+    obs64 = np.asarray(values, np.float64)
+    bad = np.flatnonzero(~np.isfinite(obs64))
+    if bad.size:
+        raise ApiError(ErrorCode.invalid_observation, f"observation[{int(bad[0])}] is {float(obs64[bad[0]])!r}; every value must be finite")
+    with np.errstate(over="ignore"):
+        obs32 = obs64.astype(np.float32)
+        state = model.bundle.normalize_states(obs32)
+    bad = np.flatnonzero(~np.isfinite(state))
+    if bad.size:
+        raise ApiError(ErrorCode.invalid_observation, f"observation[{int(bad[0])}] = {float(obs64[bad[0]])!r} is outside the float32 range the model computes in")
+    return state
+
+
+class EpisodeService:
+    def __init__(
+        self,
+        registry: ModelRegistry,
+        store: EpisodeStore,
+        metrics: Metrics,
+        executor: Executor,
+        ttl_s: float,
+        clock: Clock = time.time,  # the store's clock, injectable for tests
+    ) -> None:
+        self.registry, self.store, self.metrics, self.executor = registry, store, metrics, executor
+        self.ttl_s, self.clock = ttl_s, clock
+
+    # ------------------------------------------------------------------------------- lifecycle
+    async def create(self, req: CreateEpisodeRequest) -> EpisodeCreated:
+        model = self.registry.get(req.model)
+        m = model.manifest
+        target = float(m.default_target_return if req.target_return is None else req.target_return)
+        if not np.isfinite(model.bundle.scale_rtg(target)):
+            raise ApiError(ErrorCode.validation_error, f"target_return {target!r} is outside the float32 range the model computes in")
+        now = self.clock()
+        state = EpisodeState(
+            episode_id=secrets.token_urlsafe(16), model=model.name, target_return=target, rtg=target,
+            ring=model.new_ring(), created_at=now, last_seen=now,
+        )
+        try:
+            await self.store.create(state)
+        except StoreFull as exc:
+            raise ApiError(
+                ErrorCode.capacity_exhausted,
+                f"the server holds its maximum of {exc.limit} live episodes; end finished episodes with DELETE, or retry later",
+                headers={"Retry-After": str(exc.retry_after_s)},
+            ) from exc
+        self.metrics.episodes_started.labels(model=model.name).inc()
+        return EpisodeCreated(
+            episode_id=state.episode_id, model=model.name, model_version=m.version, obs_dim=m.obs_dim, act_dim=m.act_dim,
+            context_length=m.context_length, target_return=target, max_episode_steps=m.max_episode_steps, ttl_s=self.ttl_s,
+        )
+
+    async def status(self, episode_id: str) -> EpisodeStatus:
+        try:
+            st = await self.store.peek(episode_id)
+        except EpisodeNotFound:
+            raise _not_found(episode_id) from None
+        now = self.clock()
+        idle = max(0.0, now - st.last_seen)
+        return EpisodeStatus(
+            episode_id=st.episode_id, model=st.model, steps=st.next_step, total_reward=st.total_reward,
+            target_return=st.target_return, returns_to_go=st.rtg, age_s=max(0.0, now - st.created_at),
+            idle_s=idle, expires_in_s=max(0.0, self.ttl_s - idle),
+        )
+
+    async def end(self, episode_id: str) -> EpisodeSummary:
+        try:
+            st = await self.store.delete(episode_id)
+        except EpisodeNotFound:
+            raise _not_found(episode_id) from None
+        self.metrics.episodes_ended.labels(model=st.model).inc()
+        return EpisodeSummary(
+            episode_id=st.episode_id, model=st.model, steps=st.next_step, total_reward=st.total_reward,
+            target_return=st.target_return, duration_s=max(0.0, self.clock() - st.created_at),
+        )
+
+    # ------------------------------------------------------------------------------------ step
+    async def step(self, episode_id: str, req: StepRequest) -> StepResponse:
+        t0 = time.perf_counter()
+        digest = request_hash(req)
+        try:
+            async with self.store.acquire(episode_id) as st:
+                resp = await self._step_locked(st, req, digest)
+        except EpisodeNotFound:
+            raise _not_found(episode_id) from None
+        self.metrics.step_latency.labels(model=st.model).observe(time.perf_counter() - t0)
+        return resp
+
+    async def _step_locked(self, st: EpisodeState, req: StepRequest, digest: str) -> StepResponse:
+        if st.last_response is not None and req.step == st.next_step - 1:
+            if digest == st.last_request_hash:
+                self.metrics.step_retries.labels(model=st.model).inc()
+                return StepResponse.model_validate(st.last_response)
+            raise ApiError(ErrorCode.step_conflict, f"step {req.step} was already answered for a different request body; the next step is {st.next_step}")
+        if req.step != st.next_step:
+            raise ApiError(ErrorCode.step_out_of_order, f"expected step {st.next_step}, got {req.step}")
+
+        model = self.registry.get(st.model)
+        state_norm = _check_observation(model, req.observation)
+        if not math.isfinite(req.reward):
+            raise ApiError(ErrorCode.invalid_reward, f"reward is {req.reward!r}; it must be finite")
+        # step 0 carries no reward (nothing has been done yet); later ones the previous action's
+        reward = float(req.reward) if req.step > 0 else 0.0
+        rtg = st.rtg - reward * model.manifest.reward_scale if req.step > 0 else st.rtg
+        with np.errstate(over="ignore"):
+            rtg_scaled = np.float32(model.bundle.scale_rtg(rtg))
+        if not (math.isfinite(rtg) and np.isfinite(rtg_scaled)):
+            raise ApiError(ErrorCode.invalid_reward, f"reward {req.reward!r} takes the returns-to-go outside the float32 range the model computes in")
+        t = model.clamp_timestep(req.step)
+
+        loop = asyncio.get_running_loop()
+        t_model = time.perf_counter()
+        z, action = await loop.run_in_executor(self.executor, model.infer, st.ring, state_norm, rtg_scaled, t)
+        self.metrics.model_latency.labels(model=model.name).observe(time.perf_counter() - t_model)
+        if not np.isfinite(action).all():
+            # finite but extreme inputs can overflow inside the network; the episode stays as it was
+            raise ApiError(ErrorCode.invalid_observation, "the policy produced a non-finite action for this observation; are its values in the range the model was trained on?")
+
+        # commit (no await before save: nothing can interleave on this episode, and nothing partial is kept)
+        st.ring.push(float(rtg_scaled), state_norm, z, t)
+        st.ring.set_last_action(action)
+        st.rtg = rtg
+        st.total_reward += reward
+        st.next_step = req.step + 1
+        resp = StepResponse(action=[float(a) for a in action], step=req.step, returns_to_go=rtg)
+        st.last_request_hash, st.last_response = digest, resp.model_dump()
+        await self.store.save(st)
+        self.metrics.steps.labels(model=model.name).inc()
+        return resp

@@ -1,0 +1,300 @@
+"""Episode state and where it lives: the store interface and the in-process store.
+
+An episode's state is small and self-contained (:class:`EpisodeState`): its bookkeeping (next step
+index, RTG left, reward so far, the last step's request hash and response for idempotent retries)
+and its context window as preallocated ring buffers (:class:`ContextRing`). It serializes to bytes
+(:meth:`EpisodeState.to_bytes`, a JSON header plus raw arrays; no pickle, so bytes read back from a
+shared store cannot execute code), which is all a Redis-backed store needs.
+
+The store interface (:class:`EpisodeStore`) is deliberately small: create, ``acquire`` (hold the
+episode's lock and get its state), ``save``, ``peek``, ``delete``, ``sweep``, ``count``. The lock is
+per episode, so two requests for one episode never interleave while different episodes proceed
+concurrently.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import struct
+import time
+from abc import ABC, abstractmethod
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+Clock = Callable[[], float]
+
+
+class EpisodeNotFound(KeyError):
+    """No live episode with this id (never created, ended, or expired)."""
+
+
+class StoreFull(RuntimeError):
+    """The cap on live episodes is reached; ``retry_after_s`` is when a slot may free up."""
+
+    def __init__(self, limit: int, retry_after_s: int) -> None:
+        super().__init__(f"{limit} live episodes (the cap)")
+        self.limit, self.retry_after_s = limit, retry_after_s
+
+
+# ------------------------------------------------------------------------------ the context window
+class ContextRing:
+    """The last K steps of one episode in preallocated ring buffers (slot ``head`` is written next).
+
+    :meth:`window_with` materializes the left-padded window the policy reads, oldest step first,
+    exactly as :class:`training.rollout.ContextWindow` would hold it after pushing the new step, but
+    without changing the ring: the step is committed (:meth:`push` + :meth:`set_last_action`) only
+    once the model has produced a valid action, so a failed step leaves the episode untouched.
+    """
+
+    __slots__ = ("k", "rtg", "states", "plans", "actions", "timesteps", "head", "count")
+
+    def __init__(self, k: int, obs_dim: int, act_dim: int, plan_width: int) -> None:
+        self.k = k
+        self.rtg = np.zeros((k, 1), np.float32)
+        self.states = np.zeros((k, obs_dim), np.float32)
+        self.plans = np.zeros((k, plan_width), np.float32)
+        self.actions = np.zeros((k, act_dim), np.float32)
+        self.timesteps = np.zeros((k,), np.int64)
+        self.head = 0
+        self.count = 0
+
+    def _order(self, n: int) -> np.ndarray:
+        """Slot indices of the newest ``n`` steps, oldest first."""
+        return (self.head - n + np.arange(n)) % self.k
+
+    def window_with(self, rtg_scaled: float, state_norm: np.ndarray, plan: np.ndarray, timestep: int) -> dict[str, np.ndarray]:
+        """The (1, K, …) window after appending a new step (action 0); the ring is not modified."""
+        k = self.k
+        n = min(self.count, k - 1)  # steps kept from the ring; the new one takes the last slot
+        idx = self._order(n)
+        out = {
+            "rtg": np.zeros((1, k, 1), np.float32),
+            "states": np.zeros((1, k, self.states.shape[1]), np.float32),
+            "plans": np.zeros((1, k, self.plans.shape[1]), np.float32),
+            "actions": np.zeros((1, k, self.actions.shape[1]), np.float32),
+            "timesteps": np.zeros((1, k), np.int64),
+            "attention_mask": np.zeros((1, k), np.float32),
+        }
+        lo = k - 1 - n
+        for name, ring in (("rtg", self.rtg), ("states", self.states), ("plans", self.plans),
+                           ("actions", self.actions), ("timesteps", self.timesteps)):
+            out[name][0, lo:k - 1] = ring[idx]
+        out["rtg"][0, -1, 0] = rtg_scaled
+        out["states"][0, -1] = state_norm
+        out["plans"][0, -1] = plan
+        out["timesteps"][0, -1] = timestep
+        out["attention_mask"][0, lo:] = 1.0
+        return out
+
+    def push(self, rtg_scaled: float, state_norm: np.ndarray, plan: np.ndarray, timestep: int) -> None:
+        i = self.head
+        self.rtg[i, 0] = rtg_scaled
+        self.states[i] = state_norm
+        self.plans[i] = plan
+        self.actions[i] = 0.0
+        self.timesteps[i] = timestep
+        self.head = (i + 1) % self.k
+        self.count = min(self.count + 1, self.k)
+
+    def set_last_action(self, action: np.ndarray) -> None:
+        self.actions[(self.head - 1) % self.k] = action
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return (self.rtg, self.states, self.plans, self.actions, self.timesteps)
+
+
+# ------------------------------------------------------------------------------ one episode's state
+_MAGIC = b"DTEP1"
+_HEADER = struct.Struct("<I")
+
+
+@dataclass
+class EpisodeState:
+    episode_id: str
+    model: str
+    target_return: float
+    rtg: float  # R̂ for the next step before its reward is subtracted (reward units, float64)
+    ring: ContextRing
+    created_at: float  # wall clock (time.time()) so it means the same in every replica
+    last_seen: float
+    next_step: int = 0
+    total_reward: float = 0.0
+    last_request_hash: str | None = None  # of the last answered step, for idempotent retries
+    last_response: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)  # room for later fields without a format change
+
+    def to_bytes(self) -> bytes:
+        r = self.ring
+        header = {
+            "episode_id": self.episode_id, "model": self.model, "target_return": self.target_return,
+            "rtg": self.rtg, "created_at": self.created_at, "last_seen": self.last_seen,
+            "next_step": self.next_step, "total_reward": self.total_reward,
+            "last_request_hash": self.last_request_hash, "last_response": self.last_response, "extra": self.extra,
+            "ring": {"k": r.k, "obs_dim": r.states.shape[1], "act_dim": r.actions.shape[1],
+                     "plan_width": r.plans.shape[1], "head": r.head, "count": r.count},
+        }
+        h = json.dumps(header, separators=(",", ":")).encode()
+        return b"".join([_MAGIC, _HEADER.pack(len(h)), h, *(np.ascontiguousarray(a).tobytes() for a in r.arrays())])
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> EpisodeState:
+        if data[: len(_MAGIC)] != _MAGIC:
+            raise ValueError("not a serialized episode state (bad magic)")
+        off = len(_MAGIC)
+        (hlen,) = _HEADER.unpack_from(data, off)
+        off += _HEADER.size
+        h = json.loads(data[off : off + hlen])
+        off += hlen
+        g = h.pop("ring")
+        ring = ContextRing(g["k"], g["obs_dim"], g["act_dim"], g["plan_width"])
+        for arr in ring.arrays():
+            n = arr.nbytes
+            if off + n > len(data):
+                raise ValueError("serialized episode state is truncated")
+            arr[...] = np.frombuffer(data, arr.dtype, arr.size, off).reshape(arr.shape)
+            off += n
+        if off != len(data):
+            raise ValueError("serialized episode state has trailing bytes")
+        ring.head, ring.count = int(g["head"]), int(g["count"])
+        return cls(ring=ring, **h)
+
+
+# ---------------------------------------------------------------------------------- the interface
+class EpisodeStore(ABC):
+    """Where live episodes are kept. Implementations: in-process (here), Redis (later)."""
+
+    @abstractmethod
+    async def create(self, state: EpisodeState) -> None:
+        """Add a new episode; :class:`StoreFull` if the live-episode cap is reached."""
+
+    @abstractmethod
+    def acquire(self, episode_id: str) -> AbstractAsyncContextManager[EpisodeState]:
+        """Hold the episode's lock for the ``async with`` block and yield its state (marked seen).
+
+        :class:`EpisodeNotFound` if it does not exist or has expired. Changes persist only through
+        :meth:`save`, called inside the block.
+        """
+
+    @abstractmethod
+    async def save(self, state: EpisodeState) -> None:
+        """Persist a state changed under :meth:`acquire`."""
+
+    @abstractmethod
+    async def peek(self, episode_id: str) -> EpisodeState:
+        """A read-only snapshot without taking the lock or refreshing the idle timer."""
+
+    @abstractmethod
+    async def delete(self, episode_id: str) -> EpisodeState:
+        """Remove an episode (after any in-flight step on it) and return its final state."""
+
+    @abstractmethod
+    async def sweep(self) -> int:
+        """Evict every expired episode that is not in use; returns how many."""
+
+    @abstractmethod
+    async def count(self) -> int:
+        """Live episodes."""
+
+    async def close(self) -> None:  # noqa: B027 - optional hook, the in-process store has nothing to close
+        """Release connections (nothing for the in-process store)."""
+
+
+# ---------------------------------------------------------------------------- the in-process store
+@dataclass
+class _Entry:
+    state: EpisodeState
+    lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+
+
+class InProcessEpisodeStore(EpisodeStore):
+    """Episodes in a dict of this process, each with its own :class:`asyncio.Lock`.
+
+    One replica only (state dies with the process). Expiry is lazy (checked whenever an episode is
+    touched) plus :meth:`sweep`, which the app runs periodically. ``on_evict(state, reason)`` lets the
+    app count evictions without the store knowing about metrics.
+    """
+
+    def __init__(
+        self,
+        max_episodes: int,
+        ttl_s: float,
+        clock: Clock = time.time,
+        on_evict: Callable[[EpisodeState, str], None] | None = None,
+    ) -> None:
+        self.max_episodes, self.ttl_s, self.clock = max_episodes, ttl_s, clock
+        self.on_evict = on_evict
+        self._entries: dict[str, _Entry] = {}
+
+    def _expired(self, st: EpisodeState, now: float) -> bool:
+        return now - st.last_seen > self.ttl_s
+
+    def _evict(self, episode_id: str, reason: str) -> None:
+        entry = self._entries.pop(episode_id, None)
+        if entry is not None and self.on_evict is not None:
+            self.on_evict(entry.state, reason)
+
+    def _live_entry(self, episode_id: str) -> _Entry:
+        entry = self._entries.get(episode_id)
+        if entry is None:
+            raise EpisodeNotFound(episode_id)
+        if self._expired(entry.state, self.clock()) and not entry.lock.locked():
+            self._evict(episode_id, "expired")
+            raise EpisodeNotFound(episode_id)
+        return entry
+
+    async def create(self, state: EpisodeState) -> None:
+        if len(self._entries) >= self.max_episodes:
+            await self.sweep()
+        if len(self._entries) >= self.max_episodes:
+            now = self.clock()
+            soonest = min(e.state.last_seen + self.ttl_s - now for e in self._entries.values())
+            raise StoreFull(self.max_episodes, max(1, math.ceil(soonest)))
+        if state.episode_id in self._entries:  # 128 random bits: only a caller bug gets here
+            raise ValueError(f"episode {state.episode_id} exists")
+        self._entries[state.episode_id] = _Entry(state)
+
+    @asynccontextmanager
+    async def _acquire(self, episode_id: str) -> AsyncIterator[EpisodeState]:
+        entry = self._live_entry(episode_id)
+        async with entry.lock:
+            # while we waited, the episode may have been deleted or evicted (and its id reused never)
+            if self._entries.get(episode_id) is not entry:
+                raise EpisodeNotFound(episode_id)
+            entry.state.last_seen = self.clock()
+            yield entry.state
+
+    def acquire(self, episode_id: str) -> AbstractAsyncContextManager[EpisodeState]:
+        return self._acquire(episode_id)
+
+    async def save(self, state: EpisodeState) -> None:
+        # the entry holds the very object the caller changed; nothing to write back
+        entry = self._entries.get(state.episode_id)
+        if entry is None or entry.state is not state:
+            raise EpisodeNotFound(state.episode_id)
+
+    async def peek(self, episode_id: str) -> EpisodeState:
+        return self._live_entry(episode_id).state
+
+    async def delete(self, episode_id: str) -> EpisodeState:
+        entry = self._live_entry(episode_id)
+        async with entry.lock:
+            if self._entries.get(episode_id) is not entry:
+                raise EpisodeNotFound(episode_id)
+            del self._entries[episode_id]
+            return entry.state
+
+    async def sweep(self) -> int:
+        now = self.clock()
+        expired = [eid for eid, e in self._entries.items() if self._expired(e.state, now) and not e.lock.locked()]
+        for eid in expired:
+            self._evict(eid, "expired")
+        return len(expired)
+
+    async def count(self) -> int:
+        return len(self._entries)

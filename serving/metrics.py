@@ -1,0 +1,48 @@
+"""Prometheus metrics of one app instance, on its own registry.
+
+A private :class:`CollectorRegistry` per app (not the global default) so that several apps in one
+process (tests, or an embedding application) never share or double-register series.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import exposition as _exposition
+
+CONTENT_TYPE = _exposition.CONTENT_TYPE_LATEST
+
+# Step latency buckets in seconds: a batch-1 policy call is ~0.1–1 ms, HTTP adds ~1 ms; the tail goes
+# to tens of ms when the thread pool is saturated.
+_STEP_BUCKETS = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.step_latency = Histogram(
+            "dtpro_step_latency_seconds", "Server-side time of a step request (lock, plan encoder, policy)",
+            ["model"], buckets=_STEP_BUCKETS, registry=r,
+        )
+        self.model_latency = Histogram(
+            "dtpro_model_latency_seconds", "Time in onnxruntime per step (plan encoder + policy)",
+            ["model"], buckets=_STEP_BUCKETS, registry=r,
+        )
+        self.steps = Counter("dtpro_steps", "Step requests answered with a new action", ["model"], registry=r)
+        self.step_retries = Counter("dtpro_step_retries", "Step requests answered from the idempotency record", ["model"], registry=r)
+        self.episodes_started = Counter("dtpro_episodes_started", "Episodes created", ["model"], registry=r)
+        self.episodes_ended = Counter("dtpro_episodes_ended", "Episodes ended by DELETE", ["model"], registry=r)
+        self.episodes_live = Gauge("dtpro_episodes_live", "Live episodes in the store", registry=r)
+        self.evictions = Counter("dtpro_episode_evictions", "Episodes evicted by the server", ["reason"], registry=r)
+        self.errors = Counter("dtpro_errors", "Error responses by error code", ["code"], registry=r)
+        self.model_info = Gauge(
+            "dtpro_model_info", "Loaded models (value 1; identity in labels)",
+            ["model", "version", "method", "env_id", "default"], registry=r,
+        )
+        self.ready = Gauge("dtpro_ready", "1 when models are loaded and warmed", registry=r)
+
+    def count_error(self, code: str) -> None:
+        self.errors.labels(code=code).inc()
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

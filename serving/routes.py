@@ -1,0 +1,81 @@
+"""HTTP routes: thin translations between HTTP and :class:`serving.episode_service.EpisodeService`."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Request, Response
+
+from serving.dependencies import Runtime, get_metrics, get_runtime, get_service, require_api_key
+from serving.episode_service import EpisodeService
+from serving.metrics import CONTENT_TYPE, Metrics
+from serving.schemas import (
+    CreateEpisodeRequest,
+    EpisodeCreated,
+    EpisodeStatus,
+    EpisodeSummary,
+    ErrorResponse,
+    Health,
+    ModelList,
+    Readiness,
+    StepRequest,
+    StepResponse,
+)
+
+
+def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    return {c: {"model": ErrorResponse} for c in codes}
+
+
+# Every /v1 route: auth, 413/422 from any body, 503 when not ready.
+api = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)], responses=_errors(401, 413, 422, 503))
+probes = APIRouter()
+
+Service = Annotated[EpisodeService, Depends(get_service)]
+
+
+@api.post("/episodes", response_model=EpisodeCreated, status_code=201, responses=_errors(404), tags=["episodes"],
+          summary="Start an episode (503 + Retry-After when the live-episode cap is reached)")
+async def create_episode(service: Service, body: CreateEpisodeRequest | None = None) -> EpisodeCreated:
+    return await service.create(body or CreateEpisodeRequest())
+
+
+@api.post("/episodes/{episode_id}/step", response_model=StepResponse, responses=_errors(404, 409), tags=["episodes"],
+          summary="Send observation S_t (and the reward for a_{t-1}); get action a_t")
+async def step_episode(episode_id: str, body: StepRequest, service: Service) -> StepResponse:
+    return await service.step(episode_id, body)
+
+
+@api.get("/episodes/{episode_id}", response_model=EpisodeStatus, responses=_errors(404), tags=["episodes"],
+         summary="An episode's progress (does not refresh its idle timer)")
+async def get_episode(episode_id: str, service: Service) -> EpisodeStatus:
+    return await service.status(episode_id)
+
+
+@api.delete("/episodes/{episode_id}", response_model=EpisodeSummary, responses=_errors(404), tags=["episodes"],
+            summary="End an episode and get its summary")
+async def end_episode(episode_id: str, service: Service) -> EpisodeSummary:
+    return await service.end(episode_id)
+
+
+@api.get("/models", response_model=ModelList, tags=["models"], summary="The loaded models")
+async def list_models(rt: Annotated[Runtime, Depends(get_runtime)]) -> ModelList:
+    return ModelList(default_model=rt.registry.default, models=rt.registry.infos())
+
+
+@probes.get("/healthz", response_model=Health, tags=["probes"], summary="Liveness: the process answers")
+async def healthz() -> Health:
+    return Health()
+
+
+@probes.get("/readyz", response_model=Readiness, responses=_errors(503), tags=["probes"],
+            summary="Readiness: models loaded and warmed (503 otherwise)")
+async def readyz(rt: Annotated[Runtime, Depends(get_runtime)]) -> Readiness:
+    return Readiness(status="ready", models=sorted(rt.registry.models), live_episodes=await rt.store.count())
+
+
+@probes.get("/metrics", tags=["probes"], summary="Prometheus metrics", response_class=Response)
+async def metrics(request: Request, m: Annotated[Metrics, Depends(get_metrics)]) -> Response:
+    rt: Runtime | None = getattr(request.app.state, "runtime", None)
+    m.episodes_live.set(await rt.store.count() if rt is not None else 0)
+    return Response(m.render(), media_type=CONTENT_TYPE)

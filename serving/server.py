@@ -1,0 +1,37 @@
+"""Run the app under uvicorn (``dtpro serve``).
+
+One worker process on purpose: the in-process episode store lives in that process, so more workers
+would split episodes between processes that cannot see each other's. Scale out with replicas behind
+a shared (Redis) store instead. uvloop and httptools are used when installed (the ``serve`` extra).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import uvicorn
+
+from serving.app import create_app
+from serving.model_registry import ModelRegistry, RegistryError
+from serving.settings import ServerSettings
+
+
+def uvicorn_config(settings: ServerSettings, **overrides: object) -> uvicorn.Config:
+    kw: dict = {"host": settings.host, "port": settings.port, "log_level": settings.log_level,
+                "loop": "auto", "http": "auto", "lifespan": "on", "timeout_graceful_shutdown": 10}
+    kw.update(overrides)
+    return uvicorn.Config(create_app(settings), **kw)
+
+
+def serve(settings: ServerSettings) -> int:
+    # fail fast with one line for the common mistakes (no folder, no bundles, unknown default);
+    # a corrupt bundle is still refused at startup, by the lifespan, naming the file
+    try:
+        ModelRegistry.discover(settings.resolved_models_dir(), settings.default_model)
+    except RegistryError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    server = uvicorn.Server(uvicorn_config(settings))
+    server.run()
+    # uvicorn returns without raising when startup (e.g. loading a bad bundle) fails; it has logged why
+    return 0 if server.started else 3

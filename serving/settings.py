@@ -1,0 +1,61 @@
+"""Server configuration: one pydantic-settings model, read from ``DTPRO_*`` env vars or CLI flags.
+
+Precedence (lowest first): field defaults < environment (``DTPRO_PORT=9000``) < explicit keyword
+arguments, which is how ``dtpro serve --port 9000`` passes its flags. ``dtpro serve --help`` is
+generated from :data:`ServerSettings.model_fields`, so a new field is a new flag automatically.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+# <repo>/exported_models: where `dtpro export` writes bundles and where the default bundle is committed.
+REPO_MODELS_DIR = Path(__file__).resolve().parents[1] / "exported_models"
+
+
+class ServerSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="DTPRO_", extra="forbid", validate_default=True)
+
+    host: str = Field("127.0.0.1", description="interface to bind (0.0.0.0 to accept remote clients)")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0 picks a free one)")
+    models_dir: Path | None = Field(
+        None, description="folder of policy bundles, one per subfolder with a manifest.json; unset: <repo>/exported_models"
+    )
+    default_model: str | None = Field(None, description="model used when a request names none; unset: the only (or first by name) bundle")
+    max_episodes: int = Field(1024, ge=1, description="cap on live episodes; beyond it POST /v1/episodes answers 503 + Retry-After")
+    episode_ttl_s: float = Field(600.0, gt=0, description="an episode idle this long expires (its id then answers 404)")
+    sweep_interval_s: float = Field(30.0, gt=0, description="how often the background sweep evicts expired episodes")
+    ort_intra_op_threads: int = Field(1, ge=1, description="onnxruntime threads inside one operator (batch-1 calls gain nothing from more)")
+    worker_threads: int = Field(
+        min(4, os.cpu_count() or 1), ge=1, description="thread pool that runs onnxruntime off the event loop (episodes computed in parallel)"
+    )
+    warmup_runs: int = Field(3, ge=0, description="dummy policy calls per model before /readyz turns ready")
+    max_body_bytes: int = Field(65_536, ge=256, description="request bodies larger than this are refused with 413 before parsing")
+    api_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="comma-separated API keys; when set, /v1/* needs 'Authorization: Bearer <key>' or 'X-API-Key: <key>'",
+    )
+    log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field("info", description="uvicorn log level")
+    store: Literal["memory"] = Field("memory", description="episode store backend ('memory': in-process, one replica)")
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, v: object) -> object:
+        # env vars and CLI flags carry one string; empty entries (a trailing comma) are not keys
+        if isinstance(v, str):
+            return [k.strip() for k in v.split(",") if k.strip()]
+        return v
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower(cls, v: object) -> object:
+        return v.lower() if isinstance(v, str) else v
+
+    def resolved_models_dir(self) -> Path:
+        """``models_dir`` if set, else ``<repo>/exported_models`` (``DTPRO_MODELS_DIR`` is read by pydantic-settings)."""
+        return Path(self.models_dir) if self.models_dir is not None else REPO_MODELS_DIR
