@@ -10,7 +10,6 @@ import torch
 
 from training import ledger
 from training.config import TrainConfig, build_config
-from training.data.d4rl_io import write_d4rl_hdf5
 from training.pipeline import train_and_record
 from training.sequence_data import PreparedData, sample_policy_batch
 from training.trainer import encode_all, load_run, train
@@ -19,19 +18,9 @@ DATASET = "maze2d-umaze-dense"
 
 
 @pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory):
-    """1,200 steps (4 episodes of 300) by the real generator, reference scores from 2 episodes."""
-    from training.datagen.maze2d import compute_reference_scores, generate_maze2d
-
-    root = tmp_path_factory.mktemp("data")
-    ds = generate_maze2d(DATASET, n_steps=1200, seed=3, progress=False)
-    refs = compute_reference_scores(DATASET, n_episodes=2, seed=5)
-    write_d4rl_hdf5(
-        root / f"{DATASET}.hdf5",
-        ds,
-        sidecar={"dataset_id": DATASET, "ref_min_score": refs["ref_min_score"], "ref_max_score": refs["ref_max_score"]},
-    )
-    return root
+def tiny_dataset(tiny_dataset_dir):
+    """1,200 steps (4 episodes of 300) by the real generator (tests/conftest.py)."""
+    return tiny_dataset_dir
 
 
 def smoke_cfg(data_dir, run_dir, **kw) -> TrainConfig:

@@ -206,6 +206,7 @@ def export_and_evaluate(
         bundle, norm, env_id, eval_episodes, art.cfg.eval_seed, art.target_return, reference_scores(art.dataset)
     )
     ev.pop("returns", None)
+    ev["seeds"] = f"{ev['seeds'][0]}..{ev['seeds'][-1]}"  # eval_seed + i, i < n_episodes
     ev["runtime"] = "onnxruntime"
     ev["command"] = command
     ev["train_command"] = art.cfg.extra.get("command", "")

@@ -1,0 +1,293 @@
+"""The Redis episode store against a real Redis (127.0.0.1:6379): the store contract, then over HTTP.
+
+Each test uses its own key prefix (a uuid) and deletes its keys afterwards, so tests never see each
+other's episodes and a shared Redis is left as it was. Two store objects on one prefix stand for two
+replicas (each has its own connection pool). Skipped, saying why, when no Redis answers there.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from serving.episode_store import ContextRing, EpisodeNotFound, EpisodeState, StoreFull
+from serving.errors import StoreUnavailable
+
+redis = pytest.importorskip("redis", reason="redis-py is not installed (the serve extra)")
+from serving.redis_store import RedisEpisodeStore  # noqa: E402  (needs redis-py)
+
+REDIS_URL = "redis://127.0.0.1:6379/0"
+K, OBS, ACT, PLAN = 5, 3, 2, 4
+
+
+@pytest.fixture(scope="module")
+def redis_url() -> str:
+    try:
+        with redis.Redis.from_url(REDIS_URL, socket_connect_timeout=0.5, socket_timeout=0.5) as r:
+            r.ping()
+    except redis.exceptions.RedisError as exc:
+        pytest.skip(f"no Redis at 127.0.0.1:6379 ({exc}); .ci/run starts one")
+    return REDIS_URL
+
+
+@pytest.fixture
+def prefix(redis_url: str) -> Iterator[str]:
+    p = f"dtpro-test-{uuid.uuid4().hex[:12]}"
+    yield p
+    with redis.Redis.from_url(redis_url) as r:
+        keys = list(r.scan_iter(match=f"{p}:*"))
+        if keys:
+            r.delete(*keys)
+
+
+def _store(prefix: str, max_episodes: int = 10, ttl_s: float = 60.0, **kw) -> RedisEpisodeStore:
+    return RedisEpisodeStore(REDIS_URL, max_episodes, ttl_s, prefix=prefix, **kw)
+
+
+def _state(eid: str) -> EpisodeState:
+    now = time.time()
+    return EpisodeState(episode_id=eid, model="m", target_return=10.0, rtg=10.0, ring=ContextRing(K, OBS, ACT, PLAN),
+                        created_at=now, last_seen=now)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ------------------------------------------------------------------------------ the store itself
+def test_a_state_saved_by_one_replica_is_what_another_reads(prefix):
+    async def main():
+        a, b = _store(prefix), _store(prefix)
+        try:
+            await a.create(_state("e1"))
+            rng = np.random.default_rng(0)
+            async with b.acquire("e1") as st:
+                for t in range(K + 2):  # wrap the ring: head != 0
+                    st.ring.push(float(rng.normal()), rng.normal(size=OBS).astype(np.float32), rng.normal(size=PLAN).astype(np.float32), t)
+                    st.ring.set_last_action(rng.normal(size=ACT).astype(np.float32))
+                st.next_step, st.rtg, st.total_reward = K + 2, 7.5, 2.5
+                st.last_request_hash, st.last_response = "ab" * 32, {"action": [0.5, -0.25], "step": K + 1}
+                await b.save(st)
+                want = st.to_bytes()
+            got = await a.peek("e1")
+            got.last_seen = st.last_seen  # peek derives last_seen from the TTL; everything else is the bytes
+            assert got.to_bytes() == want
+            assert await a.count() == await b.count() == 1
+        finally:
+            await a.close()
+            await b.close()
+
+    asyncio.run(main())
+
+
+def test_unknown_and_ended_episodes_are_not_found(prefix):
+    async def main():
+        s = _store(prefix)
+        try:
+            for op in (s.peek("nope"), s.delete("nope")):
+                with pytest.raises(EpisodeNotFound):
+                    await op
+            with pytest.raises(EpisodeNotFound):
+                async with s.acquire("nope"):
+                    pass
+            await s.create(_state("e1"))
+            async with s.acquire("e1") as st:
+                st.next_step = 3
+                await s.save(st)
+            assert (await s.delete("e1")).next_step == 3  # the final state
+            with pytest.raises(EpisodeNotFound):
+                await s.peek("e1")
+            assert await s.count() == 0
+        finally:
+            await s.close()
+
+    asyncio.run(main())
+
+
+def test_idle_episodes_expire_by_redis_ttl_and_a_step_refreshes_it(prefix):
+    async def main():
+        expired: list[int] = []
+        s = _store(prefix, ttl_s=0.6, on_expired=expired.append)
+        try:
+            await s.create(_state("a"))
+            await s.create(_state("b"))
+            await asyncio.sleep(0.35)
+            async with s.acquire("a"):  # touching refreshes the TTL (no save needed: a retried step saves nothing)
+                pass
+            assert (await s.peek("a")).last_seen == pytest.approx(time.time(), abs=0.1)
+            await asyncio.sleep(0.35)  # b idle 0.7 s > 0.6 s; a idle 0.35 s
+            with pytest.raises(EpisodeNotFound):
+                await s.peek("b")
+            assert (await s.peek("a")).episode_id == "a"
+            assert await s.count() == 1  # the expired id no longer counts, even before a sweep
+            assert await s.sweep() == 1 and expired == [1]  # the sweep only trims the live set
+            assert await s.sweep() == 0
+        finally:
+            await s.close()
+
+    asyncio.run(main())
+
+
+def test_the_cap_holds_across_replicas_and_frees_on_delete_and_expiry(prefix):
+    async def main():
+        a, b = _store(prefix, max_episodes=2, ttl_s=1.0), _store(prefix, max_episodes=2, ttl_s=1.0)
+        try:
+            await a.create(_state("e1"))
+            await b.create(_state("e2"))
+            for s in (a, b):
+                with pytest.raises(StoreFull) as exc:
+                    await s.create(_state("e3"))
+                assert exc.value.limit == 2 and exc.value.retry_after_s == 1  # e1 expires within 1 s
+            await a.delete("e1")
+            await b.create(_state("e3"))
+            await asyncio.sleep(1.1)  # both expire
+            await a.create(_state("e4"))
+            await a.create(_state("e5"))
+            assert await b.count() == 2
+        finally:
+            await a.close()
+            await b.close()
+
+    asyncio.run(main())
+
+
+def test_one_episode_is_serialized_across_replicas_while_others_proceed(prefix):
+    async def main():
+        a, b = _store(prefix), _store(prefix)
+        try:
+            await a.create(_state("x"))
+            await a.create(_state("y"))
+            order: list[str] = []
+
+            async def hold_on_a():
+                async with a.acquire("x") as st:
+                    order.append("a in")
+                    await asyncio.sleep(0.15)
+                    st.next_step = 1
+                    await a.save(st)
+                    order.append("a out")
+
+            async def then_on_b():
+                await asyncio.sleep(0.03)
+                async with b.acquire("x") as st:
+                    order.append(f"b in, sees step {st.next_step}")  # the first holder's write, not a stale read
+
+            async def other_episode():
+                await asyncio.sleep(0.05)
+                async with b.acquire("y"):
+                    order.append("y")
+
+            await asyncio.gather(hold_on_a(), then_on_b(), other_episode())
+            assert order == ["a in", "y", "a out", "b in, sees step 1"]
+        finally:
+            await a.close()
+            await b.close()
+
+    asyncio.run(main())
+
+
+def test_a_dead_holders_lock_lapses_and_a_late_holder_cannot_write(prefix):
+    async def main():
+        a, b = _store(prefix, lock_ms=300), _store(prefix, lock_ms=300)
+        try:
+            await a.create(_state("x"))
+            held = a.acquire("x")
+            stale = await held.__aenter__()  # and never leaves the block: as if its replica were killed
+            t0 = time.monotonic()
+            async with b.acquire("x") as st:
+                waited = time.monotonic() - t0
+                st.next_step = 5
+                await b.save(st)
+            assert 0.2 < waited < 1.5  # blocked for the rest of the lease, not forever
+            stale.next_step = 99
+            with pytest.raises(StoreUnavailable, match="lease"):
+                await a.save(stale)  # fenced: the lock is no longer its token
+            assert (await a.peek("x")).next_step == 5
+            await held.__aexit__(None, None, None)  # releasing a lapsed lock frees nobody else's
+        finally:
+            await a.close()
+            await b.close()
+
+    asyncio.run(main())
+
+
+def test_an_unreachable_redis_raises_store_unavailable_fast():
+    async def main():
+        s = RedisEpisodeStore(f"redis://127.0.0.1:{_free_port()}/0", 10, 60.0, prefix="unreachable", timeout_s=0.5)
+        try:
+            t0 = time.monotonic()
+            for op in (s.create(_state("e")), s.peek("e"), s.count(), s.sweep(), s.delete("e")):
+                with pytest.raises(StoreUnavailable, match="cannot be reached"):
+                    await op
+            with pytest.raises(StoreUnavailable):
+                async with s.acquire("e"):
+                    pass
+            assert time.monotonic() - t0 < 5
+            assert not await s.ping()
+        finally:
+            await s.close()
+
+    asyncio.run(main())
+
+
+# ------------------------------------------------------------------------------ over HTTP
+OBS0 = [0.5, -0.25, 0.0, 0.1]
+
+
+def test_step_rules_cap_and_expiry_over_http_with_two_replicas(live_server_factory, smoke_bundle_dir: Path, prefix):
+    # two servers (own event loop and connection pool each) on one prefix: replicas in one process
+    kw = {"models_dir": smoke_bundle_dir.parent, "store": "redis", "redis_prefix": prefix, "max_episodes": 2, "episode_ttl_s": 1.5}
+    a, b = live_server_factory(**kw), live_server_factory(**kw)
+    with httpx.Client(base_url=a.url) as ha, httpx.Client(base_url=b.url) as hb:
+        eid = ha.post("/v1/episodes", json={}).json()["episode_id"]
+        step = f"/v1/episodes/{eid}/step"
+        first = ha.post(step, json={"observation": OBS0, "reward": 0.0, "step": 0})
+        retry = hb.post(step, json={"observation": OBS0, "reward": 0.0, "step": 0})  # the retry lands on the other replica
+        assert first.status_code == retry.status_code == 200 and first.json() == retry.json()
+        conflict = hb.post(step, json={"observation": OBS0, "reward": 1.0, "step": 0})
+        assert conflict.status_code == 409 and conflict.json()["error"]["code"] == "step_conflict"
+        ahead = ha.post(step, json={"observation": OBS0, "reward": 0.0, "step": 2})
+        assert ahead.status_code == 409 and ahead.json()["error"]["code"] == "step_out_of_order"
+        assert hb.post(step, json={"observation": OBS0, "reward": 0.5, "step": 1}).status_code == 200
+        status = ha.get(f"/v1/episodes/{eid}").json()
+        assert status["steps"] == 2 and status["total_reward"] == pytest.approx(0.5)
+
+        # the cap is shared: 2 live episodes in all, whichever replica is asked
+        eid2 = hb.post("/v1/episodes", json={}).json()["episode_id"]
+        for h in (ha, hb):
+            full = h.post("/v1/episodes", json={})
+            assert full.status_code == 503 and full.json()["error"]["code"] == "capacity_exhausted"
+            assert 1 <= int(full.headers["retry-after"]) <= 2
+        assert ha.delete(f"/v1/episodes/{eid2}").json()["steps"] == 0
+        eid3 = ha.post("/v1/episodes", json={}).json()["episode_id"]
+        assert hb.get("/readyz").json()["live_episodes"] == 2
+
+        time.sleep(1.7)  # idle past the TTL: Redis has expired both
+        for e in (eid, eid3):
+            gone = hb.post(f"/v1/episodes/{e}/step", json={"observation": OBS0, "reward": 0.0, "step": 2})
+            assert gone.status_code == 404 and gone.json()["error"]["code"] == "episode_not_found"
+        assert ha.get("/readyz").json()["live_episodes"] == 0
+
+
+def test_an_unreachable_redis_answers_503_and_the_process_stays_alive(live_server_factory, smoke_bundle_dir: Path):
+    srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=f"redis://127.0.0.1:{_free_port()}/0",
+                              redis_timeout_s=0.5)
+    with httpx.Client(base_url=srv.url) as h:
+        assert h.get("/healthz").status_code == 200  # alive
+        for resp in (h.get("/readyz"), h.post("/v1/episodes", json={}),
+                     h.post("/v1/episodes/abc/step", json={"observation": OBS0, "reward": 0.0, "step": 0})):
+            assert resp.status_code == 503, resp.text
+            assert resp.json()["error"]["code"] == "store_unavailable"
+            assert resp.headers["retry-after"] == "1"
+            assert "127.0.0.1" not in resp.json()["error"]["message"]  # where Redis is stays in the log
+        assert h.get("/healthz").status_code == 200
