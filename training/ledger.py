@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import os
 import platform
 import re
 import subprocess
@@ -40,7 +41,7 @@ def append(entry: dict[str, Any], path: Path = LEDGER) -> None:
     entry = {
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "git_rev": git_rev(),
-        "machine": f"{platform.machine()} {platform.processor() or ''} cpus={__import__('os').cpu_count()}".strip(),
+        "machine": f"{platform.machine()} cpus={os.cpu_count()}",
         **entry,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -81,7 +82,7 @@ def render_table(rows: list[dict[str, Any]]) -> str:
             for k, v in r["wall_s"].items():
                 walls[k].append(v)
         wall_txt = ", ".join(
-            f"{k.removesuffix('_s')} {np.mean(v) / 60:.1f}" for k, v in walls.items() if k in ("stage1_s", "stage2_s", "eval_s")
+            f"{k.removesuffix('_s')} {np.mean(walls[k]) / 60:.1f}" for k in ("stage1_s", "stage2_s", "eval_s") if k in walls
         )
         lines.append(
             f"| {dataset} | {method} | {len(rs)} | {_pm([r['normalized_score'] for r in rs])} | "
