@@ -9,10 +9,12 @@ of the baseline ("matmul-fp32-eager-again") is the noise control: its ratio shou
 
 Then it trains each precision/path for ``--curve-steps`` steps from the same initial weights on the
 same synthetic batches and compares the loss curves with fp32 matmul's, so a faster variant is only
-recommended if it learns the same.
+recommended if it learns the same. A third section times inference (``predict_last_action``) with
+and without skipping the final layer's unused positions.
 
     .venv/bin/python benchmarks/bench_attention.py   # -> benchmarks/results/attention.json
     .venv/bin/python benchmarks/bench_attention.py --no-compile --rounds 3   # quick
+    .venv/bin/python benchmarks/bench_attention.py --sections infer   # rerun one section
 """
 
 from __future__ import annotations
@@ -116,30 +118,20 @@ def loss_curve(impl: str, dtype: str, steps: int, batches) -> list[float]:
     return curve
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--context", type=int, default=20)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--rounds", type=int, default=30)
-    ap.add_argument("--iters", type=int, default=1, help="steps per variant per round")
-    ap.add_argument("--curve-steps", type=int, default=100)
-    ap.add_argument("--no-compile", action="store_true")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "attention.json"))
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    gen = torch.Generator().manual_seed(0)
-    batch = make_batch(args.batch, args.context, gen)
+BASELINE = "matmul-fp32-eager"
 
+
+def bench_train(args: argparse.Namespace, batch: dict[str, torch.Tensor]) -> dict:
+    """forward+backward per variant; ratios against BASELINE timed in the same rounds."""
     specs = [(impl, dt, False) for dt in ("fp32", "bf16") for impl in ("matmul", "sdpa")]
     specs += [("off", "fp32", False), ("fused", "fp32", False)]  # token-mode cost, sdpa fp32
     specs += [("again", "fp32", False)]  # a second baseline: the noise control, ratio should be ~1
     if not args.no_compile:
         specs += [(impl, dt, True) for dt in ("fp32", "bf16") for impl in ("matmul", "sdpa")]
-    variants, compile_s = {}, {}
+    variants, warmup_s = {}, {}
     for impl, dt, comp in specs:
         if impl == "again":
-            name, model = "matmul-fp32-eager-again", make_model("matmul").train()
+            name, model = f"{BASELINE}-again", make_model("matmul").train()
         elif impl in ("off", "fused"):
             name, model = f"sdpa-{dt}-eager-mode={impl}", make_model("sdpa", mode=impl).train()
         else:
@@ -153,33 +145,34 @@ def main() -> None:
         except Exception as e:  # torch.compile may not work on every machine
             print(f"{name}: skipped ({type(e).__name__}: {str(e)[:200]})")
             continue
-        compile_s[name] = time.perf_counter() - t
+        warmup_s[name] = time.perf_counter() - t
         variants[name] = (model, step)
-        print(f"{name}: ready (warm-up {compile_s[name]:.1f} s)", flush=True)
+        print(f"{name}: ready (warm-up {warmup_s[name]:.1f} s)", flush=True)
 
     time_variants(variants, batch, rounds=1, iters=2)  # settle allocator/threads, discarded
     times = time_variants(variants, batch, args.rounds, args.iters)
-    base_name = "matmul-fp32-eager"
-    base = statistics.median(times[base_name])
-    results = {}
+    base, base_best = statistics.median(times[BASELINE]), min(times[BASELINE])
     print(f"\nforward+backward, B={args.batch} K={args.context}, {args.threads} threads")
-    base_min = min(times[base_name])
-    print(f"ratio = time / {base_name}; median and best of {args.rounds} interleaved rounds")
+    print(f"ratio = time / {BASELINE}; median and best of {args.rounds} interleaved rounds")
     print(f"{'variant':32s} {'median ms':>10s} {'ratio':>7s} {'best ms':>9s} {'ratio':>7s}")
+    results = {}
     for name, ts in times.items():
         med, best = statistics.median(ts), min(ts)
-        print(f"{name:32s} {med:10.2f} {med / base:7.3f} {best:9.2f} {best / base_min:7.3f}")
+        print(f"{name:32s} {med:10.2f} {med / base:7.3f} {best:9.2f} {best / base_best:7.3f}")
         results[name] = {
             "best_ms": best,
-            "best_ratio_vs_base": best / base_min,
+            "best_ratio_vs_base": best / base_best,
             "median_ms": med,
+            "median_ratio_vs_base": med / base,
             "ms_per_round": ts,
-            "ratio_vs_base": med / base,
-            "warmup_s": compile_s[name],
+            "warmup_s": warmup_s[name],
         }
+    return {"baseline": BASELINE, "variants": results}
 
-    # Inference: predict_last_action with/without skipping the final layer's unused positions,
-    # interleaved per round, best round kept (ms per call).
+
+def bench_infer(args: argparse.Namespace, batch: dict[str, torch.Tensor]) -> dict:
+    """predict_last_action with/without skipping the final layer's unused positions,
+    interleaved per round, best round kept (ms per call)."""
     infer = {}
     print("\ninference predict_last_action (eval, no grad, fp32), best ms per call")
     for impl in ("matmul", "sdpa"):
@@ -201,8 +194,12 @@ def main() -> None:
                 f"{impl:7s} B={b:<3d} full {row['full']:8.2f}  skip {row['skip']:8.2f}"
                 f"  ratio {row['ratio_skip_vs_full']:.3f}"
             )
+    return infer
 
-    # Loss curves from identical initial weights and batches.
+
+def bench_curves(args: argparse.Namespace) -> dict:
+    """Loss curves from identical initial weights and batches (deterministic, not a timing)."""
+    gen = torch.Generator().manual_seed(1)
     batches = [make_batch(args.batch, args.context, gen) for _ in range(20)]
     curves = {
         f"{impl}-{dt}": loss_curve(impl, dt, args.curve_steps, batches)
@@ -210,42 +207,73 @@ def main() -> None:
         for dt in ("fp32", "bf16")
     }
     ref = curves["matmul-fp32"]
-    curve_cmp = {}
+    out = {}
     print(f"\nloss over {args.curve_steps} steps (AdamW 1e-4, clip 0.25, no dropout)")
     for name, c in curves.items():
         rel = max(abs(a - b) / abs(b) for a, b in zip(c, ref, strict=True))
-        curve_cmp[name] = {
-            "first": c[0],
-            "last": c[-1],
-            "max_rel_diff_vs_matmul_fp32": rel,
-            "curve": c,
-        }
+        out[name] = {"first": c[0], "last": c[-1], "max_rel_diff_vs_matmul_fp32": rel, "curve": c}
         print(f"{name:14s} first {c[0]:.5f} last {c[-1]:.5f} max rel diff vs fp32 {rel:.2e}")
+    return out
 
-    record = {
-        "benchmark": "bench_attention",
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "machine": {
-            "cpu": platform.processor() or platform.machine(),
-            "threads": args.threads,
-            "torch": torch.__version__,
-            "python": platform.python_version(),
-        },
-        "config": vars(args)
-        | {
-            "obs_dim": OBS,
-            "act_dim": ACT,
-            "plan_dim": PLAN,
-            "embed_dim": 128,
-            "n_layers": 4,
-            "n_heads": 4,
-        },
-        "baseline": base_name,
-        "timings": results,
-        "inference": infer,
-        "loss_curves": curve_cmp,
-    }
+
+SECTIONS = ("train", "infer", "curves")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--context", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=30)
+    ap.add_argument("--iters", type=int, default=1, help="steps per variant per round")
+    ap.add_argument("--curve-steps", type=int, default=100)
+    ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument(
+        "--sections",
+        default=",".join(SECTIONS),
+        help="comma list of train,infer,curves; the others keep their values in --out",
+    )
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "attention.json"))
+    args = ap.parse_args()
+    sections = args.sections.split(",")
+    assert set(sections) <= set(SECTIONS), f"unknown section in {sections}"
+    torch.set_num_threads(args.threads)
+    batch = make_batch(args.batch, args.context, torch.Generator().manual_seed(0))
+
     out = Path(args.out)
+    record = json.loads(out.read_text()) if out.exists() and len(sections) < 3 else {}
+    record.update(
+        {
+            "benchmark": "bench_attention",
+            "machine": {
+                "cpu": platform.processor() or platform.machine(),
+                "threads": args.threads,
+                "torch": torch.__version__,
+                "python": platform.python_version(),
+            },
+            "model": {
+                "obs_dim": OBS,
+                "act_dim": ACT,
+                "plan_dim": PLAN,
+                "embed_dim": 128,
+                "n_layers": 4,
+                "n_heads": 4,
+                "mode": "separate",
+            },
+        }
+    )
+    runners = {
+        "train": lambda: bench_train(args, batch),
+        "infer": lambda: bench_infer(args, batch),
+        "curves": lambda: bench_curves(args),
+    }
+    for name in sections:
+        # Each section is self-contained (its baseline is measured in the same process), so a
+        # section rerun on its own may replace the previous one in the record.
+        record[name] = runners[name]() | {
+            "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "args": vars(args),
+        }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(record, indent=2))
     print(f"\nwrote {out}")

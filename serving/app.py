@@ -17,6 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 from fastapi import FastAPI
 
+from serving.batching import MicroBatcher
 from serving.dependencies import Runtime
 from serving.episode_service import EpisodeService
 from serving.episode_store import EpisodeState, EpisodeStore, InProcessEpisodeStore
@@ -43,7 +44,24 @@ def _make_store(settings: ServerSettings, metrics: Metrics) -> EpisodeStore:
 
     if settings.store == "memory":
         return InProcessEpisodeStore(settings.max_episodes, settings.episode_ttl_s, on_evict=on_evict)
+    if settings.store == "redis":
+        from serving.redis_store import RedisEpisodeStore  # only a Redis deployment imports redis
+
+        def on_expired(n: int) -> None:  # Redis expires the episodes; the sweep tells how many it trimmed
+            metrics.evictions.labels(reason="expired").inc(n)
+
+        return RedisEpisodeStore(settings.redis_url, settings.max_episodes, settings.episode_ttl_s, prefix=settings.redis_prefix,
+                                 lock_ms=settings.redis_lock_ms, timeout_s=settings.redis_timeout_s, on_expired=on_expired)
     raise ValueError(f"unknown episode store {settings.store!r}")  # pragma: no cover - settings validates it
+
+
+def _make_batchers(settings: ServerSettings, registry: ModelRegistry, executor: ThreadPoolExecutor) -> dict[str, MicroBatcher]:
+    """One micro-batcher per model when batching is on; as many batches in flight as pool threads."""
+    if settings.batch_max_size <= 0:
+        return {}
+    return {name: MicroBatcher(model, executor, settings.batch_max_size, settings.batch_window_ms / 1e3,
+                               max_inflight=settings.worker_threads, max_queued=settings.batch_max_queued)
+            for name, model in registry.models.items()}
 
 
 async def _sweep_forever(store: EpisodeStore, interval_s: float) -> None:
@@ -70,7 +88,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         )
         executor = ThreadPoolExecutor(settings.worker_threads, thread_name_prefix="dtpro-ort")
         store = _make_store(settings, metrics)
-        service = EpisodeService(registry, store, metrics, executor, settings.episode_ttl_s)
+        batchers = _make_batchers(settings, registry, executor)
+        service = EpisodeService(registry, store, metrics, executor, settings.episode_ttl_s, batchers=batchers)
         rt = Runtime(registry, store, service)
         app.state.runtime = rt
         try:
@@ -89,6 +108,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
             for task in rt.background:
                 task.cancel()
             await asyncio.gather(*rt.background, return_exceptions=True)
+            for batcher in batchers.values():
+                batcher.close()
             await store.close()
             executor.shutdown(wait=True, cancel_futures=True)
 

@@ -21,10 +21,12 @@ import json
 import math
 import secrets
 import time
+from collections.abc import Mapping
 from concurrent.futures import Executor
 
 import numpy as np
 
+from serving.batching import BatcherOverloaded, MicroBatcher
 from serving.episode_store import Clock, EpisodeNotFound, EpisodeState, EpisodeStore, StoreFull
 from serving.errors import ApiError, ErrorCode
 from serving.metrics import Metrics
@@ -77,9 +79,11 @@ class EpisodeService:
         executor: Executor,
         ttl_s: float,
         clock: Clock = time.time,  # the store's clock, injectable for tests
+        batchers: Mapping[str, MicroBatcher] | None = None,  # by model name; a model without one runs each step alone
     ) -> None:
         self.registry, self.store, self.metrics, self.executor = registry, store, metrics, executor
         self.ttl_s, self.clock = ttl_s, clock
+        self.batchers = dict(batchers or {})
 
     # ------------------------------------------------------------------------------- lifecycle
     async def create(self, req: CreateEpisodeRequest) -> EpisodeCreated:
@@ -165,9 +169,17 @@ class EpisodeService:
             raise ApiError(ErrorCode.invalid_reward, f"reward {req.reward!r} takes the returns-to-go outside the float32 range the model computes in")
         t = model.clamp_timestep(req.step)
 
-        loop = asyncio.get_running_loop()
         t_model = time.perf_counter()
-        z, action = await loop.run_in_executor(self.executor, model.infer, st.ring, state_norm, rtg_scaled, t)
+        batcher = self.batchers.get(model.name)
+        if batcher is None:
+            z, action = await asyncio.get_running_loop().run_in_executor(self.executor, model.infer, st.ring, state_norm, rtg_scaled, t)
+        else:
+            # batched with the other episodes stepping now; we keep this episode's lock meanwhile
+            try:
+                z, action = await batcher.infer(st.ring, state_norm, rtg_scaled, t)
+            except BatcherOverloaded as exc:  # past capacity: shed with 503 (nothing was changed; retry is safe)
+                raise ApiError(ErrorCode.capacity_exhausted, f"the server is at capacity ({exc}); retry the same step later",
+                               headers={"Retry-After": "1"}) from exc
         self.metrics.model_latency.labels(model=model.name).observe(time.perf_counter() - t_model)
         if not np.isfinite(action).all():
             # finite but extreme inputs can overflow inside the network; the episode stays as it was

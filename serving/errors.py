@@ -38,6 +38,7 @@ class ErrorCode(str, Enum):
     internal_error = "internal_error"  # 500
     capacity_exhausted = "capacity_exhausted"  # 503 + Retry-After
     not_ready = "not_ready"  # 503: models not loaded/warmed yet, or shutting down
+    store_unavailable = "store_unavailable"  # 503 + Retry-After: the shared episode store (Redis) cannot be reached
 
 
 STATUS: dict[ErrorCode, int] = {
@@ -56,6 +57,7 @@ STATUS: dict[ErrorCode, int] = {
     ErrorCode.internal_error: 500,
     ErrorCode.capacity_exhausted: 503,
     ErrorCode.not_ready: 503,
+    ErrorCode.store_unavailable: 503,
 }
 
 
@@ -69,6 +71,15 @@ class ApiError(Exception):
     @property
     def status(self) -> int:
         return STATUS[self.code]
+
+
+class StoreUnavailable(RuntimeError):
+    """The episode store cannot serve this request now (Redis down, timing out, or a lock lease lost).
+
+    Raised by a store, answered as 503 ``store_unavailable`` with Retry-After: nothing was changed,
+    so the client may resend (a step is idempotent). Here, not in the store, so that this module's
+    handlers know it without importing redis.
+    """
 
 
 def error_body(code: ErrorCode | str, message: str) -> dict[str, Any]:
@@ -105,6 +116,12 @@ def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> 
     @app.exception_handler(ApiError)
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
         return respond(exc.code, exc.message, exc.headers)
+
+    @app.exception_handler(StoreUnavailable)
+    async def _store_unavailable(_: Request, exc: StoreUnavailable) -> JSONResponse:
+        # the cause (host, errno) goes to the log, not to the client
+        log.warning("episode store unavailable: %s (cause: %r)", exc, exc.__cause__)
+        return respond(ErrorCode.store_unavailable, str(exc), {"Retry-After": "1"})
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:

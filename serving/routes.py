@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request, Response
 
 from serving.dependencies import Runtime, get_metrics, get_runtime, get_service, require_api_key
 from serving.episode_service import EpisodeService
+from serving.errors import StoreUnavailable
 from serving.metrics import CONTENT_TYPE, Metrics
 from serving.schemas import (
     CreateEpisodeRequest,
@@ -77,5 +79,8 @@ async def readyz(rt: Annotated[Runtime, Depends(get_runtime)]) -> Readiness:
 @probes.get("/metrics", tags=["probes"], summary="Prometheus metrics", response_class=Response)
 async def metrics(request: Request, m: Annotated[Metrics, Depends(get_metrics)]) -> Response:
     rt: Runtime | None = getattr(request.app.state, "runtime", None)
-    m.episodes_live.set(await rt.store.count() if rt is not None else 0)
+    if rt is not None:
+        # keep the last value: scrapes must keep working while the store is down
+        with contextlib.suppress(StoreUnavailable):
+            m.episodes_live.set(await rt.store.count())
     return Response(m.render(), media_type=CONTENT_TYPE)

@@ -35,13 +35,33 @@ class ServerSettings(BaseSettings):
         min(4, os.cpu_count() or 1), ge=1, description="thread pool that runs onnxruntime off the event loop (episodes computed in parallel)"
     )
     warmup_runs: int = Field(3, ge=0, description="dummy policy calls per model before /readyz turns ready")
+    # cross-episode micro-batching (serving/batching.py; measured in docs/serving-performance.md)
+    batch_max_size: int = Field(
+        0, ge=0, description="steps of different episodes run as one onnxruntime call, up to this many (0: each step its own call)"
+    )
+    batch_window_ms: float = Field(
+        0.0, ge=0, le=100, description="with batching: how long a step may wait for others before its batch runs (0: run as soon as a worker is free)"
+    )
+    batch_max_queued: int = Field(
+        1024, ge=1, description="with batching: steps waiting for the model beyond which a step is answered 503 + Retry-After"
+    )
     max_body_bytes: int = Field(65_536, ge=256, description="request bodies larger than this are refused with 413 before parsing")
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="comma-separated API keys; when set, /v1/* needs 'Authorization: Bearer <key>' or 'X-API-Key: <key>'",
     )
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field("info", description="uvicorn log level")
-    store: Literal["memory"] = Field("memory", description="episode store backend ('memory': in-process, one replica)")
+    store: Literal["memory", "redis"] = Field(
+        "memory", description="episode store backend ('memory': in-process, one replica; 'redis': shared by replicas, survives restarts)"
+    )
+    redis_url: str = Field("redis://127.0.0.1:6379/0", description="Redis of store=redis (redis://[:password@]host:port/db; rediss:// for TLS)")
+    redis_prefix: str = Field(
+        "dtpro", min_length=1, description="Redis key prefix: replicas that share episodes use the same one, other deployments another"
+    )
+    redis_lock_ms: int = Field(
+        5000, ge=100, description="lease of an episode's step lock in Redis; a replica killed mid-step delays that episode this long at most"
+    )
+    redis_timeout_s: float = Field(1.0, gt=0, description="Redis connect/read timeout; past it a request answers 503 store_unavailable")
 
     @field_validator("api_keys", mode="before")
     @classmethod

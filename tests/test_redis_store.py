@@ -196,6 +196,28 @@ def test_one_episode_is_serialized_across_replicas_while_others_proceed(prefix):
     asyncio.run(main())
 
 
+def test_save_commits_and_unlocks_in_one_round_trip(prefix):
+    async def main():
+        a, b = _store(prefix, lock_ms=5000), _store(prefix, lock_ms=5000)
+        try:
+            await a.create(_state("x"))
+            async with a.acquire("x") as st:
+                st.next_step = 1
+                await a.save(st)
+                # already unlocked: another replica gets the episode now, not after the 5 s lease
+                t0 = time.monotonic()
+                async with b.acquire("x") as other:
+                    assert other.next_step == 1
+                assert time.monotonic() - t0 < 1.0
+                with pytest.raises(RuntimeError, match="saved already"):
+                    await a.save(st)  # one save per block: the lock is no longer held
+        finally:
+            await a.close()
+            await b.close()
+
+    asyncio.run(main())
+
+
 def test_a_dead_holders_lock_lapses_and_a_late_holder_cannot_write(prefix):
     async def main():
         a, b = _store(prefix, lock_ms=300), _store(prefix, lock_ms=300)

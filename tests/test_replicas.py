@@ -342,3 +342,48 @@ def test_redis_down_answers_503_without_crashing_and_recovers(start_replica, smo
         if own.proc is not None and own.proc.poll() is None:
             own.signal(signal.SIGCONT)
             own.signal(signal.SIGKILL)
+
+
+def _steps_served(url: str) -> float:
+    text = httpx.get(f"{url}/metrics").text
+    return sum(float(ln.rsplit(" ", 1)[1]) for ln in text.splitlines() if ln.startswith("dtpro_steps_total{"))
+
+
+def test_docker_nginx_conf_balances_the_replicas_and_fails_over(pair, smoke_bundle_dir, tmp_path):
+    """docker/nginx.conf, its upstream pointed at the two loopback replicas (last: it kills one)."""
+    nginx = shutil.which("nginx") or shutil.which("nginx", path="/usr/sbin")
+    if nginx is None:
+        pytest.skip("nginx is not installed (apt-get install nginx) to run docker/nginx.conf in front of the replicas")
+    a, b = pair
+    port = _free_port()
+    conf = (ROOT / "docker" / "nginx.conf").read_text()
+    assert "server server:8000" in conf and "listen 8000;" in conf and "pid /tmp/nginx.pid;" in conf
+    conf = (conf.replace("server server:8000", f"server 127.0.0.1:{a.port} max_fails=2 fail_timeout=5s;\n        server 127.0.0.1:{b.port}")
+            .replace("listen 8000;", f"listen 127.0.0.1:{port};").replace("pid /tmp/nginx.pid;", f"pid {tmp_path}/nginx.pid;"))
+    (tmp_path / "nginx.conf").write_text(conf)
+    lb = subprocess.Popen([nginx, "-p", str(tmp_path), "-c", str(tmp_path / "nginx.conf"), "-e", "stderr", "-g", "daemon off;"],
+                          stdout=subprocess.DEVNULL, stderr=(tmp_path / "nginx.log").open("wb"))
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 10
+        while _catch(lambda: httpx.get(f"{url}/readyz", timeout=1)).__class__ is not httpx.Response:
+            assert lb.poll() is None and time.monotonic() < deadline, (tmp_path / "nginx.log").read_text()
+            time.sleep(0.05)
+        ref = reference(smoke_bundle_dir, 7)
+        before = [_steps_served(a.url), _steps_served(b.url)]
+        got = []
+        with httpx.Client(base_url=url) as h:  # one keep-alive connection to nginx; nginx spreads the steps
+            eid = h.post("/v1/episodes", json={}).json()["episode_id"]
+            for t in range(40):
+                got.append(_step(h, eid, _body(ref, t)).json()["action"])
+            served = [_steps_served(a.url) - before[0], _steps_served(b.url) - before[1]]
+            assert min(served) >= 10 and sum(served) == 40, served  # round-robin, no affinity
+            a.kill()  # nginx finds it refusing and resends to b: the client sees nothing
+            for t in range(40, 80):
+                r = _step(h, eid, _body(ref, t))
+                assert r.status_code == 200, r.text
+                got.append(r.json()["action"])
+        np.testing.assert_array_equal(np.asarray(got, np.float32), ref.actions[:80])
+    finally:
+        lb.terminate()
+        lb.wait(timeout=10)

@@ -12,15 +12,14 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
-import sys
 import time
 import venv
 from pathlib import Path
 
 import httpx
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILE = ROOT / "docker" / "serve.Dockerfile"
@@ -47,7 +46,7 @@ def test_the_serving_install_has_no_torch_and_serves_a_bundle(tmp_path: Path, sm
     text = DOCKERFILE.read_text()
     assert 'pip install --no-cache-dir ".[serve]"' in text  # what is replayed here
     srcs = _build_stage_sources()
-    assert {"pyproject.toml", "README.md", "serving/", "training/"} <= set(srcs)
+    assert sorted(srcs) == ["README.md", "pyproject.toml", "serving/", "training/"]  # package sources only
 
     # the build context as the Dockerfile sees it: only what it copies (never the dev venv or caches)
     src = tmp_path / "src"
@@ -110,9 +109,8 @@ def test_the_serving_install_has_no_torch_and_serves_a_bundle(tmp_path: Path, sm
         except subprocess.TimeoutExpired:
             proc.kill()
         log.close()
-    assert proc.returncode == 0, (tmp_path / "serve.log").read_text()[-3000:]  # a clean SIGTERM shutdown
+    # a clean shutdown on SIGTERM: uvicorn finishes, then re-raises the signal it caught (hence -15)
+    log_text = (tmp_path / "serve.log").read_text()
+    assert proc.returncode in (0, -signal.SIGTERM), log_text[-3000:]
+    assert "Traceback" not in log_text, log_text[-3000:]
 
-
-@pytest.mark.skipif(sys.version_info < (3, 11), reason="the image's Python is 3.11")
-def test_the_build_stage_copies_only_package_sources():
-    assert set(_build_stage_sources()) == {"pyproject.toml", "./", "README.md", "serving/", "training/"} - {"./"}

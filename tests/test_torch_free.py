@@ -29,6 +29,7 @@ def test_torch_free_modules_import_without_torch():
         "serving.metrics",
         "serving.middleware",
         "serving.model_registry",
+        "serving.redis_store",
         "serving.routes",
         "serving.schemas",
         "serving.server",

@@ -293,6 +293,56 @@ def _add_serving(sub: argparse._SubParsersAction) -> None:
     dr.set_defaults(func=_cmd_drive)
 
 
+# ------------------------------------------------------------------------------------- loadtest
+def _add_loadtest(sub: argparse._SubParsersAction) -> None:
+    def numbers(kind: type) -> object:
+        def parse(text: str) -> list:
+            try:
+                vals = [kind(x) for x in text.split(",") if x.strip()]
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+            if not vals or any(v <= 0 for v in vals):
+                raise argparse.ArgumentTypeError(f"expected positive numbers, got {text!r}")
+            return vals
+
+        return parse
+
+    def run(args: argparse.Namespace) -> int:
+        from serving.loadtest import run_cli  # httpx, numpy, gymnasium only when the command runs
+
+        return run_cli(args)
+
+    lt = sub.add_parser(
+        "loadtest",
+        help="load-test a policy server: closed loop (N env episodes) or open loop (constant request rate)",
+        formatter_class=_Formatter,
+        description="closed: N concurrent episodes, each a real gymnasium env stepping through the HTTP API.\n"
+        "open: a constant arrival rate of step requests over --slots episodes, latency measured from each\n"
+        "request's intended send time (no coordinated omission). Warm-up excluded; p50/p90/p99/p99.9/max,\n"
+        "achieved vs offered rate, errors, and the CPU the load generator itself used. Exit 1 on any error.",
+    )
+    lt.add_argument("--mode", choices=("closed", "open"), default="closed", help="closed loop or open loop")
+    lt.add_argument("--url", default=None, help="base URL of a running server")
+    lt.add_argument("--spawn-server", action="store_true", help="start our server in a subprocess on a free loopback port")
+    lt.add_argument("--models-dir", default=None, help="with --spawn-server: its models folder (default: the server's default)")
+    lt.add_argument("--server-setting", action="append", default=[], metavar="KEY=VALUE",
+                    help="with --spawn-server: a server setting, e.g. batch_max_size=64 (repeatable)")
+    lt.add_argument("--model", default=None, help="model name (default: the server's default model)")
+    lt.add_argument("--concurrency", type=numbers(int), default=[1, 4, 16, 64], help="closed loop: episodes, comma-separated sweep")
+    lt.add_argument("--rate", type=numbers(float), default=[250.0, 500.0, 1000.0], help="open loop: requests/s, comma-separated sweep")
+    lt.add_argument("--slots", type=int, default=256, help="open loop: episodes the requests go round-robin over")
+    lt.add_argument("--duration", type=float, default=10.0, help="measured seconds per point")
+    lt.add_argument("--warmup", type=float, default=2.0, help="seconds excluded before each measurement")
+    lt.add_argument("--client", choices=("lean", "httpx"), default="lean", help="HTTP client of the generator")
+    lt.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in seconds")
+    lt.add_argument("--seed", type=int, default=0, help="env reset seeds start here")
+    lt.add_argument("--api-key", default=None, help="API key (default: env DTPRO_API_KEY)")
+    lt.add_argument("--label", default="server", help="name of this server in the JSON and the plot")
+    lt.add_argument("--json-out", default=None, help="write every run's record to this JSON file")
+    lt.add_argument("--plot", default=None, help="draw latency percentiles and throughput against load to this PNG")
+    lt.set_defaults(func=run)
+
+
 # --------------------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -306,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_training(sub)
     _add_export(sub)
     _add_serving(sub)
+    _add_loadtest(sub)
     return parser
 
 

@@ -68,19 +68,20 @@ class CausalSelfAttention(nn.Module):
         return x.view(b, n, self.n_heads, self.head_dim).transpose(1, 2)  # (B, H, n, hd)
 
     def forward(
-        self, x: torch.Tensor, allowed: torch.Tensor, query_index: int | None = None
+        self, x: torch.Tensor, allowed: torch.Tensor, queries: slice | None = None
     ) -> torch.Tensor:
         """x (B, L, E), allowed (B, 1, L, L) bool -> (B, Lq, E).
 
-        ``query_index`` (a Python int, static for export) computes only that one query position;
-        causality means its keys/values are positions 0..query_index, so the rest is not computed.
+        ``queries`` (a static Python slice, fine under export) computes only those query
+        positions: ``slice(i, i + 1)`` for one position, whose keys/values are then just positions
+        0..i by causality; a strided slice (every step's read token) keeps all keys/values.
         """
         q, k, v = self.qkv(x).split(x.size(-1), dim=-1)
-        if query_index is not None:
-            q = q[:, query_index : query_index + 1]
-            k = k[:, : query_index + 1]
-            v = v[:, : query_index + 1]
-            allowed = allowed[:, :, query_index : query_index + 1, : query_index + 1]
+        if queries is not None:
+            q = q[:, queries]
+            if queries.step in (None, 1) and queries.stop is not None:
+                k, v = k[:, : queries.stop], v[:, : queries.stop]
+            allowed = allowed[:, :, queries, : k.shape[1]]
         q, k, v = self._heads(q), self._heads(k), self._heads(v)
         if self.attn_impl == "sdpa":
             y = F.scaled_dot_product_attention(
@@ -122,12 +123,12 @@ class Block(nn.Module):
         self.mlp = MLP(embed_dim, dropout, activation)
 
     def forward(
-        self, x: torch.Tensor, allowed: torch.Tensor, query_index: int | None = None
+        self, x: torch.Tensor, allowed: torch.Tensor, queries: slice | None = None
     ) -> torch.Tensor:
-        # With query_index only that position is carried through the residual stream; its
+        # With ``queries`` only those positions are carried through the residual stream; their
         # keys/values still come from the (layer-normed) full prefix.
-        resid = x if query_index is None else x[:, query_index : query_index + 1]
-        x = resid + self.attn(self.ln_1(x), allowed, query_index)
+        resid = x if queries is None else x[:, queries]
+        x = resid + self.attn(self.ln_1(x), allowed, queries)
         return x + self.mlp(self.ln_2(x))
 
 
@@ -277,13 +278,17 @@ class DecisionTransformer(nn.Module):
         timesteps: torch.Tensor,
         attention_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """-> action_preds (B, K, act_dim); see the class docstring for shapes."""
-        b, k = states.shape[0], states.shape[1]
+        """-> action_preds (B, K, act_dim); see the class docstring for shapes.
+
+        The final block computes only the K read positions (each step's z token, or S token when
+        fused/off): the outputs at the other tokens feed nothing, so skipping them changes no
+        number and saves most of the last layer's work (benchmarks/bench_policy_throughput.py).
+        """
         x, allowed = self._embed(rtg, states, plans, actions, timesteps, attention_mask)
-        for block in self.blocks:
+        for block in self.blocks[:-1]:
             x = block(x, allowed)
-        x = self.ln_f(x).reshape(b, k, self.tokens_per_step, -1)[:, :, self.action_read_offset]
-        return torch.tanh(self.action_head(x))
+        x = self.blocks[-1](x, allowed, queries=slice(self.action_read_offset, None, self.tokens_per_step))
+        return torch.tanh(self.action_head(self.ln_f(x)))  # (B, K, act_dim)
 
     @torch.no_grad()
     def predict_last_action(
@@ -308,7 +313,7 @@ class DecisionTransformer(nn.Module):
         for block in self.blocks[:-1]:
             x = block(x, allowed)
         read = x.shape[1] - self.tokens_per_step + self.action_read_offset
-        x = self.blocks[-1](x, allowed, query_index=read)  # (B, 1, E)
+        x = self.blocks[-1](x, allowed, queries=slice(read, read + 1))  # (B, 1, E)
         return torch.tanh(self.action_head(self.ln_f(x[:, 0])))
 
     # -- training helpers ---------------------------------------------------------------------

@@ -1,0 +1,577 @@
+"""Load test, side by side in one run: a naive baseline server, ours unbatched, ours micro-batched.
+
+Every server runs in its own subprocess on loopback; the load generator (:mod:`serving.loadtest`)
+runs in this process on the same machine.
+
+1. **model-only floor** — in this process, the bundle's plan encoder + policy through onnxruntime
+   at batch B = each concurrency (full K-step windows), no HTTP: the most steps/s the model allows.
+   Measured at the start and again at the end; the better of the two is kept (a ceiling for us).
+2. **naive baseline** (written below, :func:`naive_app`): the design a user writes first — FastAPI,
+   torch eager (:class:`training.torch_actor.TorchActor`), the episode's *full* history kept in
+   Python lists and the window rebuilt from it on every request, computed inside the ``async``
+   handler so one request runs at a time.
+3. **ours, unbatched** — ``serving.app`` with ``batch_max_size=0`` (each step its own onnxruntime call).
+4. **ours, batched** — ``serving.app`` with cross-episode micro-batching (``serving/batching.py``).
+
+Each server gets the closed loop at 1, 4, 16, 64 concurrent episodes (real gymnasium envs, as
+simulations step them) and an open-loop sweep of request rates (latency from the intended send time);
+one more open-loop point past capacity with a small queue bound shows the server shedding with 503s.
+Results: ``benchmarks/results/loadtest.json`` and ``benchmarks/results/loadtest.png``.
+
+    .venv/bin/python benchmarks/bench_loadtest.py                         # exported_models/ default bundle
+    .venv/bin/python benchmarks/bench_loadtest.py --make-bundle /tmp/bench-models   # no bundle yet: a
+        # Table-4-size DT-Pro (embed 128, 4 layers, K=20) trained for a few steps (needs torch)
+    .venv/bin/python benchmarks/bench_loadtest.py --profile               # also: per-stage costs of one step
+        # in process, and a py-spy sampling profile of the server under load (py-spy if installed)
+    .venv/bin/python benchmarks/bench_loadtest.py --quick                 # a short smoke run of everything
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime as _dt
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from serving import loadtest as lt  # noqa: E402
+from serving.bundle import read_manifest  # noqa: E402
+
+DEFAULT_OUT = ROOT / "benchmarks" / "results"
+
+
+# ============================================================================ the naive baseline
+class NaiveStepIn(BaseModel):  # module level: FastAPI resolves the (string) annotation here
+    observation: list[float]
+    reward: float = 0.0
+    step: int
+
+
+def _torch_models(bundle_dir: Path, run_dir: Path | None) -> tuple[Any, Any, str]:
+    """The bundle's torch policy (+ plan encoder): trained weights from the run if found, else the
+    same architecture freshly initialised (the timing is the same; the actions are not)."""
+    import torch
+
+    from training.config import TrainConfig
+    from training.trainer import build_plan_coder, build_policy
+
+    m = read_manifest(bundle_dir)
+    run_dir = run_dir or (Path(m.training_config["run_dir"]) if m.training_config.get("run_dir") else None)
+    if run_dir is not None and (run_dir / "stage2.pt").is_file():
+        cfg = TrainConfig.load(run_dir / "config.json")
+        source = f"trained weights from {run_dir}"
+    else:
+        cfg = TrainConfig.from_dict(m.training_config)
+        run_dir, source = None, "random weights (no run dir found), same architecture"
+    policy = build_policy(cfg, m.obs_dim, m.act_dim)
+    encoder = None
+    if run_dir is not None:
+        policy.load_state_dict(torch.load(run_dir / "stage2.pt", weights_only=False)["model"])
+    if cfg.method == "dtpro":
+        coder = build_plan_coder(cfg, m.obs_dim)
+        if run_dir is not None:
+            coder.load_state_dict(torch.load(run_dir / "stage1.pt", weights_only=False)["model"])
+        encoder = coder.encoder
+    return policy, encoder, source
+
+
+def naive_app(bundle_dir: Path, run_dir: Path | None) -> Any:
+    """What a user writes first: FastAPI + torch eager, full history per episode, one request at a time."""
+    import uuid
+
+    from fastapi import FastAPI, HTTPException
+
+    from training.torch_actor import TorchActor
+
+    m = read_manifest(bundle_dir)
+    policy, encoder, source = _torch_models(bundle_dir, run_dir)
+    actor = TorchActor(policy, encoder)
+    mean, std = np.asarray(m.state_mean, np.float32), np.asarray(m.state_std, np.float32)
+    low, high = np.asarray(m.action_low, np.float32), np.asarray(m.action_high, np.float32)
+    k = m.context_length
+    episodes: dict[str, dict[str, Any]] = {}
+    app = FastAPI(title="naive baseline")
+
+    @app.get("/readyz")
+    async def readyz() -> dict:
+        return {"status": "ready", "weights": source}
+
+    @app.get("/v1/models")
+    async def models() -> dict:
+        return {"default_model": m.name, "models": [{"name": m.name, "env_id": m.env_id, "max_episode_steps": m.max_episode_steps}]}
+
+    @app.post("/v1/episodes", status_code=201)
+    async def create(body: dict | None = None) -> dict:
+        eid = uuid.uuid4().hex
+        episodes[eid] = {"obs": [], "rtg": [], "plans": [], "actions": [], "rtg_now": m.default_target_return}
+        return {"episode_id": eid}
+
+    @app.delete("/v1/episodes/{eid}")
+    async def end(eid: str) -> dict:
+        ep = episodes.pop(eid, None)
+        if ep is None:
+            raise HTTPException(404, "no such episode")
+        return {"episode_id": eid, "steps": len(ep["obs"])}
+
+    @app.post("/v1/episodes/{eid}/step")
+    async def step(eid: str, body: NaiveStepIn) -> dict:
+        ep = episodes.get(eid)
+        if ep is None:
+            raise HTTPException(404, "no such episode")
+        if body.step != len(ep["obs"]):
+            raise HTTPException(409, "out of order")
+        rtg = ep["rtg_now"] - (body.reward * m.reward_scale if body.step else 0.0)
+        ep["obs"].append(body.observation)
+        ep["rtg"].append(rtg)
+        # the whole history, normalised and windowed again on every request
+        states = (np.asarray(ep["obs"], np.float32) - mean) / std
+        rtgs = (np.asarray(ep["rtg"], np.float64) / m.rtg_scale).astype(np.float32)
+        z = actor.plan(states[-1:], rtgs[-1:, None]) if m.plan_dim else np.zeros((1, 1), np.float32)
+        ep["plans"].append(z[0])
+        ep["actions"].append(np.zeros(m.act_dim, np.float32))
+        t_len = len(ep["obs"])
+        n = min(t_len, k)
+        lo = k - n
+        w = {"rtg": np.zeros((1, k, 1), np.float32), "states": np.zeros((1, k, m.obs_dim), np.float32),
+             "plans": np.zeros((1, k, max(m.plan_dim, 1)), np.float32), "actions": np.zeros((1, k, m.act_dim), np.float32),
+             "timesteps": np.zeros((1, k), np.int64), "attention_mask": np.zeros((1, k), np.float32)}
+        w["rtg"][0, lo:, 0] = rtgs[-n:]
+        w["states"][0, lo:] = states[-n:]
+        w["plans"][0, lo:] = np.asarray(ep["plans"], np.float32)[-n:]
+        w["actions"][0, lo:] = np.asarray(ep["actions"], np.float32)[-n:]
+        w["timesteps"][0, lo:] = np.minimum(np.arange(t_len - n, t_len), m.max_timestep - 1)
+        w["attention_mask"][0, lo:] = 1.0
+        action = np.clip(actor.act(**w)[0], low, high).astype(np.float32)
+        ep["actions"][-1] = action
+        ep["rtg_now"] = rtg
+        return {"action": action.tolist(), "step": body.step, "returns_to_go": rtg}
+
+    return app
+
+
+def naive_main(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    app = naive_app(Path(args.bundle), Path(args.run_dir) if args.run_dir else None)
+    uvicorn.run(app, host="127.0.0.1", port=args.port, log_level="warning", access_log=False)
+    return 0
+
+
+# ============================================================================ model-only floor
+def _windows(model: Any, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """B realistic full windows (every slot filled, as mid-episode)."""
+    from serving.batching import _Buffers, fill_row
+
+    m = model.manifest
+    rng = np.random.default_rng(seed)
+    bufs = _Buffers(batch, m.context_length, m.obs_dim, m.act_dim, model.plan_width)
+    for r in range(batch):
+        ring = model.new_ring()
+        for t in range(m.context_length + 3):
+            ring.push(float(rng.normal()), rng.normal(size=m.obs_dim).astype(np.float32),
+                      rng.normal(size=model.plan_width).astype(np.float32), t)
+            ring.set_last_action(rng.uniform(-1, 1, m.act_dim).astype(np.float32))
+        fill_row(bufs, r, ring, float(rng.normal()), rng.normal(size=m.obs_dim).astype(np.float32), 30)
+    return {"bufs": bufs}
+
+
+def model_floor(bundle_dir: Path, batches: list[int], threads: list[int], seconds: float) -> dict[str, Any]:
+    """Steps/s of plan + act at batch B in this process, for each intra-op thread count."""
+    from serving.model_registry import LoadedModel
+
+    out: dict[str, Any] = {}
+    for th in threads:
+        model = LoadedModel.load(bundle_dir, intra_op_threads=th)
+        b = model.bundle
+        per: dict[str, Any] = {}
+        for bsz in batches:
+            bufs = _windows(model, bsz)["bufs"]
+
+            def call(n: int = bsz, bufs: Any = bufs, b: Any = b, model: Any = model) -> None:
+                if model.manifest.plan_dim:
+                    bufs.plans[:n, -1] = b.plan(bufs.s_now[:n], bufs.r_now[:n])
+                b.act(bufs.rtg[:n], bufs.states[:n], bufs.plans[:n], bufs.actions[:n], bufs.timesteps[:n], bufs.mask[:n])
+
+            for _ in range(3):
+                call()
+            times = []
+            t_end = time.perf_counter() + seconds
+            while time.perf_counter() < t_end or len(times) < 5:
+                t0 = time.perf_counter()
+                call()
+                times.append(time.perf_counter() - t0)
+            a = np.asarray(times)
+            # throughput from the median call: robust to the other processes of a shared machine
+            per[str(bsz)] = {"steps_per_s": bsz / float(np.median(a)), "call_p50_ms": 1e3 * float(np.median(a)),
+                             "call_p99_ms": 1e3 * float(np.percentile(a, 99)), "calls": int(a.size)}
+        out[f"intra_op_threads={th}"] = per
+    return out
+
+
+def best_floor(*floors: dict[str, Any]) -> dict[int, float]:
+    best: dict[int, float] = {}
+    for f in floors:
+        for per in f.values():
+            for bsz, rec in per.items():
+                best[int(bsz)] = max(best.get(int(bsz), 0.0), rec["steps_per_s"])
+    return best
+
+
+# ============================================================================ per-stage profile
+def profile_stages(bundle_dir: Path, reps: int = 2000) -> dict[str, float]:
+    """Mean µs of each piece of one step, in process (no network), as the server runs them."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from serving.episode_service import _check_observation, request_hash
+    from serving.episode_store import EpisodeState, InProcessEpisodeStore
+    from serving.metrics import Metrics
+    from serving.model_registry import LoadedModel
+    from serving.schemas import StepRequest, StepResponse
+
+    model = LoadedModel.load(bundle_dir, intra_op_threads=1)
+    m = model.manifest
+    ring = model.new_ring()
+    rng = np.random.default_rng(0)
+    for t in range(m.context_length):
+        ring.push(0.4, rng.normal(size=m.obs_dim).astype(np.float32), rng.normal(size=model.plan_width).astype(np.float32), t)
+    obs = rng.normal(size=m.obs_dim).tolist()
+    body = json.dumps({"observation": obs, "reward": 0.1, "step": 5}).encode()
+    req = StepRequest.model_validate_json(body)
+    state = model.bundle.normalize_states(np.asarray(obs, np.float32))
+    rtg = np.float32(0.4)
+    z = np.zeros(model.plan_width, np.float32)
+    metrics = Metrics()
+
+    def timed(fn: Any, n: int = reps) -> float:
+        for _ in range(min(50, n)):
+            fn()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return 1e6 * (time.perf_counter() - t0) / n
+
+    out: dict[str, float] = {}
+    out["json+pydantic: parse and validate the body"] = timed(lambda: StepRequest.model_validate_json(body))
+    out["request_hash (idempotency digest)"] = timed(lambda: request_hash(req))
+    out["validate observation + normalise"] = timed(lambda: _check_observation(model, req.observation))
+    store = InProcessEpisodeStore(16, 600.0)
+    st = EpisodeState("e", model.name, 1.0, 1.0, ring, time.time(), time.time())
+    asyncio.run(store.create(st))
+
+    async def store_round() -> None:
+        async with store.acquire("e") as s:
+            await store.save(s)
+
+    async def many_store(n: int) -> float:
+        for _ in range(50):
+            await store_round()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            await store_round()
+        return 1e6 * (time.perf_counter() - t0) / n
+
+    out["store: acquire (lock) + save"] = asyncio.run(many_store(reps))
+    out["window_with (numpy window from the ring)"] = timed(lambda: ring.window_with(0.4, state, z, 7))
+    out["onnxruntime: plan encoder, batch 1"] = timed(lambda: model.bundle.plan(state[None], np.full((1, 1), rtg, np.float32)), 500)
+    w = ring.window_with(0.4, state, z, 7)
+    out["onnxruntime: policy, batch 1"] = timed(lambda: model.bundle.act(**w), 300)
+    out["model.infer total (plan + window + policy + clip)"] = timed(lambda: model.infer(ring, state, rtg, 7), 300)
+    ex = ThreadPoolExecutor(1)
+
+    async def hops(n: int) -> float:
+        loop = asyncio.get_running_loop()
+        for _ in range(50):
+            await loop.run_in_executor(ex, int)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            await loop.run_in_executor(ex, int)
+        return 1e6 * (time.perf_counter() - t0) / n
+
+    out["thread-pool hop (run_in_executor round trip)"] = asyncio.run(hops(reps))
+    ex.shutdown()
+    action = np.zeros(m.act_dim, np.float32)
+
+    def respond() -> bytes:
+        resp = StepResponse(action=[float(a) for a in action], step=5, returns_to_go=1.0)
+        resp.model_dump()
+        return json.dumps(StepResponse.model_validate(resp.model_dump()).model_dump()).encode()
+
+    out["response: build, dump, FastAPI-style revalidate, JSON"] = timed(respond)
+
+    def metrics_round() -> None:
+        metrics.step_latency.labels(model=model.name).observe(0.001)
+        metrics.model_latency.labels(model=model.name).observe(0.001)
+        metrics.steps.labels(model=model.name).inc()
+
+    out["prometheus metrics (2 observes, 1 inc)"] = timed(metrics_round)
+    return out
+
+
+def _category(frame: str) -> str:
+    f = frame.lower()
+    rules = (("onnxruntime", "onnxruntime (model)"), ("batching.py", "batching (rows, scatter)"),
+             ("episode_store.py", "episode store + window"), ("episode_service.py", "episode service (checks, hash, commit)"),
+             ("pydantic", "pydantic (validation, serialization)"), ("prometheus", "prometheus metrics"),
+             ("fastapi", "fastapi (routing, deps, encode)"), ("starlette", "starlette"),
+             ("middleware.py", "body-limit middleware"), ("httptools", "uvicorn http parsing"), ("uvicorn", "uvicorn"),
+             ("json", "json"), ("numpy", "numpy"), ("asyncio", "asyncio / event loop"), ("uvloop", "asyncio / event loop"),
+             ("concurrent", "thread pool"), ("threading", "thread pool"))
+    for key, cat in rules:
+        if key in f:
+            return cat
+    return "other"
+
+
+def pyspy_profile(pid: int, seconds: float, out_raw: Path) -> dict[str, Any] | None:
+    """Sample the server for ``seconds`` (py-spy, raw collapsed stacks) and sum the samples by the
+    innermost project/library frame category, separately for the event-loop thread and the rest."""
+    exe = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
+    if not Path(exe).exists():
+        return None
+    # --native: the C frames (uvloop, httptools, onnxruntime kernels) show where native time goes
+    cmd = [exe, "record", "--pid", str(pid), "--duration", str(int(seconds)), "--rate", "250", "--format", "raw",
+           "--threads", "--native", "--nonblocking", "--output", str(out_raw)]
+    if subprocess.run(cmd, capture_output=True, timeout=seconds + 60).returncode != 0 or not out_raw.exists():
+        return None
+    by_thread: dict[str, Counter[str]] = {"event loop": Counter(), "worker threads": Counter()}
+    total = 0
+    for line in out_raw.read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack:
+            continue
+        n = int(count)
+        frames = stack.split(";")
+        thread = "worker threads" if any("_worker" in fr and "thread.py" in fr for fr in frames) else "event loop"
+        # the innermost frame we can name decides the category
+        cat = "other"
+        for fr in reversed(frames):
+            c = _category(fr)
+            if c != "other":
+                cat = c
+                break
+        by_thread[thread][cat] += n
+        total += n
+    return {"samples": total, "rate_hz": 250, "seconds": seconds,
+            "share_by_thread": {t: {k: v / max(total, 1) for k, v in c.most_common()} for t, c in by_thread.items()}}
+
+
+# ============================================================================ the side-by-side run
+def _env_pool(env_id: str, n: int) -> list[Any]:
+    from serving.driver import make_env
+
+    return [make_env(env_id) for _ in range(n)]
+
+
+def run_server_sweep(label: str, server: lt.SpawnedServer, env_pool: list[Any], trajs: list, concurrencies: list[int],
+                     rates: list[float], duration: float, warmup: float, slots: int, stop_past_capacity: bool = True,
+                     profile_dir: Path | None = None) -> tuple[list[dict], dict]:
+    runs: list[dict] = []
+    prof: dict[str, Any] = {}
+    with server as srv:
+        for c in concurrencies:
+            r = lt.run_sync(lt.closed_loop(srv.url, c, duration, warmup, envs=env_pool, server_pid=srv.pid))
+            runs.append({"label": label, **r.to_dict()})
+            print(lt.format_run(runs[-1]), flush=True)
+        for rate in rates:
+            r = lt.run_sync(lt.open_loop(srv.url, rate, duration, warmup, trajs, slots=slots, server_pid=srv.pid))
+            runs.append({"label": label, **r.to_dict()})
+            print(lt.format_run(runs[-1]), flush=True)
+            if stop_past_capacity and (r.achieved_rate < 0.8 * rate or r.latency.get("p99_ms", 0) > 2000):
+                print(f"{label}: past capacity at {rate:.0f}/s; higher rates skipped", flush=True)
+                break
+        if profile_dir is not None:
+            for c in (1, max(concurrencies)):
+                raw = profile_dir / f"pyspy-{label}-c{c}.txt"
+                async def load(c: int = c) -> None:
+                    await lt.closed_loop(srv.url, c, 6.0, 1.0, envs=env_pool, server_pid=srv.pid)
+
+                import threading
+
+                th = threading.Thread(target=lambda: lt.run_sync(load()))
+                th.start()
+                time.sleep(1.5)
+                prof[f"c={c}"] = pyspy_profile(srv.pid, 4, raw)  # type: ignore[arg-type]
+                th.join()
+    return runs, prof
+
+
+def evaluate_targets(runs: list[dict], floor: dict[int, float], ours: str, naive: str) -> dict[str, Any]:
+    def get(label: str, c: int) -> dict | None:
+        return next((r for r in runs if r["label"] == label and r["mode"] == "closed" and r["concurrency"] == c), None)
+
+    o1, o64, n64 = get(ours, 1), get(ours, 64), get(naive, 64)
+    t: dict[str, Any] = {}
+    if o1:
+        t["1 episode p99 <= 5 ms"] = {"value_ms": o1["latency"]["p99_ms"], "met": o1["latency"]["p99_ms"] <= 5.0}
+    if o64:
+        t["64 episodes >= 1000 steps/s"] = {"value": o64["achieved_rate"], "met": o64["achieved_rate"] >= 1000}
+        t["64 episodes p99 <= 100 ms"] = {"value_ms": o64["latency"]["p99_ms"], "met": o64["latency"]["p99_ms"] <= 100}
+        t["64 episodes 0 errors"] = {"value": o64["error_count"], "met": o64["error_count"] == 0}
+        if n64:
+            ratio = o64["achieved_rate"] / max(n64["achieved_rate"], 1e-9)
+            t["64 episodes >= 3x naive"] = {"value": ratio, "met": ratio >= 3}
+        if 64 in floor:
+            share = o64["achieved_rate"] / floor[64]
+            t["64 episodes >= 80% of model floor"] = {"value": share, "floor_steps_per_s": floor[64], "met": share >= 0.8}
+    return t
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--models-dir", default=str(ROOT / "exported_models"), help="bundles folder (default: exported_models/)")
+    p.add_argument("--model", default=None, help="model (bundle folder) name; default: the first bundle")
+    p.add_argument("--make-bundle", default=None, metavar="DIR", help="first build a Table-4-size bundle into DIR and use it")
+    p.add_argument("--run-dir", default=None, help="training run of the bundle (torch weights for the naive baseline)")
+    p.add_argument("--concurrency", default="1,4,16,64")
+    p.add_argument("--rates", default="100,250,500,1000,1500,2000", help="open-loop sweep (requests/s)")
+    p.add_argument("--slots", type=int, default=256, help="open loop: episodes the requests go round-robin over")
+    p.add_argument("--duration", type=float, default=8.0, help="measured seconds per point")
+    p.add_argument("--warmup", type=float, default=2.0, help="excluded seconds before each point")
+    p.add_argument("--variants", default="naive,unbatched,batched", help="which servers to run")
+    p.add_argument("--batch-setting", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra DTPRO_* setting of the batched server, e.g. batch_window_ms=1 (repeatable)")
+    p.add_argument("--unbatched-setting", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--profile", action="store_true", help="also the per-stage costs and py-spy profiles of our servers")
+    p.add_argument("--quick", action="store_true", help="short smoke run: 1.5 s points, fewer rates")
+    p.add_argument("--out", default=str(DEFAULT_OUT / "loadtest.json"))
+    p.add_argument("--plot", default=str(DEFAULT_OUT / "loadtest.png"))
+    # internal: the naive baseline server process
+    p.add_argument("--naive-server", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--bundle", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.naive_server:
+        return naive_main(args)
+
+    if args.quick:
+        args.duration, args.warmup, args.rates = 1.5, 0.5, "100,400"
+    models_dir = Path(args.models_dir)
+    if args.make_bundle:
+        from bench_server_step import make_bundle  # type: ignore[import-not-found]
+
+        models_dir = make_bundle(Path(args.make_bundle))
+    folders = sorted(p.parent for p in models_dir.glob("*/manifest.json"))
+    if not folders:
+        raise SystemExit(f"no bundle in {models_dir}; use --make-bundle DIR")
+    bundle = next((f for f in folders if f.name == args.model), None) if args.model else folders[0]
+    if bundle is None:
+        raise SystemExit(f"no bundle {args.model!r} in {models_dir}")
+    manifest = read_manifest(bundle)
+    concurrencies = [int(x) for x in args.concurrency.split(",")]
+    rates = [float(x) for x in args.rates.split(",")]
+    out_json, out_png = Path(args.out), Path(args.plot)
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    load_start = os.getloadavg()[0]
+
+    print(f"bundle {bundle} ({manifest.method}, K={manifest.context_length}, embed "
+          f"{manifest.training_config.get('embed_dim')}, {manifest.training_config.get('n_layers')} layers)", flush=True)
+    floor_secs = 0.5 if args.quick else 2.0
+    floor_start = model_floor(bundle, concurrencies, [1, 2], floor_secs)
+    print("model floor (start):", {k: {b: round(v["steps_per_s"]) for b, v in per.items()} for k, per in floor_start.items()}, flush=True)
+    stages = profile_stages(bundle, 300 if args.quick else 2000) if args.profile else None
+    if stages:
+        for k, v in stages.items():
+            print(f"  {v:9.1f} µs  {k}", flush=True)
+
+    env_pool = _env_pool(manifest.env_id, max(concurrencies))
+    from serving.driver import make_env
+
+    trajs = lt.record_trajectories(lambda: make_env(manifest.env_id), 8, manifest.max_episode_steps)
+    common = {"DTPRO_MODELS_DIR": str(models_dir.resolve()), "DTPRO_DEFAULT_MODEL": bundle.name}
+
+    def settings(pairs: list[str]) -> dict[str, str]:
+        return {"DTPRO_" + k.upper(): v for k, _, v in (s.partition("=") for s in pairs)}
+
+    variants = {
+        "naive": lambda: _naive_server(bundle, args.run_dir),
+        "unbatched": lambda: lt.SpawnedServer({**common, "DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)}),
+        "batched": lambda: lt.SpawnedServer({**common, "DTPRO_BATCH_MAX_SIZE": "64", **settings(args.batch_setting)}),
+    }
+    labels = {"naive": "naive baseline", "unbatched": "ours, unbatched", "batched": "ours, batched"}
+    runs: list[dict] = []
+    profiles: dict[str, Any] = {}
+    prof_dir = out_json.parent / "profiles" if args.profile else None
+    if prof_dir:
+        prof_dir.mkdir(parents=True, exist_ok=True)
+    for v in args.variants.split(","):
+        r, prof = run_server_sweep(labels[v], variants[v](), env_pool, trajs, concurrencies, rates, args.duration, args.warmup,
+                                   args.slots, profile_dir=prof_dir if v != "naive" else None)
+        runs += r
+        if prof:
+            profiles[labels[v]] = prof
+
+    # past capacity: open loop at 2x the batched server's closed-loop best, with a small queue bound → 503s, not resets
+    overload: dict[str, Any] | None = None
+    if "batched" in args.variants:
+        best = max((r["achieved_rate"] for r in runs if r["label"] == labels["batched"] and r["mode"] == "closed"), default=500.0)
+        rate = 2.0 * best
+        with lt.SpawnedServer({**common, "DTPRO_BATCH_MAX_SIZE": "64", "DTPRO_BATCH_MAX_QUEUED": "64", **settings(args.batch_setting)}) as srv:
+            r = lt.run_sync(lt.open_loop(srv.url, rate, args.duration, args.warmup, trajs, slots=args.slots, server_pid=srv.pid))
+        overload = {"label": "ours, batched, queue bound 64, 2x capacity", **r.to_dict()}
+        print(lt.format_run(overload), flush=True)
+
+    floor_end = model_floor(bundle, concurrencies, [1, 2], floor_secs)
+    print("model floor (end):", {k: {b: round(v["steps_per_s"]) for b, v in per.items()} for k, per in floor_end.items()}, flush=True)
+    floor = best_floor(floor_start, floor_end)
+    targets = evaluate_targets(runs, floor, labels["batched"], labels["naive"])
+    client_cpu = {f"{r['label']} {r['mode']} {r['concurrency'] if r['mode'] == 'closed' else r['offered_rate']}":
+                  {"client_share_of_machine": r["cpu"].get("client_share_of_machine"),
+                   "client_cpu_us_per_step": r["cpu"].get("client_cpu_us_per_step"),
+                   "server_share_of_machine": r["cpu"].get("server_share_of_machine")} for r in runs}
+    tc = manifest.training_config
+    rec = {
+        "benchmark": "loadtest",
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+                    "loadavg_1m_start": load_start, "loadavg_1m_end": os.getloadavg()[0]},
+        "model": {"name": bundle.name, "method": manifest.method, "context_length": manifest.context_length,
+                  "embed_dim": tc.get("embed_dim"), "n_layers": tc.get("n_layers"), "plan_dim": manifest.plan_dim},
+        "setup": {"client": "serving.loadtest lean HTTP/1.1 client, one keep-alive connection per episode, uvloop, this process",
+                  "servers": "each in its own subprocess, uvicorn (httptools, uvloop), loopback, access log off",
+                  "duration_s": args.duration, "warmup_s": args.warmup, "open_loop_slots": args.slots,
+                  "batched_settings": {"DTPRO_BATCH_MAX_SIZE": "64", **settings(args.batch_setting)},
+                  "unbatched_settings": {"DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)}},
+        "model_floor": {"start": floor_start, "end": floor_end, "best_steps_per_s": {str(k): v for k, v in floor.items()}},
+        "stage_profile_us": stages,
+        "pyspy_profiles": profiles or None,
+        "runs": runs,
+        "overload": overload,
+        "targets": targets,
+        "client_cpu": client_cpu,
+    }
+    out_json.write_text(json.dumps(rec, indent=2) + "\n")
+    lt.plot_sweep(runs + ([overload] if overload else []), out_png, floor=floor,
+                  title=f"dtpro serving on {os.cpu_count()} cores: {bundle.name} (embed {tc.get('embed_dim')}, "
+                        f"{tc.get('n_layers')} layers, K={manifest.context_length}); client on the same machine")
+    print("targets:")
+    for k, v in targets.items():
+        print(f"  {'MET ' if v['met'] else 'MISS'} {k}: {({kk: vv for kk, vv in v.items() if kk != 'met'})}")
+    print(f"wrote {out_json} and {out_png}")
+    return 0
+
+
+def _naive_server(bundle: Path, run_dir: str | None) -> lt.SpawnedServer:
+    port = lt.free_port()
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--naive-server", "--bundle", str(bundle), "--port", str(port)]
+    if run_dir:
+        cmd += ["--run-dir", run_dir]
+    return lt.SpawnedServer(cmd=cmd, port=port)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,307 @@
+"""int8 copies of policy bundles, and the offline graph measurements behind ``docs/onnx.md``.
+
+:func:`quantize_bundle` writes a copy of a bundle (SPEC §4) whose ``policy.onnx`` is quantized with
+onnxruntime's *dynamic* quantization: weights are stored as int8 and activations are quantized per
+call (``DynamicQuantizeLinear`` → ``MatMulInteger``), so no calibration data is needed. The copy is a
+complete bundle of its own: new sha256s, ``quantization: "int8-dynamic"`` on the quantized files, a
+new name and version, and an ``evaluation`` that says it was *not* scored yet (the fp32 score does
+not carry over; :func:`record_bundle_score` measures and writes the int8 one).
+
+Choices, each measured (numbers and commands in ``docs/onnx.md``; ``benchmarks/bench_model_latency.py
+--quant-study`` reruns them):
+
+- ``op_types_to_quantize=["MatMul"]``: the transformer's Linear layers are MatMul + Add in the
+  exported graph, and that is where the time goes. Quantizing the rest too (the default also takes
+  the timestep-embedding ``Gather`` and the action head's ``Gemm``) adds a dequantize for the
+  embedding and error for no measurable speed.
+- per-tensor weights (``per_channel=False``): per-channel scales were no more accurate here and
+  cost a little speed.
+- no ``quant_pre_process``: its symbolic shape inference and folding produced the same quantized
+  graph (same ops, same actions to the bit) for these exports, which already carry full shapes.
+- only ``policy.onnx``: the plan encoder is a 5→128→128→4 MLP whose cost is dominated by per-call
+  overhead, so quantizing it adds error (in z, which every later token sees) and saves nothing;
+  the plan decoder is not on the acting path.
+
+Torch is not imported here: quantizing and scoring a bundle need only onnxruntime (and the env).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from serving.bundle import MANIFEST, Bundle, load_bundle, sha256_file
+from serving.manifest import Manifest
+
+QUANT_OP_TYPES: tuple[str, ...] = ("MatMul",)
+MIN_WEIGHT_DIM = 32  # thinner weights (token embeddings, action head) stay fp32: error, no speed
+INT8_SUFFIX = "-int8"
+
+
+def weight_matmuls(path: str | Path) -> dict[str, tuple[int, int]]:
+    """``{node name: (inner, outer) weight dims}`` of the MatMul/Gemm nodes with a constant weight.
+
+    The dims tell the transformer's Linear layers (embed_dim × 3·/1·/4·embed_dim) from the token
+    embeddings (inner dim 1, obs_dim, act_dim or plan_dim) and the action head (outer dim act_dim).
+    Those thin ones cost next to nothing, so int8 saves nothing there, while on the trained maze2d
+    policy the embeddings' int8 error was as large as all the blocks' together.
+    Activation×activation MatMuls (attention scores and values) are not listed: dynamic
+    quantization leaves them fp32 anyway.
+
+    A Gemm is listed twice, also as ``<name>_MatMul``: ``quantize_dynamic`` first rewrites every
+    Gemm into MatMul + Add under that name, and selects nodes by the rewritten name.
+    """
+    import onnx
+
+    model = onnx.load(str(path))
+    shapes = {i.name: list(i.dims) for i in model.graph.initializer}
+    out: dict[str, tuple[int, int]] = {}
+    for node in model.graph.node:
+        if node.op_type not in ("MatMul", "Gemm") or len(node.input) < 2 or node.input[1] not in shapes:
+            continue
+        dims = shapes[node.input[1]]
+        if len(dims) != 2:
+            continue
+        trans_b = node.op_type == "Gemm" and any(a.name == "transB" and a.i == 1 for a in node.attribute)
+        inner, outer = (dims[1], dims[0]) if trans_b else (dims[0], dims[1])
+        out[node.name] = (int(inner), int(outer))
+        if node.op_type == "Gemm":
+            out[node.name + "_MatMul"] = (int(inner), int(outer))
+    return out
+
+
+def quantize_onnx(
+    src: str | Path,
+    dst: str | Path,
+    *,
+    op_types: Sequence[str] | None = QUANT_OP_TYPES,
+    min_weight_dim: int = MIN_WEIGHT_DIM,
+    per_channel: bool = False,
+    preprocess: bool = False,
+) -> Path:
+    """Dynamic int8 quantization of one ONNX file (weights QInt8); ``op_types=None`` = ORT's default set.
+
+    Only MatMul/Gemm nodes whose constant weight is at least ``min_weight_dim`` wide in both dims
+    are quantized (0 = every node of ``op_types``): see :func:`weight_matmuls`.
+    ``preprocess`` runs ``quant_pre_process`` (shape inference + ORT basic optimizations) first,
+    as onnxruntime recommends; it is kept optional because for our exports it changes nothing.
+    """
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    src, dst = Path(src), Path(dst)
+    model_in = src
+    if preprocess:
+        from onnxruntime.quantization.shape_inference import quant_pre_process
+
+        model_in = dst.with_suffix(".pre.onnx")
+        quant_pre_process(str(src), str(model_in))
+    nodes = None
+    if min_weight_dim > 0:  # chosen on the graph that is quantized: pre-processing may rename nodes
+        nodes = [n for n, dims in weight_matmuls(model_in).items() if min(dims) >= min_weight_dim]
+        if not nodes:
+            raise ValueError(f"quantize_onnx: {src.name} has no weight of at least {min_weight_dim}x{min_weight_dim}")
+    quantize_dynamic(
+        str(model_in),
+        str(dst),
+        op_types_to_quantize=list(op_types) if op_types is not None else None,
+        nodes_to_quantize=nodes,
+        per_channel=per_channel,
+        weight_type=QuantType.QInt8,
+    )
+    if preprocess:
+        model_in.unlink(missing_ok=True)
+    return dst
+
+
+def quantize_bundle(
+    src_dir: str | Path,
+    dst_dir: str | Path,
+    name: str | None = None,
+    *,
+    files: Sequence[str] = ("policy",),
+    op_types: Sequence[str] | None = QUANT_OP_TYPES,
+    min_weight_dim: int = MIN_WEIGHT_DIM,
+    per_channel: bool = False,
+    preprocess: bool = False,
+) -> Path:
+    """Write ``dst_dir`` (replacing it): a verified int8 copy of the bundle at ``src_dir``.
+
+    ``files`` names the manifest entries to quantize (``policy``, ``plan_encoder``, ``plan_decoder``);
+    the others are copied unchanged and stay ``quantization: "none"``. ``name`` defaults to the
+    source's name + ``-int8``; the version becomes ``<source version>-int8`` so a client that caches
+    by (name, version) never confuses the two. The copy is checked with :func:`load_bundle` before it
+    replaces ``dst_dir``, so a half-written bundle is never left where a server would find it.
+    """
+    src, dst = Path(src_dir), Path(dst_dir)
+    if src.resolve() == dst.resolve():
+        raise ValueError("quantize_bundle: dst_dir must differ from src_dir (the fp32 bundle is kept)")
+    load_bundle(src)  # refuse to derive anything from a bundle that does not verify
+    raw = json.loads((src / MANIFEST).read_text())
+    tmp = dst.with_name(dst.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    for key in files:
+        spec = raw.get(key)
+        if spec is None:
+            raise ValueError(f"quantize_bundle: {src} has no {key!r} file to quantize")
+        if spec.get("quantization", "none") != "none":
+            raise ValueError(f"quantize_bundle: {src}/{spec['file']} is already {spec['quantization']}")
+        path = tmp / spec["file"]
+        quantize_onnx(
+            src / spec["file"], path, op_types=op_types, min_weight_dim=min_weight_dim, per_channel=per_channel, preprocess=preprocess
+        )
+        spec["sha256"] = sha256_file(path)
+        spec["quantization"] = "int8-dynamic"
+    source = {"name": raw["name"], "version": raw["version"], "evaluation": raw.get("evaluation", {})}
+    raw["name"] = name or raw["name"] + INT8_SUFFIX
+    raw["version"] = raw["version"] + INT8_SUFFIX
+    raw["evaluation"] = {
+        "status": "not evaluated (int8 copy; see quantized_from for the fp32 score)",
+        "quantized_from": source,
+        "quantization": {
+            "method": "onnxruntime.quantization.quantize_dynamic",
+            "weight_type": "QInt8",
+            "files": list(files),
+            "op_types": list(op_types) if op_types is not None else "default",
+            "min_weight_dim": min_weight_dim,
+            "per_channel": per_channel,
+            "preprocess": preprocess,
+        },
+    }
+    Manifest.model_validate(raw)
+    (tmp / MANIFEST).write_text(json.dumps(raw, indent=2) + "\n")
+    load_bundle(tmp)  # hashes, names and shapes check out
+    shutil.rmtree(dst, ignore_errors=True)
+    tmp.replace(dst)
+    return dst
+
+
+# ---------------------------------------------------------------------------- measurement helpers
+
+
+def random_windows(
+    batch: int, context_length: int, obs_dim: int, act_dim: int, plan_dim: int, max_timestep: int, seed: int = 0
+) -> dict[str, np.ndarray]:
+    """Left-padded random windows: row i has a random number (1..K) of real steps, garbage before.
+
+    States, RTG and plans are standard normal (the scale of normalized inputs), actions uniform in
+    [-1, 1]; padding is filled too, so a difference in masking would show.
+    """
+    rng = np.random.default_rng(seed)
+    b, k = batch, context_length
+    w = {
+        "rtg": rng.normal(size=(b, k, 1)).astype(np.float32),
+        "states": rng.normal(size=(b, k, obs_dim)).astype(np.float32),
+        "plans": rng.normal(size=(b, k, max(plan_dim, 1))).astype(np.float32),
+        "actions": rng.uniform(-1, 1, size=(b, k, act_dim)).astype(np.float32),
+        "timesteps": rng.integers(0, max_timestep, size=(b, k)).astype(np.int64),
+        "attention_mask": np.zeros((b, k), np.float32),
+    }
+    for i, v in enumerate(rng.integers(1, k + 1, size=b)):
+        w["attention_mask"][i, k - v :] = 1.0
+    return w
+
+
+def bundle_windows(bundle: Bundle, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    m = bundle.manifest
+    return random_windows(batch, m.context_length, m.obs_dim, m.act_dim, m.plan_dim, m.max_timestep, seed)
+
+
+def action_error(a: Bundle, b: Bundle, n_windows: int = 1024, batch: int = 64, seed: int = 0) -> dict[str, float]:
+    """Max and mean |a.act − b.act| over ``n_windows`` random windows (see :func:`random_windows`)."""
+    diffs = []
+    for i in range(0, n_windows, batch):
+        w = bundle_windows(a, min(batch, n_windows - i), seed + i)
+        diffs.append(np.abs(a.act(**w) - b.act(**w)).ravel())
+    d = np.concatenate(diffs)
+    return {"max_abs": float(d.max()), "mean_abs": float(d.mean()), "p99_abs": float(np.quantile(d, 0.99)), "n_windows": n_windows}
+
+
+class ShadowActor:
+    """Acts with ``primary`` and records how far ``shadow`` is from it on the very same windows.
+
+    Comparing two rollouts' actions is meaningless once the trajectories diverge; this measures the
+    error on the on-policy windows the served model actually sees.
+    """
+
+    def __init__(self, primary: Bundle, shadow: Bundle) -> None:
+        self.primary, self.shadow = primary, shadow
+        self.context_length = primary.context_length
+        self.max_timestep = primary.max_timestep
+        self.plan_dim = primary.plan_dim
+        self.diffs: list[np.ndarray] = []
+
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+        return self.primary.plan(states_norm, rtg_scaled)
+
+    def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
+        args = (rtg, states, plans, actions, timesteps, attention_mask)
+        out = self.primary.act(*args)
+        self.diffs.append(np.abs(out - self.shadow.act(*args)).ravel())
+        return out
+
+    def summary(self) -> dict[str, float]:
+        d = np.concatenate(self.diffs)
+        return {"max_abs": float(d.max()), "mean_abs": float(d.mean()), "p99_abs": float(np.quantile(d, 0.99)), "n_actions": int(d.size)}
+
+
+def bundle_score(actor: Any, bundle: Bundle, n_episodes: int, eval_seed: int | None = None) -> dict[str, Any]:
+    """Normalized score of ``actor`` on the bundle's evaluation env with the bundle's seeds and target.
+
+    Reference scores come from the bundle's (or its fp32 source's) recorded evaluation, so no
+    dataset is needed; the seeds default to the training config's ``eval_seed`` (as ``dtpro export``).
+    """
+    from training.evaluate import evaluate_actor
+    from training.features import Normalizer
+
+    m = bundle.manifest
+    ev = m.evaluation.get("quantized_from", {}).get("evaluation", m.evaluation)
+    refs = (float(ev["ref_min_score"]), float(ev["ref_max_score"])) if "ref_min_score" in ev else None
+    seed = int(m.training_config.get("eval_seed", 1000)) if eval_seed is None else eval_seed
+    out, _ = evaluate_actor(
+        actor, Normalizer.from_dict(m.model_dump()), m.env_id, n_episodes, seed, m.default_target_return, refs
+    )
+    out.pop("returns", None)
+    return out
+
+
+def record_bundle_score(bundle_dir: str | Path, n_episodes: int = 100, command: str = "") -> dict[str, Any]:
+    """Score the bundle with onnxruntime and write the result into its manifest's ``evaluation``.
+
+    The manifest changes but no ONNX file does, so the hashes stay valid; the quantization details
+    recorded by :func:`quantize_bundle` are kept next to the score.
+    """
+    root = Path(bundle_dir)
+    bundle = load_bundle(root)
+    ev = bundle_score(bundle, bundle, n_episodes)
+    ev["runtime"] = "onnxruntime"
+    ev["command"] = command
+    raw = json.loads((root / MANIFEST).read_text())
+    old = raw.get("evaluation", {})
+    ev.update({k: old[k] for k in ("quantized_from", "quantization") if k in old})
+    raw["evaluation"] = ev
+    Manifest.model_validate(raw)
+    (root / MANIFEST).write_text(json.dumps(raw, indent=2) + "\n")
+    return ev
+
+
+def optimize_policy_onnx(
+    src: str | Path, dst: str | Path, *, embed_dim: int, n_heads: int, model_type: str = "bert"
+) -> Path:
+    """Run onnxruntime's offline transformer optimizer on ``policy.onnx`` and save the result.
+
+    On our export it fuses residual Add + LayerNormalization into ``SkipLayerNormalization`` (the
+    attention pattern of the SDPA decomposition, with its bool mask and NaN guard, is not one the
+    optimizer recognises, so no ``Attention``/``MultiHeadAttention`` node appears). ``opt_level=0``
+    leaves the remaining (runtime) fusions to the session, so the file stays portable.
+    """
+    from onnxruntime.transformers.optimizer import optimize_model
+
+    model = optimize_model(str(src), model_type=model_type, num_heads=n_heads, hidden_size=embed_dim, opt_level=0)
+    model.save_model_to_file(str(dst))
+    return Path(dst)
