@@ -32,6 +32,7 @@ import argparse
 import asyncio
 import datetime as _dt
 import json
+import math
 import os
 import platform
 import shutil
@@ -48,8 +49,11 @@ from pydantic import BaseModel
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fastapi import Request  # noqa: E402  (module level: FastAPI resolves the string annotations here)
+
 from serving import loadtest as lt  # noqa: E402
 from serving.bundle import read_manifest  # noqa: E402
+from serving.schemas import StepRequest, StepResponse  # noqa: E402
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results"
 
@@ -98,6 +102,11 @@ def naive_app(bundle_dir: Path, run_dir: Path | None) -> Any:
     from training.torch_actor import TorchActor
 
     m = read_manifest(bundle_dir)
+    import torch
+
+    # one intra-op thread, as our server: with the default (one per core) the OpenMP barriers of each op
+    # wait for a thread the shared machine descheduled, ~300 ms a step when another process holds a core
+    torch.set_num_threads(1)
     policy, encoder, source = _torch_models(bundle_dir, run_dir)
     actor = TorchActor(policy, encoder)
     mean, std = np.asarray(m.state_mean, np.float32), np.asarray(m.state_std, np.float32)
@@ -189,36 +198,55 @@ def _windows(model: Any, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
     return {"bufs": bufs}
 
 
-def model_floor(bundle_dir: Path, batches: list[int], threads: list[int], seconds: float) -> dict[str, Any]:
-    """Steps/s of plan + act at batch B in this process, for each intra-op thread count."""
+def model_floor(bundle_dir: Path, batches: list[int], seconds: float) -> dict[str, Any]:
+    """Model-only steps/s with C windows ready (C = each concurrency), three ways of using the cores:
+    one call stream at batch C with 1 or 2 intra-op threads, or two streams (threads) of batch C/2
+    with 1 intra-op thread each (what the batched server does with two workers).
+
+    Per point: wall steps/s from the median call, and the process CPU per step (``os.times``; this
+    process runs nothing else meanwhile), which the other processes of a shared machine do not skew.
+    """
+    import threading
+
     from serving.model_registry import LoadedModel
 
+    configs = (("1 stream, intra_op=1", 1, 1), ("1 stream, intra_op=2", 1, 2), ("2 streams, intra_op=1", 2, 1))
     out: dict[str, Any] = {}
-    for th in threads:
-        model = LoadedModel.load(bundle_dir, intra_op_threads=th)
-        b = model.bundle
+    for name, streams, intra in configs:
+        model = LoadedModel.load(bundle_dir, intra_op_threads=intra)
         per: dict[str, Any] = {}
-        for bsz in batches:
-            bufs = _windows(model, bsz)["bufs"]
+        for c in batches:
+            bsz = max(1, -(-c // streams))
+            if streams > 1 and c < streams:
+                continue
+            bufs = [_windows(model, bsz, seed=i)["bufs"] for i in range(streams)]
+            times: list[list[float]] = [[] for _ in range(streams)]
 
-            def call(n: int = bsz, bufs: Any = bufs, b: Any = b, model: Any = model) -> None:
-                if model.manifest.plan_dim:
-                    bufs.plans[:n, -1] = b.plan(bufs.s_now[:n], bufs.r_now[:n])
-                b.act(bufs.rtg[:n], bufs.states[:n], bufs.plans[:n], bufs.actions[:n], bufs.timesteps[:n], bufs.mask[:n])
+            def work(i: int, stop: float, bufs: list = bufs, times: list = times, bsz: int = bsz, model: Any = model) -> None:
+                b, w = model.bundle, bufs[i]
+                while time.perf_counter() < stop or len(times[i]) < 5:
+                    t0 = time.perf_counter()
+                    if model.manifest.plan_dim:
+                        w.plans[:bsz, -1] = b.plan(w.s_now[:bsz], w.r_now[:bsz])
+                    b.act(w.rtg[:bsz], w.states[:bsz], w.plans[:bsz], w.actions[:bsz], w.timesteps[:bsz], w.mask[:bsz])
+                    times[i].append(time.perf_counter() - t0)
 
-            for _ in range(3):
-                call()
-            times = []
-            t_end = time.perf_counter() + seconds
-            while time.perf_counter() < t_end or len(times) < 5:
-                t0 = time.perf_counter()
-                call()
-                times.append(time.perf_counter() - t0)
-            a = np.asarray(times)
-            # throughput from the median call: robust to the other processes of a shared machine
-            per[str(bsz)] = {"steps_per_s": bsz / float(np.median(a)), "call_p50_ms": 1e3 * float(np.median(a)),
-                             "call_p99_ms": 1e3 * float(np.percentile(a, 99)), "calls": int(a.size)}
-        out[f"intra_op_threads={th}"] = per
+            work(0, 0.0)  # warm-up (kernels, allocations)
+            times[0].clear()
+            cpu0, wall0 = lt.own_cpu_s(), time.perf_counter()
+            stop = wall0 + seconds
+            threads = [threading.Thread(target=work, args=(i, stop)) for i in range(streams)]
+            for th in threads:
+                th.start()
+            for th in threads:
+                th.join()
+            cpu, wall = lt.own_cpu_s() - cpu0, time.perf_counter() - wall0
+            calls = sum(len(t) for t in times)
+            med = float(np.median(np.concatenate([np.asarray(t) for t in times])))
+            per[str(c)] = {"steps_per_s": streams * bsz / med, "call_batch": bsz, "call_p50_ms": 1e3 * med,
+                           "cpu_us_per_step": 1e6 * cpu / (calls * bsz), "calls": calls,
+                           "cores_used": cpu / wall}
+        out[name] = per
     return out
 
 
@@ -321,18 +349,146 @@ def profile_stages(bundle_dir: Path, reps: int = 2000) -> dict[str, float]:
     return out
 
 
+_WAITS = ("pthread_cond_timedwait", "pthread_cond_wait", "epoll_pwait", "epoll_wait", "sem_wait", "sem_timedwait",
+          "futex", "PyThread_acquire_lock_timed", "take_gil", "poll (", "select (")
+
+
+def profile_app(models_dir: Path, model_name: str, n: int = 2000, stub_model: bool = True,
+                batch_max_size: int = 0) -> dict[str, float]:
+    """CPU µs per request of our ASGI app itself, called directly (no sockets, no uvicorn): the cost of
+    FastAPI + middleware + service + store per step, with the model stubbed out (``stub_model``) so
+    that only the serving code is left. Process CPU (``os.times``), so other processes do not skew it.
+    """
+    from serving.app import create_app
+    from serving.settings import ServerSettings
+
+    app = create_app(ServerSettings(models_dir=models_dir, default_model=model_name, log_level="warning",
+                                    warmup_runs=1, batch_max_size=batch_max_size))
+
+    # what-if: the same step without FastAPI's dependency tree (auth, runtime, service resolved per
+    # request); the service call, validation and response model are the same
+    @app.post("/whatif/{episode_id}/step", response_model=StepResponse)
+    async def step_no_deps(episode_id: str, body: StepRequest, request: Request) -> StepResponse:
+        return await request.app.state.runtime.service.step(episode_id, body)
+
+    async def call(method: str, path: str, body: bytes = b"") -> tuple[int, bytes]:
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
+                 "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+                 "headers": [(b"host", b"x"), (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+                 "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80), "state": {}}
+        sent = False
+        out: dict[str, Any] = {"status": 0, "body": b""}
+
+        async def receive() -> dict:
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            await asyncio.sleep(3600)
+            return {"type": "http.disconnect"}
+
+        async def send(msg: dict) -> None:
+            if msg["type"] == "http.response.start":
+                out["status"] = msg["status"]
+            elif msg["type"] == "http.response.body":
+                out["body"] += msg.get("body", b"")
+
+        await app(scope, receive, send)
+        return out["status"], out["body"]
+
+    async def main() -> dict[str, float]:
+        async with app.router.lifespan_context(app):
+            rt = app.state.runtime
+            model = rt.registry.get(model_name)
+            m = model.manifest
+            if stub_model:  # at the bundle, so the unbatched and the batched path are both stubbed
+                bundle = model.bundle
+                bundle.plan = lambda s, r: np.zeros((len(s), m.plan_dim), np.float32)  # type: ignore[method-assign]
+                bundle.act = lambda rtg, *a, **kw: np.zeros((len(rtg), m.act_dim), np.float32)  # type: ignore[method-assign]
+            status, body = await call("POST", "/v1/episodes", b"{}")
+            eid = json.loads(body)["episode_id"]
+            obs = [0.1] * m.obs_dim
+
+            async def steps(k0: int, k: int, prefix: str = "/v1/episodes") -> float:
+                c0 = lt.own_cpu_s()
+                for t in range(k0, k0 + k):
+                    st, _ = await call("POST", f"{prefix}/{eid}/step",
+                                       json.dumps({"observation": obs, "reward": 0.0, "step": t}).encode())
+                    assert st == 200, st
+                return 1e6 * (lt.own_cpu_s() - c0) / k
+
+            async def healthz(k: int) -> float:
+                c0 = lt.own_cpu_s()
+                for _ in range(k):
+                    await call("GET", "/healthz")
+                return 1e6 * (lt.own_cpu_s() - c0) / k
+
+            await steps(0, 100)
+            step_us = await steps(100, n)
+            whatif_us = await steps(100 + n, n, "/whatif")
+            await healthz(100)
+            return {"step_cpu_us": step_us, "step_without_fastapi_dependencies_cpu_us": whatif_us,
+                    "healthz_cpu_us": await healthz(n)}
+
+    return asyncio.run(main())
+
+
+def http_cost(url: str, pid: int | None, n: int = 3000) -> dict[str, float]:
+    """GET /healthz n times over one keep-alive connection: server and client CPU µs per request and
+    the round trip, i.e. what uvicorn + httptools + uvloop + the loopback socket cost per request
+    with (almost) no app behind it."""
+
+    async def main() -> dict[str, float]:
+        c = lt.LeanHttp(url)
+        for _ in range(100):
+            await c.request("GET", "/healthz")
+        cpu = lt.CpuWindow(pid).start()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            await c.request("GET", "/healthz")
+        wall = time.perf_counter() - t0
+        c.close()
+        rec = cpu.stop(n)
+        return {"round_trip_us": 1e6 * wall / n, "server_cpu_us": rec.get("server_cpu_us_per_step", math.nan),
+                "client_cpu_us": rec["client_cpu_us_per_step"]}
+
+    return lt.run_sync(main())
+
+
 def _category(frame: str) -> str:
     f = frame.lower()
-    rules = (("onnxruntime", "onnxruntime (model)"), ("batching.py", "batching (rows, scatter)"),
-             ("episode_store.py", "episode store + window"), ("episode_service.py", "episode service (checks, hash, commit)"),
-             ("pydantic", "pydantic (validation, serialization)"), ("prometheus", "prometheus metrics"),
-             ("fastapi", "fastapi (routing, deps, encode)"), ("starlette", "starlette"),
-             ("middleware.py", "body-limit middleware"), ("httptools", "uvicorn http parsing"), ("uvicorn", "uvicorn"),
-             ("json", "json"), ("numpy", "numpy"), ("asyncio", "asyncio / event loop"), ("uvloop", "asyncio / event loop"),
-             ("concurrent", "thread pool"), ("threading", "thread pool"))
+    rules = (("onnxruntime", "onnxruntime (model)"), ("serving/batching.py", "batching (rows, scatter)"),
+             ("serving/model_registry.py", "window + clip around the model"),
+             ("serving/episode_store.py", "episode store + window"), ("_hashopenssl", "episode service (checks, hash, commit)"),
+             ("serving/episode_service.py", "episode service (checks, hash, commit)"),
+             ("serving/middleware.py", "body-limit middleware"), ("pydantic", "pydantic (validation, serialization)"),
+             ("prometheus", "prometheus metrics"), ("fastapi", "fastapi (routing, deps, encode)"), ("starlette", "starlette"),
+             ("httptools", "uvicorn + httptools (HTTP parsing)"), ("llhttp", "uvicorn + httptools (HTTP parsing)"),
+             ("parser.c", "uvicorn + httptools (HTTP parsing)"), ("uvicorn/", "uvicorn + httptools (HTTP parsing)"),
+             ("json", "json"), ("numpy", "numpy"), ("concurrent/", "thread pool hand-off"), ("_queue", "thread pool hand-off"),
+             ("loop.c", "uvloop / libuv (sockets, callbacks)"), ("stream.c", "uvloop / libuv (sockets, callbacks)"),
+             ("linux.c", "uvloop / libuv (sockets, callbacks)"), ("async.c", "uvloop / libuv (sockets, callbacks)"),
+             ("core.c", "uvloop / libuv (sockets, callbacks)"), ("timer.c", "uvloop / libuv (sockets, callbacks)"),
+             ("asyncio", "uvloop / libuv (sockets, callbacks)"))
     for key, cat in rules:
         if key in f:
             return cat
+    return "other"
+
+
+def _classify(frames: list[str]) -> str:
+    """Waiting (idle, or for the GIL) if the innermost named frame is a wait; else the innermost
+    frame with a known owner."""
+    for fr in reversed(frames):
+        if fr.startswith("0x"):
+            continue  # an unsymbolised native frame: look further out
+        if any(w.lower() in fr.lower() for w in _WAITS):
+            return "waiting (idle or for the GIL)"
+        break
+    for fr in reversed(frames):
+        c = _category(fr)
+        if c != "other":
+            return c
     return "other"
 
 
@@ -343,8 +499,9 @@ def pyspy_profile(pid: int, seconds: float, out_raw: Path) -> dict[str, Any] | N
     if not Path(exe).exists():
         return None
     # --native: the C frames (uvloop, httptools, onnxruntime kernels) show where native time goes
-    cmd = [exe, "record", "--pid", str(pid), "--duration", str(int(seconds)), "--rate", "250", "--format", "raw",
-           "--threads", "--native", "--nonblocking", "--output", str(out_raw)]
+    # (it pauses the process for each sample, hence the modest rate)
+    cmd = [exe, "record", "--pid", str(pid), "--duration", str(int(seconds)), "--rate", "100", "--format", "raw",
+           "--threads", "--native", "--output", str(out_raw)]
     if subprocess.run(cmd, capture_output=True, timeout=seconds + 60).returncode != 0 or not out_raw.exists():
         return None
     by_thread: dict[str, Counter[str]] = {"event loop": Counter(), "worker threads": Counter()}
@@ -355,17 +512,10 @@ def pyspy_profile(pid: int, seconds: float, out_raw: Path) -> dict[str, Any] | N
             continue
         n = int(count)
         frames = stack.split(";")
-        thread = "worker threads" if any("_worker" in fr and "thread.py" in fr for fr in frames) else "event loop"
-        # the innermost frame we can name decides the category
-        cat = "other"
-        for fr in reversed(frames):
-            c = _category(fr)
-            if c != "other":
-                cat = c
-                break
-        by_thread[thread][cat] += n
+        thread = "event loop" if "MainThread" in frames[0] else "worker threads"  # frames[0]: "thread (tid): name"
+        by_thread[thread][_classify(frames)] += n
         total += n
-    return {"samples": total, "rate_hz": 250, "seconds": seconds,
+    return {"samples": total, "rate_hz": 100, "seconds": seconds,
             "share_by_thread": {t: {k: v / max(total, 1) for k, v in c.most_common()} for t, c in by_thread.items()}}
 
 
@@ -376,37 +526,52 @@ def _env_pool(env_id: str, n: int) -> list[Any]:
     return [make_env(env_id) for _ in range(n)]
 
 
-def run_server_sweep(label: str, server: lt.SpawnedServer, env_pool: list[Any], trajs: list, concurrencies: list[int],
-                     rates: list[float], duration: float, warmup: float, slots: int, stop_past_capacity: bool = True,
-                     profile_dir: Path | None = None) -> tuple[list[dict], dict]:
+def run_interleaved(servers: dict[str, lt.SpawnedServer], env_pool: list[Any], trajs: list, concurrencies: list[int],
+                    rates: list[float], duration: float, warmup: float, slots: int) -> list[dict]:
+    """Every server up at once; each load point runs on each server in turn (then the next point), so
+    a noisy spell of the shared machine hits all variants alike. An open-loop sweep stops for a
+    server once it is past capacity (achieved < 80% of offered, or p99 > 2 s)."""
+    import contextlib
+
     runs: list[dict] = []
-    prof: dict[str, Any] = {}
-    with server as srv:
+    with contextlib.ExitStack() as stack:
+        live = {label: stack.enter_context(srv) for label, srv in servers.items()}
         for c in concurrencies:
-            r = lt.run_sync(lt.closed_loop(srv.url, c, duration, warmup, envs=env_pool, server_pid=srv.pid))
-            runs.append({"label": label, **r.to_dict()})
-            print(lt.format_run(runs[-1]), flush=True)
+            for label, srv in live.items():
+                r = lt.run_sync(lt.closed_loop(srv.url, c, duration, warmup, envs=env_pool, server_pid=srv.pid))
+                runs.append({"label": label, **r.to_dict()})
+                print(lt.format_run(runs[-1]), flush=True)
+        saturated: set[str] = set()
         for rate in rates:
-            r = lt.run_sync(lt.open_loop(srv.url, rate, duration, warmup, trajs, slots=slots, server_pid=srv.pid))
-            runs.append({"label": label, **r.to_dict()})
-            print(lt.format_run(runs[-1]), flush=True)
-            if stop_past_capacity and (r.achieved_rate < 0.8 * rate or r.latency.get("p99_ms", 0) > 2000):
-                print(f"{label}: past capacity at {rate:.0f}/s; higher rates skipped", flush=True)
-                break
-        if profile_dir is not None:
-            for c in (1, max(concurrencies)):
-                raw = profile_dir / f"pyspy-{label}-c{c}.txt"
-                async def load(c: int = c) -> None:
-                    await lt.closed_loop(srv.url, c, 6.0, 1.0, envs=env_pool, server_pid=srv.pid)
+            for label, srv in live.items():
+                if label in saturated:
+                    continue
+                r = lt.run_sync(lt.open_loop(srv.url, rate, duration, warmup, trajs, slots=slots, server_pid=srv.pid))
+                runs.append({"label": label, **r.to_dict()})
+                print(lt.format_run(runs[-1]), flush=True)
+                if r.achieved_rate < 0.8 * rate or r.latency.get("p99_ms", 0) > 2000:
+                    print(f"{label}: past capacity at {rate:.0f}/s; higher rates skipped", flush=True)
+                    saturated.add(label)
+    return runs
 
-                import threading
 
-                th = threading.Thread(target=lambda: lt.run_sync(load()))
+def profile_under_load(servers: dict[str, lt.SpawnedServer], env_pool: list[Any], concurrencies: list[int],
+                       out_dir: Path) -> dict[str, Any]:
+    """py-spy (native frames) on each server during a closed-loop run at 1 and at the top concurrency."""
+    import threading
+
+    prof: dict[str, Any] = {}
+    for label, server in servers.items():
+        with server as srv:
+            prof[f"{label}: GET /healthz over HTTP"] = http_cost(srv.url, srv.pid)
+            for c in sorted({1, max(concurrencies)}):
+                th = threading.Thread(target=lambda c=c, srv=srv: lt.run_sync(
+                    lt.closed_loop(srv.url, c, 7.0, 1.0, envs=env_pool, server_pid=srv.pid)))
                 th.start()
-                time.sleep(1.5)
-                prof[f"c={c}"] = pyspy_profile(srv.pid, 4, raw)  # type: ignore[arg-type]
+                time.sleep(2.0)
+                prof[f"{label}, {c} episodes"] = pyspy_profile(srv.pid, 4, out_dir / f"pyspy-{label.replace(', ', '-')}-c{c}.txt")
                 th.join()
-    return runs, prof
+    return prof
 
 
 def evaluate_targets(runs: list[dict], floor: dict[int, float], ours: str, naive: str) -> dict[str, Any]:
@@ -480,7 +645,7 @@ def main() -> int:
     print(f"bundle {bundle} ({manifest.method}, K={manifest.context_length}, embed "
           f"{manifest.training_config.get('embed_dim')}, {manifest.training_config.get('n_layers')} layers)", flush=True)
     floor_secs = 0.5 if args.quick else 2.0
-    floor_start = model_floor(bundle, concurrencies, [1, 2], floor_secs)
+    floor_start = model_floor(bundle, concurrencies, floor_secs)
     print("model floor (start):", {k: {b: round(v["steps_per_s"]) for b, v in per.items()} for k, per in floor_start.items()}, flush=True)
     stages = profile_stages(bundle, 300 if args.quick else 2000) if args.profile else None
     if stages:
@@ -496,35 +661,38 @@ def main() -> int:
     def settings(pairs: list[str]) -> dict[str, str]:
         return {"DTPRO_" + k.upper(): v for k, _, v in (s.partition("=") for s in pairs)}
 
-    variants = {
+    batched_env = {"DTPRO_BATCH_MAX_SIZE": "16", **settings(args.batch_setting)}
+
+    servers = {
         "naive": lambda: _naive_server(bundle, args.run_dir),
         "unbatched": lambda: lt.SpawnedServer({**common, "DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)}),
-        "batched": lambda: lt.SpawnedServer({**common, "DTPRO_BATCH_MAX_SIZE": "64", **settings(args.batch_setting)}),
+        "batched": lambda: lt.SpawnedServer({**common, **batched_env}),
     }
     labels = {"naive": "naive baseline", "unbatched": "ours, unbatched", "batched": "ours, batched"}
-    runs: list[dict] = []
+    chosen = args.variants.split(",")
+    runs = run_interleaved({labels[v]: servers[v]() for v in chosen}, env_pool, trajs, concurrencies, rates,
+                           args.duration, args.warmup, args.slots)
     profiles: dict[str, Any] = {}
-    prof_dir = out_json.parent / "profiles" if args.profile else None
-    if prof_dir:
+    if args.profile:
+        prof_dir = out_json.parent / "profiles"
         prof_dir.mkdir(parents=True, exist_ok=True)
-    for v in args.variants.split(","):
-        r, prof = run_server_sweep(labels[v], variants[v](), env_pool, trajs, concurrencies, rates, args.duration, args.warmup,
-                                   args.slots, profile_dir=prof_dir if v != "naive" else None)
-        runs += r
-        if prof:
-            profiles[labels[v]] = prof
+        profiles = profile_under_load({labels[v]: servers[v]() for v in chosen if v != "naive"}, env_pool, concurrencies,
+                                      prof_dir)
+        profiles["app CPU per request, in process, model stubbed (µs)"] = {
+            "unbatched": profile_app(models_dir, bundle.name, 3000),
+            "batched": profile_app(models_dir, bundle.name, 3000, batch_max_size=int(batched_env["DTPRO_BATCH_MAX_SIZE"]))}
 
     # past capacity: open loop at 2x the batched server's closed-loop best, with a small queue bound → 503s, not resets
     overload: dict[str, Any] | None = None
     if "batched" in args.variants:
         best = max((r["achieved_rate"] for r in runs if r["label"] == labels["batched"] and r["mode"] == "closed"), default=500.0)
         rate = 2.0 * best
-        with lt.SpawnedServer({**common, "DTPRO_BATCH_MAX_SIZE": "64", "DTPRO_BATCH_MAX_QUEUED": "64", **settings(args.batch_setting)}) as srv:
+        with lt.SpawnedServer({**common, **batched_env, "DTPRO_BATCH_MAX_QUEUED": "64"}) as srv:
             r = lt.run_sync(lt.open_loop(srv.url, rate, args.duration, args.warmup, trajs, slots=args.slots, server_pid=srv.pid))
         overload = {"label": "ours, batched, queue bound 64, 2x capacity", **r.to_dict()}
         print(lt.format_run(overload), flush=True)
 
-    floor_end = model_floor(bundle, concurrencies, [1, 2], floor_secs)
+    floor_end = model_floor(bundle, concurrencies, floor_secs)
     print("model floor (end):", {k: {b: round(v["steps_per_s"]) for b, v in per.items()} for k, per in floor_end.items()}, flush=True)
     floor = best_floor(floor_start, floor_end)
     targets = evaluate_targets(runs, floor, labels["batched"], labels["naive"])
@@ -544,7 +712,7 @@ def main() -> int:
         "setup": {"client": "serving.loadtest lean HTTP/1.1 client, one keep-alive connection per episode, uvloop, this process",
                   "servers": "each in its own subprocess, uvicorn (httptools, uvloop), loopback, access log off",
                   "duration_s": args.duration, "warmup_s": args.warmup, "open_loop_slots": args.slots,
-                  "batched_settings": {"DTPRO_BATCH_MAX_SIZE": "64", **settings(args.batch_setting)},
+                  "batched_settings": batched_env,
                   "unbatched_settings": {"DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)}},
         "model_floor": {"start": floor_start, "end": floor_end, "best_steps_per_s": {str(k): v for k, v in floor.items()}},
         "stage_profile_us": stages,

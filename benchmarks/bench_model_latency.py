@@ -58,6 +58,7 @@ from training.torch_actor import TorchActor  # noqa: E402
 DEFAULT_BUNDLE = ROOT / "exported_models" / "maze2d-umaze-dense"
 DEFAULT_RUN = ROOT / "runs" / "maze2d-umaze-dense" / "dtpro-s0"
 OUT = ROOT / "benchmarks" / "results" / "model_latency.json"
+RECOMMENDED = "recommended (block MatMuls, per-channel)"  # quantize_bundle's defaults
 LEVELS = {
     "disable_all": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
     "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
@@ -223,14 +224,22 @@ def section_graph(bundle: Bundle, policy: torch.nn.Module, tmp: Path, batches: l
     matmul = export_policy(policy, tmp / "policy_matmul.onnx", m.context_length, m.obs_dim, max(m.plan_dim, 1), m.act_dim, True)
     policy.set_attn_impl("sdpa")
     print(f"[graph] exported 2 variants in {time.perf_counter() - t0:.0f} s")
-    tr = optimize_policy_onnx(src, tmp / "policy_tr.onnx", embed_dim=policy.blocks[0].ln_1.normalized_shape[0],
-                              n_heads=policy.blocks[0].attn.n_heads)
+    embed, heads = policy.blocks[0].ln_1.normalized_shape[0], policy.blocks[0].attn.n_heads
+    tr = optimize_policy_onnx(src, tmp / "policy_tr.onnx", embed_dim=embed, n_heads=heads, method="ort-transformers")
+    osf = optimize_policy_onnx(src, tmp / "policy_os.onnx")
+    mm_osf = optimize_policy_onnx(matmul, tmp / "policy_matmul_os.onnx")
     sessions = {f"ort_{lvl}": session(src, lvl) for lvl in LEVELS}
     sessions["ort_all_2threads"] = session(src, "all", threads=2)
     sessions["ort_transformers_opt"] = session(tr, "all")
+    sessions["ort_onnxscript_fusions"] = session(osf, "all")
     sessions["ort_noskip_final_layer"] = session(noskip, "all")
     sessions["ort_matmul_attention"] = session(matmul, "all")
-    res: dict[str, Any] = {"transformers_optimizer_fused_ops": _fused_ops(tr)}
+    sessions["ort_matmul_attention+onnxscript"] = session(mm_osf, "all")
+    res: dict[str, Any] = {
+        "fused_ops": {"ort_transformers_opt": _fused_ops(tr), "ort_onnxscript_fusions": _fused_ops(osf),
+                      "ort_matmul_attention+onnxscript": _fused_ops(mm_osf)},
+    }
+    print(f"[graph] fused ops: {res['fused_ops']}")
     for b in batches:
         w = bundle_windows(bundle, b, seed=b)
         fns: dict[str, Callable[[], Any]] = {"torch_eager": torch_policy_fn(policy, w)}
@@ -261,10 +270,10 @@ def section_quant(
 ) -> dict[str, Any]:
     """Which int8 recipe: action error on random and on-policy windows, and the score change."""
     variants: dict[str, dict[str, Any]] = {
-        "recommended (MatMul, blocks only)": {},
-        "MatMul incl. embeddings": {"min_weight_dim": 0},
-        "ORT default op types": {"op_types": None, "min_weight_dim": 0},
-        "per-channel": {"per_channel": True},
+        RECOMMENDED: {},
+        "per-tensor weight scales": {"per_channel": False},
+        "+ thin layers (embeddings, head)": {"min_weight_dim": 0},
+        "ORT default op types, all layers": {"op_types": None, "min_weight_dim": 0},
         "quant_pre_process first": {"preprocess": True},
         "+ plan encoder": {"files": ("policy", "plan_encoder")},
     }
@@ -295,7 +304,7 @@ def section_quant(
         print_table(f"int8 recipes, one step, batch {bs}", stats, "fp32")
         res[f"latency_batch_{bs}"] = stats
     if episodes > 0:
-        scored = list(bundles) if score_all else ["recommended (MatMul, blocks only)"]
+        scored = list(bundles) if score_all else [RECOMMENDED]
         ev = bundle_score(fp32, fp32, episodes)
         res["score_fp32"] = {k: ev[k] for k in ("normalized_score_mean", "normalized_score_std", "n_episodes", "seeds") if k in ev}
         print(f"[quant] score fp32: {ev.get('normalized_score_mean', float('nan')):.2f} ± {ev.get('normalized_score_std', float('nan')):.2f} ({episodes} ep)")

@@ -37,7 +37,7 @@ class ServerSettings(BaseSettings):
     warmup_runs: int = Field(3, ge=0, description="dummy policy calls per model before /readyz turns ready")
     # cross-episode micro-batching (serving/batching.py; measured in docs/serving-performance.md)
     batch_max_size: int = Field(
-        0, ge=0, description="steps of different episodes run as one onnxruntime call, up to this many (0: each step its own call)"
+        16, ge=0, description="steps of different episodes run as one onnxruntime call, up to this many (0: each step its own call)"
     )
     batch_window_ms: float = Field(
         0.0, ge=0, le=100, description="with batching: how long a step may wait for others before its batch runs (0: run as soon as a worker is free)"

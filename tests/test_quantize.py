@@ -1,9 +1,9 @@
 """int8 bundles (training.quantize): a verified, honestly labelled copy whose actions stay close to fp32.
 
 Tolerances come from measurement (docs/onnx.md, ``benchmarks/bench_model_latency.py --quant``): on the
-trained maze2d-umaze-dense policy the recommended recipe's largest action error was 0.055 over 1,024
-random windows and 0.05 on on-policy windows, with a mean of 0.005 (actions are tanh-bounded to
-[-1, 1]); its score did not move beyond episode noise. The smoke bundle here is barely trained, so
+trained maze2d-umaze-dense policy the recommended recipe's largest action error was 0.051 over 1,024
+random windows (0.055 with per-tensor scales) and 0.037 on on-policy windows, with a mean of 0.005
+(actions are tanh-bounded to [-1, 1]); its score did not move beyond episode noise (19.55 → 19.85). The smoke bundle here is barely trained, so
 its errors are far smaller; the bounds below are the trained model's, so they hold for both.
 """
 
@@ -17,10 +17,10 @@ import numpy as np
 import onnx
 import pytest
 
-from serving.bundle import BundleError, load_bundle
+from serving.bundle import Bundle, BundleError, load_bundle
 from training.quantize import action_error, bundle_windows, quantize_bundle, weight_matmuls
 
-MAX_ABS = 0.08  # worst case over random windows, with margin over the measured 0.055
+MAX_ABS = 0.08  # worst case over random windows: measured 0.051-0.055, plus margin
 MEAN_ABS = 0.01  # measured 0.005
 
 
@@ -88,4 +88,50 @@ def test_quantize_refuses_in_place_and_double_quantization(smoke_bundle_dir: Pat
         quantize_bundle(smoke_bundle_dir, smoke_bundle_dir)
     with pytest.raises(ValueError, match="already int8-dynamic"):
         quantize_bundle(int8_dir, tmp_path / "twice")
-    assert not (tmp_path / "twice").exists()
+    assert not (tmp_path / "twice").exists() and not (tmp_path / "twice.partial").exists()
+
+
+def test_int8_action_depends_on_the_batch_but_within_tolerance(smoke_bundle_dir: Path, int8_dir: Path) -> None:
+    """Dynamic quantization scales each activation tensor by its own range, and that tensor spans the
+    batch: an episode's int8 action changes (slightly) with the episodes batched beside it, while
+    fp32's does not. Documented in docs/onnx.md; here it is kept within the same bound."""
+    fp32, int8 = load_bundle(smoke_bundle_dir), load_bundle(int8_dir)
+    w = bundle_windows(int8, 32, seed=7)
+    def one_by_one(b: Bundle) -> np.ndarray:
+        return np.concatenate([b.act(**{k: v[i : i + 1] for k, v in w.items()}) for i in range(32)])
+
+    np.testing.assert_array_equal(fp32.act(**w), one_by_one(fp32))
+    assert np.abs(int8.act(**w) - one_by_one(int8)).max() <= MAX_ABS
+
+
+def test_matmul_attention_export_keeps_parity(smoke_bundle_dir: Path, tmp_path: Path) -> None:
+    """The recommended export change (attention written out as matmul + softmax in policy.onnx,
+    measured 8-13% faster in onnxruntime than the SDPA decomposition) computes the same actions as
+    torch's default SDPA path: ≤ 1e-4 on full, first-step, short and mixed padded windows."""
+    import onnxruntime as ort
+    import torch
+
+    from training.export import POLICY_INPUTS, _export
+    from training.models.decision_transformer import LastActionPolicy
+    from training.torch_actor import TorchActor
+    from training.trainer import load_run
+
+    art = load_run(smoke_bundle_dir.parent / "run-dtpro")
+    policy, k = art.policy.eval(), art.cfg.context_length
+    obs, act, plan = art.dataset.obs_dim, art.dataset.act_dim, int(policy.plan_dim or 1)
+    window = (torch.zeros(2, k, 1), torch.zeros(2, k, obs), torch.zeros(2, k, plan), torch.zeros(2, k, act),
+              torch.zeros(2, k, dtype=torch.int64), torch.ones(2, k))
+    policy.set_attn_impl("matmul")
+    try:
+        _export(LastActionPolicy(policy, True), window, POLICY_INPUTS, ["action"], tmp_path / "policy.onnx")
+    finally:
+        policy.set_attn_impl("sdpa")
+    sess = ort.InferenceSession(str(tmp_path / "policy.onnx"), providers=["CPUExecutionProvider"])
+    ref = TorchActor(policy, None)  # act() only: the SDPA path, as trained and evaluated
+    fp32 = load_bundle(smoke_bundle_dir)
+    for seed, b in enumerate([1, 5, 64]):
+        w = bundle_windows(fp32, b, seed)
+        w["attention_mask"][0] = 0.0
+        w["attention_mask"][0, -1] = 1.0  # the first step of an episode: one real step
+        np.testing.assert_allclose(sess.run(None, w)[0], ref.act(**w), atol=1e-4, rtol=0)
+        np.testing.assert_allclose(sess.run(None, w)[0], fp32.act(**w), atol=1e-5, rtol=0)

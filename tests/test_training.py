@@ -130,3 +130,20 @@ def test_config_layers_and_validation(tmp_path):
         build_config(dataset=DATASET, overrides=["subgoal_method=best"])
     assert cfg.hash(include_seed=False) == build_config(dataset=DATASET, preset="cpu", seed=9,
                                                         overrides=["n_subgoals=7", "bf16=true"]).hash(include_seed=False)
+
+
+def test_results_command_regenerates_the_readme_table(tmp_path, capsys):
+    from training.cli import main as cli_main
+
+    led = tmp_path / "ledger.jsonl"
+    base = {"dataset": "d", "train_steps": {"stage1": 1, "stage2": 2}, "config": {}, "return_mean": 1.0}
+    for seed, score in ((0, 10.0), (1, 20.0)):
+        ledger.append({**base, "method": "dtpro", "seed": seed, "normalized_score": score, "variant": "v",
+                       "wall_s": {"stage1_s": 60.0, "stage2_s": 120.0}}, led)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n{ledger.README_START}\nold\n{ledger.README_END}\ntail\n")
+    assert cli_main(["results", "--ledger", str(led), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert "| d | dtpro | 2 | 15.0 ± 5.0 |" in text and "old" not in text and text.endswith("tail\n")
+    with pytest.raises(ValueError, match="ledger entry lacks"):
+        ledger.append({"dataset": "d"}, led)

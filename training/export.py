@@ -97,7 +97,15 @@ def export_bundle(
         torch.zeros(b, k, dtype=torch.int64),
         torch.ones(b, k),
     )
-    _export(LastActionPolicy(policy, skip_final_layer), window, POLICY_INPUTS, ["action"], tmp / "policy.onnx")
+    # Attention written out (matmul + masked_fill + softmax) runs 3-10% faster in onnxruntime than
+    # torch's SDPA decomposition (which adds a mask Where + Add and an IsNaN guard per layer), at
+    # the same parity; same weights, so only the graph changes (docs/onnx.md, tests/test_quantize.py).
+    attn_impl = policy.blocks[0].attn.attn_impl
+    policy.set_attn_impl("matmul")
+    try:
+        _export(LastActionPolicy(policy, skip_final_layer), window, POLICY_INPUTS, ["action"], tmp / "policy.onnx")
+    finally:
+        policy.set_attn_impl(attn_impl)  # the caller's model is left as it was given
     files: dict[str, Any] = {
         "policy": {
             "file": "policy.onnx",

@@ -8,19 +8,25 @@ new name and version, and an ``evaluation`` that says it was *not* scored yet (t
 not carry over; :func:`record_bundle_score` measures and writes the int8 one).
 
 Choices, each measured (numbers and commands in ``docs/onnx.md``; ``benchmarks/bench_model_latency.py
---quant-study`` reruns them):
+--quant`` reruns them):
 
-- ``op_types_to_quantize=["MatMul"]``: the transformer's Linear layers are MatMul + Add in the
-  exported graph, and that is where the time goes. Quantizing the rest too (the default also takes
-  the timestep-embedding ``Gather`` and the action head's ``Gemm``) adds a dequantize for the
-  embedding and error for no measurable speed.
-- per-tensor weights (``per_channel=False``): per-channel scales were no more accurate here and
-  cost a little speed.
+- only the transformer blocks' Linear layers (MatMul with a weight of at least 32×32, see
+  :func:`weight_matmuls`): that is where the time goes. The thin layers (token embeddings with 1–4
+  inputs, the 2-output action head) cost nothing, and quantizing them multiplied the worst-case
+  action error by 2.5–3.5 (random windows 0.18 vs 0.051); ORT's default op set also takes the
+  timestep ``Gather``.
+- per-channel weight scales (``per_channel=True``): the same graph and speed as per-tensor, and a
+  smaller error on the trained policy (on-policy max 0.037 vs 0.049). The normalized score moved
+  by less than one standard error for every recipe tried (fp32 19.55, this one 19.85, 100 episodes).
 - no ``quant_pre_process``: its symbolic shape inference and folding produced the same quantized
   graph (same ops, same actions to the bit) for these exports, which already carry full shapes.
 - only ``policy.onnx``: the plan encoder is a 5→128→128→4 MLP whose cost is dominated by per-call
   overhead, so quantizing it adds error (in z, which every later token sees) and saves nothing;
   the plan decoder is not on the acting path.
+
+One property to know before serving int8: ``DynamicQuantizeLinear`` scales each activation tensor by
+its own range, and that tensor spans the batch, so an episode's int8 action depends (by up to ~0.05
+on the trained policy) on which episodes are batched with it; fp32 actions are bit-identical either way.
 
 Torch is not imported here: quantizing and scoring a bundle need only onnxruntime (and the env).
 """
@@ -81,7 +87,7 @@ def quantize_onnx(
     *,
     op_types: Sequence[str] | None = QUANT_OP_TYPES,
     min_weight_dim: int = MIN_WEIGHT_DIM,
-    per_channel: bool = False,
+    per_channel: bool = True,
     preprocess: bool = False,
 ) -> Path:
     """Dynamic int8 quantization of one ONNX file (weights QInt8); ``op_types=None`` = ORT's default set.
@@ -126,7 +132,7 @@ def quantize_bundle(
     files: Sequence[str] = ("policy",),
     op_types: Sequence[str] | None = QUANT_OP_TYPES,
     min_weight_dim: int = MIN_WEIGHT_DIM,
-    per_channel: bool = False,
+    per_channel: bool = True,
     preprocess: bool = False,
 ) -> Path:
     """Write ``dst_dir`` (replacing it): a verified int8 copy of the bundle at ``src_dir``.
@@ -145,37 +151,41 @@ def quantize_bundle(
     tmp = dst.with_name(dst.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(src, tmp)
-    for key in files:
-        spec = raw.get(key)
-        if spec is None:
-            raise ValueError(f"quantize_bundle: {src} has no {key!r} file to quantize")
-        if spec.get("quantization", "none") != "none":
-            raise ValueError(f"quantize_bundle: {src}/{spec['file']} is already {spec['quantization']}")
-        path = tmp / spec["file"]
-        quantize_onnx(
-            src / spec["file"], path, op_types=op_types, min_weight_dim=min_weight_dim, per_channel=per_channel, preprocess=preprocess
-        )
-        spec["sha256"] = sha256_file(path)
-        spec["quantization"] = "int8-dynamic"
-    source = {"name": raw["name"], "version": raw["version"], "evaluation": raw.get("evaluation", {})}
-    raw["name"] = name or raw["name"] + INT8_SUFFIX
-    raw["version"] = raw["version"] + INT8_SUFFIX
-    raw["evaluation"] = {
-        "status": "not evaluated (int8 copy; see quantized_from for the fp32 score)",
-        "quantized_from": source,
-        "quantization": {
-            "method": "onnxruntime.quantization.quantize_dynamic",
-            "weight_type": "QInt8",
-            "files": list(files),
-            "op_types": list(op_types) if op_types is not None else "default",
-            "min_weight_dim": min_weight_dim,
-            "per_channel": per_channel,
-            "preprocess": preprocess,
-        },
-    }
-    Manifest.model_validate(raw)
-    (tmp / MANIFEST).write_text(json.dumps(raw, indent=2) + "\n")
-    load_bundle(tmp)  # hashes, names and shapes check out
+    try:
+        for key in files:
+            spec = raw.get(key)
+            if spec is None:
+                raise ValueError(f"quantize_bundle: {src} has no {key!r} file to quantize")
+            if spec.get("quantization", "none") != "none":
+                raise ValueError(f"quantize_bundle: {src}/{spec['file']} is already {spec['quantization']}")
+            path = tmp / spec["file"]
+            quantize_onnx(
+                src / spec["file"], path, op_types=op_types, min_weight_dim=min_weight_dim, per_channel=per_channel, preprocess=preprocess
+            )
+            spec["sha256"] = sha256_file(path)
+            spec["quantization"] = "int8-dynamic"
+        source = {"name": raw["name"], "version": raw["version"], "evaluation": raw.get("evaluation", {})}
+        raw["name"] = name or raw["name"] + INT8_SUFFIX
+        raw["version"] = raw["version"] + INT8_SUFFIX
+        raw["evaluation"] = {
+            "status": "not evaluated (int8 copy; see quantized_from for the fp32 score)",
+            "quantized_from": source,
+            "quantization": {
+                "method": "onnxruntime.quantization.quantize_dynamic",
+                "weight_type": "QInt8",
+                "files": list(files),
+                "op_types": list(op_types) if op_types is not None else "default",
+                "min_weight_dim": min_weight_dim,
+                "per_channel": per_channel,
+                "preprocess": preprocess,
+            },
+        }
+        Manifest.model_validate(raw)
+        (tmp / MANIFEST).write_text(json.dumps(raw, indent=2) + "\n")
+        load_bundle(tmp)  # hashes, names and shapes check out
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # never leave a half-made bundle behind
+        raise
     shutil.rmtree(dst, ignore_errors=True)
     tmp.replace(dst)
     return dst
@@ -290,18 +300,55 @@ def record_bundle_score(bundle_dir: str | Path, n_episodes: int = 100, command: 
     return ev
 
 
-def optimize_policy_onnx(
-    src: str | Path, dst: str | Path, *, embed_dim: int, n_heads: int, model_type: str = "bert"
-) -> Path:
-    """Run onnxruntime's offline transformer optimizer on ``policy.onnx`` and save the result.
+def optimize_policy_onnx(src: str | Path, dst: str | Path, *, embed_dim: int = 0, n_heads: int = 0, method: str = "onnxscript") -> Path:
+    """Offline transformer fusions for ``policy.onnx`` (onnxruntime-specific ``com.microsoft`` ops).
 
-    On our export it fuses residual Add + LayerNormalization into ``SkipLayerNormalization`` (the
-    attention pattern of the SDPA decomposition, with its bool mask and NaN guard, is not one the
-    optimizer recognises, so no ``Attention``/``MultiHeadAttention`` node appears). ``opt_level=0``
-    leaves the remaining (runtime) fusions to the session, so the file stays portable.
+    ``method="onnxscript"``: ``onnxscript.rewriter.ort_fusions.optimize_for_ort``, the fusion pass
+    written for torch's dynamo exports. On ours it turns each attention (the SDPA decomposition)
+    into ``MultiHeadAttention`` and residual Add + LayerNormalization into
+    ``SkipLayerNormalization``.
+    ``method="ort-transformers"``: ``onnxruntime.transformers.optimizer.optimize_model`` (model type
+    "bert", ``n_heads``/``embed_dim`` given): on our export it only finds the SkipLayerNormalizations;
+    its attention patterns are those of the older TorchScript exporter.
+    Measured in ``benchmarks/bench_model_latency.py --graph``: neither is worth using on our exports
+    (see ``docs/onnx.md``); kept so that the claim can be re-checked on a new model or runtime.
     """
-    from onnxruntime.transformers.optimizer import optimize_model
+    src, dst = Path(src), Path(dst)
+    if method == "onnxscript":
+        import onnx_ir as ir
+        from onnxscript.rewriter.ort_fusions import optimize_for_ort
 
-    model = optimize_model(str(src), model_type=model_type, num_heads=n_heads, hidden_size=embed_dim, opt_level=0)
-    model.save_model_to_file(str(dst))
-    return Path(dst)
+        model, _counts = optimize_for_ort(ir.load(str(src)))
+        ir.save(model, str(dst))
+    elif method == "ort-transformers":
+        from onnxruntime.transformers.optimizer import optimize_model
+
+        # opt_level=0: leave the runtime fusions to the session, so the file stays portable
+        model = optimize_model(str(src), model_type="bert", num_heads=n_heads, hidden_size=embed_dim, opt_level=0)
+        model.save_model_to_file(str(dst))
+    else:
+        raise ValueError(f"optimize_policy_onnx: method must be onnxscript|ort-transformers, got {method!r}")
+    return dst
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m training.quantize SRC DST [--name N] [--score EPISODES]``."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m training.quantize", description="int8 copy of a policy bundle")
+    ap.add_argument("src", type=Path, help="the fp32 bundle folder")
+    ap.add_argument("dst", type=Path, help="where the int8 bundle goes (replaced)")
+    ap.add_argument("--name", default=None, help="bundle name (default: <source name>-int8)")
+    ap.add_argument("--score", type=int, default=0, metavar="EPISODES", help="also evaluate it and record the score")
+    args = ap.parse_args(argv)
+    out = quantize_bundle(args.src, args.dst, args.name)
+    print(f"wrote {out}")
+    if args.score > 0:
+        cmd = " ".join(["python -m training.quantize", *(sys.argv[1:] if argv is None else argv)])
+        ev = record_bundle_score(out, args.score, command=cmd)
+        print(f"normalized score {ev.get('normalized_score_mean', float('nan')):.2f} over {args.score} episodes")
+
+
+if __name__ == "__main__":
+    main()
