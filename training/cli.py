@@ -193,6 +193,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
     ev = manifest["evaluation"]
     print(f"wrote {out}: normalized score (onnxruntime) {ev.get('normalized_score_mean', float('nan')):.1f} "
           f"± {ev.get('normalized_score_std', float('nan')):.1f} over {ev['n_episodes']} episodes")
+    if args.int8:
+        from training.quantize import quantize_bundle, record_bundle_score
+
+        q = quantize_bundle(out, out.with_name(out.name + "-int8"))
+        qev = record_bundle_score(q, args.episodes, command=command)
+        print(f"wrote {q}: normalized score (int8) {qev.get('normalized_score_mean', float('nan')):.1f} "
+              f"± {qev.get('normalized_score_std', float('nan')):.1f}")
     return 0
 
 
@@ -210,6 +217,8 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("--out", default=None, help="output folder (default exported_models/<name>)")
     ex.add_argument("--episodes", type=int, default=100, help="evaluation episodes for the manifest's score")
     ex.add_argument("--decoder", action="store_true", help="also export the plan decoder (plan visualisation)")
+    ex.add_argument("--int8", action="store_true",
+                    help="also write <out>-int8: dynamic int8 quantization of the policy, scored the same way")
     ex.set_defaults(func=_cmd_export)
 
 
