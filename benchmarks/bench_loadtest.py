@@ -505,18 +505,22 @@ def pyspy_profile(pid: int, seconds: float, out_raw: Path) -> dict[str, Any] | N
     if subprocess.run(cmd, capture_output=True, timeout=seconds + 60).returncode != 0 or not out_raw.exists():
         return None
     by_thread: dict[str, Counter[str]] = {"event loop": Counter(), "worker threads": Counter()}
-    total = 0
+    tids: dict[str, set[str]] = {"event loop": set(), "worker threads": set()}
     for line in out_raw.read_text().splitlines():
         stack, _, count = line.rpartition(" ")
         if not stack:
             continue
-        n = int(count)
         frames = stack.split(";")
         thread = "event loop" if "MainThread" in frames[0] else "worker threads"  # frames[0]: "thread (tid): name"
-        by_thread[thread][_classify(frames)] += n
-        total += n
-    return {"samples": total, "rate_hz": 100, "seconds": seconds,
-            "share_by_thread": {t: {k: v / max(total, 1) for k, v in c.most_common()} for t, c in by_thread.items()}}
+        tids[thread].add(frames[0].split(")")[0])
+        by_thread[thread][_classify(frames)] += int(count)
+    ticks = 100 * seconds  # samples per thread
+    out: dict[str, Any] = {"rate_hz": 100, "seconds": seconds}
+    for t, c in by_thread.items():
+        busy = sum(v for k, v in c.items() if not k.startswith("waiting"))
+        out[t] = {"threads": len(tids[t]), "busy_share_of_wall": busy / max(ticks, 1),
+                  "by_category_share_of_busy": {k: v / max(busy, 1) for k, v in c.most_common() if not k.startswith("waiting")}}
+    return out
 
 
 # ============================================================================ the side-by-side run

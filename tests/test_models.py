@@ -129,18 +129,32 @@ def test_left_padding_equals_short_history(mode: str, impl: str) -> None:
         torch.testing.assert_close(last[row : row + 1], ref[:, -1], atol=ATOL, rtol=0)
 
 
+def unoptimized_forward(model: DecisionTransformer, w: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Reference: every block computes every position, then the read tokens are picked."""
+    b, k = w["states"].shape[:2]
+    with torch.no_grad():
+        x, allowed = model._embed(**w)
+        for block in model.blocks:
+            x = block(x, allowed)
+        x = model.ln_f(x).reshape(b, k, model.tokens_per_step, -1)[:, :, model.action_read_offset]
+        return torch.tanh(model.action_head(x))
+
+
 @pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("mode", MODES)
 def test_skip_final_layer_matches_full_forward(mode: str, impl: str) -> None:
+    """The final layer's skipped positions change nothing: forward (which computes only the read
+    positions there) and predict_last_action (only the last one) equal a full computation."""
     model = make_dt(mode, impl, n_layers=3)
     w = window(b=3)
     w["attention_mask"][0, :4] = 0
     w["attention_mask"][1, :1] = 0
-    full = run(model, w)[:, -1]
+    ref = unoptimized_forward(model, w)
+    torch.testing.assert_close(run(model, w), ref, atol=1e-6, rtol=0)
     fast = model.predict_last_action(**w, skip_final_layer=True)
     slow = model.predict_last_action(**w, skip_final_layer=False)
-    torch.testing.assert_close(fast, full, atol=1e-6, rtol=0)
-    torch.testing.assert_close(slow, full, atol=0, rtol=0)
+    torch.testing.assert_close(fast, ref[:, -1], atol=1e-6, rtol=0)
+    torch.testing.assert_close(slow, ref[:, -1], atol=1e-6, rtol=0)
 
 
 @pytest.mark.parametrize("mode", MODES)

@@ -66,7 +66,11 @@ class TrainConfig:
     weight_decay: float = 1e-4  # Table 4
     warmup_steps: int = 10_000  # Table 4 prints 1e5, as long as the whole run; DT's own 1e4 is used
     grad_clip: float = 0.25  # Table 4
-    bf16: bool = False  # bf16 autocast on CPU; kept only where it measures faster at the same loss
+    # bf16 autocast + written-out attention: the fastest training step on this CPU (AVX-512/AMX),
+    # 0.64x the fp32 step time with the same loss curve (benchmarks/bench_attention.py);
+    # torch.compile measured slower and is not used.
+    bf16: bool = True
+    attn_impl: str = "matmul"  # "matmul" (fastest under bf16) or "sdpa" (fastest in fp32)
 
     # ---- evaluation
     target_return: float = 0.0  # in reward units; 0 = the dataset's best episode return (SPEC §3)
@@ -84,6 +88,7 @@ class TrainConfig:
             "method": ("dtpro", "dt"),
             "subgoal_method": ("rtg", "random", "fixed"),
             "plan_token_mode": ("separate", "fused"),
+            "attn_impl": ("matmul", "sdpa"),
         }
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:

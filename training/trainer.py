@@ -171,6 +171,7 @@ def build_plan_coder(cfg: TrainConfig, obs_dim: int) -> PlanCoder:
         decoder_layers=cfg.decoder_layers,
         decoder_heads=cfg.decoder_heads,
         dropout=cfg.plan_dropout,
+        attn_impl=cfg.attn_impl,
     )
 
 
@@ -187,6 +188,7 @@ def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> DecisionTransf
         n_heads=cfg.n_heads,
         dropout=cfg.dropout,
         plan_token_mode=cfg.plan_token_mode if dtpro else "off",
+        attn_impl=cfg.attn_impl,
     )
 
 

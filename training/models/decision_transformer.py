@@ -25,6 +25,11 @@ every row (also a padding query's row) has at least one allowed key and softmax 
 all -inf row (no NaN). Padded steps' raw inputs are replaced by zeros before embedding, so arbitrary
 garbage (even NaN/inf) in padding cannot leak into real positions through 0 * inf.
 
+Attention: ``attn_impl="sdpa"`` (default) or ``"matmul"``, same weights, same outputs (to 1e-5).
+benchmarks/bench_attention.py on the 2-core dev CPU: in fp32 SDPA is 5-10% faster than matmul;
+the fastest training step is matmul under bf16 autocast (~0.64x the fp32 matmul step, loss curve
+within 2e-4 relative over 100 steps); torch.compile was slower than eager there.
+
 Export notes (ONNX, opset 17+, dynamic batch): no data-dependent Python control flow in
 ``forward``; every branch is on constructor flags or static shapes. Timesteps are clamped to
 [0, max_timestep - 1] so an out-of-range step cannot make the ONNX Gather fail at serving time.
