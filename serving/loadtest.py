@@ -787,7 +787,7 @@ def plot_sweep(records: Sequence[dict[str, Any]], out: str | Path, title: str = 
                                 xytext=(4, -12), fontsize=8, color="red")
     if floor:
         xs = [c for c in sorted(floor) if not conc or c in conc]
-        ax_thr.plot(xs, [floor[c] for c in xs], ":", marker="s", color="black", label="model-only floor (onnxruntime, no HTTP)")
+        ax_thr.plot(xs, [floor[c] for c in xs], ":", marker="s", color="black", label="model-only floor (onnxruntime, no HTTP, best of 1 or 2 call streams)")
     for ax in (ax_lat, ax_thr):
         ax.set_xscale("log", base=2)
         if conc:
@@ -820,7 +820,7 @@ def plot_sweep(records: Sequence[dict[str, Any]], out: str | Path, title: str = 
             if r["error_count"]:
                 kinds = ", ".join(f"{v} × {k}" for k, v in r["errors"].items())
                 ax_orate.annotate(f"{100 * r['error_count'] / max(n, 1):.0f}% not answered 200 ({kinds})", (r["offered_rate"], r["achieved_rate"]),
-                                  textcoords="offset points", xytext=(-150, 8), fontsize=7, color="red")
+                                  textcoords="offset points", xytext=(-270, 8), fontsize=7, color="red")
     ax_orate.plot([0, top], [0, top], ":", color="grey", label="achieved = offered")
     ax_olat.set_yscale("log")
     ax_olat.set_ylabel("latency from the intended send time, ms (log scale)")

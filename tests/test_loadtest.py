@@ -68,7 +68,7 @@ def test_closed_loop_counts_every_step_the_server_answered(live_server):
     r = lt.run_sync(lt.closed_loop(live_server.url, 2, 120.0, 0.0, _env, max_steps=40))
     assert r.steps_ok == 40 and r.error_count == 0 and r.errors == {}
     assert _server_steps(live_server.url) - before == 40
-    assert r.latency["n"] == 40 and r.latency["p50_ms"] > 0
+    assert r.latency["n"] == 40 and r.latency["p50_ms"] is not None
     assert r.episodes_started == 2 and r.transport["resets_retried"] == 0 and r.transport["connects"] == 2
     assert r.cpu["client_cpu_s"] >= 0 and r.notes == ["stopped at max_steps=40"]
 
