@@ -17,7 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 from fastapi import FastAPI
 
-from serving.batching import MicroBatcher
+from serving.batching import MicroBatcher, batchable
 from serving.dependencies import Runtime
 from serving.episode_service import EpisodeService
 from serving.episode_store import EpisodeState, EpisodeStore, InProcessEpisodeStore
@@ -56,12 +56,18 @@ def _make_store(settings: ServerSettings, metrics: Metrics) -> EpisodeStore:
 
 
 def _make_batchers(settings: ServerSettings, registry: ModelRegistry, executor: ThreadPoolExecutor) -> dict[str, MicroBatcher]:
-    """One micro-batcher per model when batching is on; as many batches in flight as pool threads."""
+    """One micro-batcher per batchable model when batching is on; as many batches in flight as pool threads."""
     if settings.batch_max_size <= 0:
         return {}
-    return {name: MicroBatcher(model, executor, settings.batch_max_size, settings.batch_window_ms / 1e3,
-                               max_inflight=settings.worker_threads, max_queued=settings.batch_max_queued)
-            for name, model in registry.models.items()}
+    batchers = {}
+    for name, model in registry.models.items():
+        ok, why = batchable(model)
+        if not ok:
+            log.info("model %s runs each step alone (%s)", name, why)
+            continue
+        batchers[name] = MicroBatcher(model, executor, settings.batch_max_size, settings.batch_window_ms / 1e3,
+                                      max_inflight=settings.worker_threads, max_queued=settings.batch_max_queued)
+    return batchers
 
 
 async def _sweep_forever(store: EpisodeStore, interval_s: float) -> None:

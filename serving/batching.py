@@ -27,6 +27,9 @@ batch of B > 1 onnxruntime may pick other kernels / blockings for the larger GEM
 differ from its batch-1 result in the last float32 bits (measured: see docs/serving-performance.md;
 the tests bound it at 1e-6).
 
+Only fp32 models are batched (:func:`batchable`): in a dynamically quantized graph a row's result
+depends on the other rows of its batch.
+
 Back-pressure: at most ``max_queued`` steps wait or run in the batcher; beyond that
 :class:`BatcherOverloaded` is raised and the service answers 503 + Retry-After rather than letting
 latency grow without bound.
@@ -43,6 +46,20 @@ import numpy as np
 
 from serving.episode_store import ContextRing
 from serving.model_registry import LoadedModel
+
+
+def batchable(model: LoadedModel) -> tuple[bool, str]:
+    """Whether this model's steps may share calls, and why not.
+
+    fp32 graphs compute every row independently (a row is bit-identical to its batch-1 result here).
+    Dynamically quantized (int8) graphs do not: ``DynamicQuantizeLinear`` scales an activation
+    tensor by its range *across the batch*, so an episode's action would depend on which other
+    episodes it was batched with (``training/quantize.py``). Such models run each step alone.
+    """
+    quantized = [f.file for f in model.manifest.files() if f.quantization != "none"]
+    if quantized:
+        return False, f"{', '.join(quantized)} quantized: batched results would depend on the batch"
+    return True, ""
 
 
 class BatcherOverloaded(RuntimeError):

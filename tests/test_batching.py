@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from serving.batching import BatcherOverloaded, MicroBatcher, _Buffers, fill_row
+from serving.batching import BatcherOverloaded, MicroBatcher, _Buffers, batchable, fill_row
 from serving.client import AsyncDTProClient
 from serving.episode_store import ContextRing
 from serving.model_registry import LoadedModel
@@ -155,6 +155,17 @@ def test_a_failing_batch_fails_each_of_its_steps_and_the_next_batch_works(dtpro_
     assert all(isinstance(f, RuntimeError) for f in failed)
     monkeypatch.setattr(dtpro_model.bundle, "act", real_act)
     np.testing.assert_allclose(ok[1], dtpro_model.infer(*cases[2])[1], atol=ATOL, rtol=0)
+
+
+def test_only_fp32_models_are_batched(dtpro_model):
+    assert batchable(dtpro_model) == (True, "")
+    m = dtpro_model.manifest
+    int8 = m.model_copy(update={"policy": m.policy.model_copy(update={"quantization": "int8-dynamic"})})
+    model = LoadedModel(dtpro_model.name, dtpro_model.bundle.__class__(dtpro_model.bundle.path, int8, dtpro_model.bundle.policy,
+                                                                       dtpro_model.bundle.encoder, None),
+                        dtpro_model.action_low, dtpro_model.action_high)
+    ok, why = batchable(model)
+    assert not ok and "policy.onnx" in why
 
 
 # ------------------------------------------------------------------------- through the server
