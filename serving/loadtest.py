@@ -830,7 +830,8 @@ def plot_sweep(records: Sequence[dict[str, Any]], out: str | Path, title: str = 
     for ax in (ax_olat, ax_orate):
         ax.set_xlabel("offered step requests/s (constant arrival rate)")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        if opened:
+            ax.legend(fontsize=8)
     if not opened:
         for ax in (ax_olat, ax_orate):
             ax.text(0.5, 0.5, "no open-loop runs", ha="center", va="center", transform=ax.transAxes)
