@@ -57,10 +57,10 @@ class DriveReport:
 
 
 def make_env(env_id: str) -> Any:
-    """The evaluation env of a model's ``env_id``: our maze2d envs by dataset id, else ``gymnasium.make``."""
-    from training.envs.maze2d import MAZE2D_DATASETS, make_eval_env
+    """The evaluation env of a model's ``env_id``: ours by dataset id (maze2d, locomotion), else ``gymnasium.make``."""
+    from training.envs.registry import is_known, make_eval_env
 
-    if env_id in MAZE2D_DATASETS:
+    if is_known(env_id):
         return make_eval_env(env_id)
     import gymnasium as gym
 

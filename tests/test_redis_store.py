@@ -168,24 +168,32 @@ def test_one_episode_is_serialized_across_replicas_while_others_proceed(prefix):
             await a.create(_state("x"))
             await a.create(_state("y"))
             order: list[str] = []
+            # Events, not sleeps, order the steps, so a loaded machine cannot reorder them; the one
+            # sleep gives b's blocked acquire time to (wrongly) get in if the lock did not hold.
+            a_in, b_trying, y_done = asyncio.Event(), asyncio.Event(), asyncio.Event()
 
             async def hold_on_a():
                 async with a.acquire("x") as st:
                     order.append("a in")
-                    await asyncio.sleep(0.15)
+                    a_in.set()
+                    await asyncio.wait_for(b_trying.wait(), 10)
+                    await asyncio.wait_for(y_done.wait(), 10)
+                    await asyncio.sleep(0.1)
                     st.next_step = 1
                     await a.save(st)
                     order.append("a out")
 
             async def then_on_b():
-                await asyncio.sleep(0.03)
+                await a_in.wait()
+                b_trying.set()
                 async with b.acquire("x") as st:
                     order.append(f"b in, sees step {st.next_step}")  # the first holder's write, not a stale read
 
             async def other_episode():
-                await asyncio.sleep(0.05)
+                await a_in.wait()
                 async with b.acquire("y"):
                     order.append("y")
+                y_done.set()
 
             await asyncio.gather(hold_on_a(), then_on_b(), other_episode())
             assert order == ["a in", "y", "a out", "b in, sees step 1"]

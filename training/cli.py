@@ -22,13 +22,26 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescription
 
 # --------------------------------------------------------------------------------------- data
 def _cmd_data_make(args: argparse.Namespace) -> int:
-    from training.datagen.maze2d import make_dataset
+    from training.envs.locomotion import LOCOMOTION_DATASETS
     from training.envs.maze2d import MAZE2D_DATASETS
 
+    if args.dataset_id in LOCOMOTION_DATASETS:
+        from training.datagen.locomotion import make_dataset as make_locomotion
+
+        try:
+            path = make_locomotion(args.dataset_id, args.out_dir, behaviour_dir=args.behaviour_dir,
+                                   n_steps=args.steps, seed=args.seed, progress=not args.no_progress)
+        except FileNotFoundError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"wrote {path}")
+        return 0
     if args.dataset_id not in MAZE2D_DATASETS:
-        known = ", ".join(sorted(MAZE2D_DATASETS))
+        known = ", ".join(sorted(MAZE2D_DATASETS) + sorted(LOCOMOTION_DATASETS))
         print(f"error: unknown dataset id {args.dataset_id!r}; known: {known}", file=sys.stderr)
         return 2
+    from training.datagen.maze2d import make_dataset
+
     path = make_dataset(
         args.dataset_id,
         args.out_dir,
@@ -37,6 +50,32 @@ def _cmd_data_make(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     print(f"wrote {path}")
+    return 0
+
+
+def _cmd_data_behaviour(args: argparse.Namespace) -> int:
+    from training.envs.locomotion import LOCOMOTION_ENVS
+
+    if args.env not in LOCOMOTION_ENVS:
+        print(f"error: unknown env {args.env!r}; known: {', '.join(LOCOMOTION_ENVS)}", file=sys.stderr)
+        return 2
+    try:
+        from training.datagen.behaviour_sac import train_behaviour_policy
+    except ImportError as e:  # stable-baselines3 is its own extra
+        print(f"error: {e}; install with: pip install 'dtpro[behaviour]'", file=sys.stderr)
+        return 2
+    out = train_behaviour_policy(args.env, Path(args.behaviour_dir) / args.env, seed=args.seed,
+                                 target_return=args.target_return, max_steps=args.max_steps,
+                                 eval_every=args.eval_every, eval_episodes=args.eval_episodes)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_data_card(args: argparse.Namespace) -> int:
+    from training.dataset_card import write_card
+
+    for did in args.dataset_ids:
+        print(f"wrote {write_card(did, args.data_dir, args.out_dir, args.behaviour_dir)}")
     return 0
 
 
@@ -54,7 +93,7 @@ def _cmd_data_info(args: argparse.Namespace) -> int:
 
 def _add_data(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("data", help="generate, inspect and validate offline datasets", formatter_class=_Formatter)
-    dsub = p.add_subparsers(dest="data_cmd", required=True, metavar="{make,info}")
+    dsub = p.add_subparsers(dest="data_cmd", required=True, metavar="{make,behaviour,card,info}")
 
     mk = dsub.add_parser(
         "make",
@@ -64,12 +103,39 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
         "Writes <out-dir>/<dataset-id>.hdf5 (D4RL layout) and a .json sidecar. Interrupted runs resume\n"
         "from the finished chunks in <out-dir>/.chunks/ (shared by the dense and sparse variants).",
     )
-    mk.add_argument("dataset_id", help="dataset id, e.g. maze2d-umaze-dense, maze2d-medium-sparse")
+    mk.add_argument("dataset_id", help="dataset id, e.g. maze2d-umaze-dense, hopper-medium, hopper-medium-delayed")
     mk.add_argument("--steps", type=int, default=None, help="number of transitions (default: the dataset's own, 1M for umaze)")
     mk.add_argument("--seed", type=int, default=0, help="generation seed")
     mk.add_argument("--out-dir", default=DEFAULT_DATA_DIR, help="output folder (env DTPRO_DATA_DIR)")
     mk.add_argument("--no-progress", action="store_true", help="no progress bar")
+    mk.add_argument("--behaviour-dir", default="behaviour_policies",
+                    help="where locomotion behaviour policies live (<dir>/<env>/policy.npz, replay.npz)")
     mk.set_defaults(func=_cmd_data_make)
+
+    bh = dsub.add_parser(
+        "behaviour",
+        help="train the SAC behaviour policy of a locomotion env up to the D4RL medium level",
+        formatter_class=_Formatter,
+        description="stable-baselines3 SAC on <env>-v5, evaluated every --eval-every steps (stochastic), stopped\n"
+        "when the mean evaluation return reaches the D4RL medium level. Writes <behaviour-dir>/<env>/policy.npz\n"
+        "(the actor, numpy), policy.json and replay.npz (medium-replay); checkpoints let a killed run resume.",
+    )
+    bh.add_argument("env", help="hopper, walker2d or halfcheetah")
+    bh.add_argument("--seed", type=int, default=0, help="SAC seed")
+    bh.add_argument("--target-return", type=float, default=None, help="stop return (default: the D4RL medium level)")
+    bh.add_argument("--max-steps", type=int, default=1_000_000, help="give up after this many env steps")
+    bh.add_argument("--eval-every", type=int, default=5_000, help="env steps between evaluations")
+    bh.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
+    bh.add_argument("--behaviour-dir", default="behaviour_policies", help="output root")
+    bh.set_defaults(func=_cmd_data_behaviour)
+
+    cd = dsub.add_parser("card", help="write the dataset card (Markdown + return/length plot) of generated datasets",
+                         formatter_class=_Formatter)
+    cd.add_argument("dataset_ids", nargs="+", help="dataset ids in --data-dir")
+    cd.add_argument("--data-dir", default=DEFAULT_DATA_DIR, help="where dataset ids are looked up")
+    cd.add_argument("--out-dir", default="docs/datasets", help="where cards and the index go")
+    cd.add_argument("--behaviour-dir", default="behaviour_policies", help="behaviour policies (for locomotion cards)")
+    cd.set_defaults(func=_cmd_data_card)
 
     info = dsub.add_parser(
         "info",

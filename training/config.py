@@ -37,6 +37,15 @@ class TrainConfig:
     n_subgoals: int = 5  # n in Alg. 1; the paper uses 5–10
     fixed_interval: int = 0  # steps between subgoals for "fixed"; 0 = spread over the rest of the episode
 
+    # ---- sparse rewards (SPEC §3, paper §4.4): which returns-to-go plan search runs on
+    rtg_source: str = "dataset"  # "dataset" (the data's own), "critic" (a return-predicting DT relabels
+    #                               them: delayed/sparse rewards) or "uniform" (G spread evenly; ablation)
+    critic_steps: int = 2_000  # optimiser steps of the return-decomposition critic
+    critic_batch_episodes: int = 16  # whole episodes per critic step
+    critic_embed: int = 64  # critic width (2 layers, 4 heads, K = context_length)
+    critic_layers: int = 2
+    critic_lr: float = 3e-4
+
     # ---- plan coding (stage 1)
     plan_dim: int = 16  # z dimension: 16 for MuJoCo, 4 for Maze2d (App. C.4)
     encoder_hidden: int = 128  # plan-encoder MLP width
@@ -89,6 +98,7 @@ class TrainConfig:
             "subgoal_method": ("rtg", "random", "fixed"),
             "plan_token_mode": ("separate", "fused"),
             "attn_impl": ("matmul", "sdpa"),
+            "rtg_source": ("dataset", "critic", "uniform"),
         }
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:

@@ -25,7 +25,7 @@ def env_id_of(ds: OfflineDataset, cfg: TrainConfig | None = None) -> str:
 
 
 def make_envs(dataset_id: str, n: int) -> list[Any]:
-    from training.envs.maze2d import make_eval_env
+    from training.envs.registry import make_eval_env
 
     return [make_eval_env(dataset_id) for _ in range(n)]
 

@@ -195,7 +195,7 @@ def export_and_evaluate(
     command: str = "",
 ) -> dict[str, Any]:
     """Export a run, then score the *bundle* (onnxruntime) and record that in its manifest."""
-    from training.envs.maze2d import get_spec, make_eval_env
+    from training.envs.registry import make_eval_env, max_episode_steps
     from training.evaluate import env_id_of, evaluate_actor, reference_scores
     from training.features import Normalizer
     from training.trainer import load_run
@@ -206,7 +206,7 @@ def export_and_evaluate(
     low, high = env.action_space.low, env.action_space.high
     env.close()
     out = export_bundle(
-        art, out_dir, name, {"status": "pending"}, get_spec(env_id).max_episode_steps, low, high, include_decoder
+        art, out_dir, name, {"status": "pending"}, max_episode_steps(env_id), low, high, include_decoder
     )
     bundle = load_bundle(out)
     norm = Normalizer.from_dict(bundle.manifest.model_dump())

@@ -46,6 +46,7 @@ class RunArtifacts:
     target_return: float
     wall_s: dict[str, float] = field(default_factory=dict)
     losses: dict[str, list[float]] = field(default_factory=dict)
+    diagnostics: dict[str, Any] = field(default_factory=dict)  # e.g. RTG relabelling error
 
 
 class Logger:
@@ -245,10 +246,16 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
 
     coder = None
     plans = None
+    diagnostics: dict[str, Any] = {}
     if cfg.method == "dtpro":
+        plan_rtg = rtg
+        if cfg.rtg_source != "dataset":
+            t = time.perf_counter()
+            plan_rtg, diagnostics = relabel_rtg(cfg, ds, data, run_dir, log)
+            wall["critic_s"] = time.perf_counter() - t
         t = time.perf_counter()
         subgoals = build_subgoal_dataset(
-            ds, cfg.n_subgoals, method=cfg.subgoal_method, seed=cfg.seed, rtg=rtg,
+            ds, cfg.n_subgoals, method=cfg.subgoal_method, seed=cfg.seed, rtg=plan_rtg,
             fixed_interval=cfg.fixed_interval or None,
         )
         wall["plan_search_s"] = time.perf_counter() - t
@@ -307,7 +314,66 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         policy_step, run_dir / "stage2.pt", rng2, log, cfg, on_checkpoint=eval_hook,
     )
     wall["stage2_s"] = time.perf_counter() - t
-    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, wall, losses)
+    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, wall, losses, diagnostics)
+
+
+def _base_dataset_rtg(cfg: TrainConfig, ds: OfflineDataset) -> np.ndarray | None:
+    """The dense RTG of a delayed dataset's base, when that file is at hand (for diagnostics only)."""
+    base = ds.metadata.get("base_dataset_id")
+    if not base:
+        return None
+    try:
+        dense = load_dataset(str(base), cfg.data_dir)
+    except Exception:  # not generated here: no diagnostic, nothing else depends on it
+        return None
+    if dense.n_steps != ds.n_steps or not np.array_equal(dense.observations, ds.observations):
+        return None
+    return dense.returns_to_go()
+
+
+def relabel_rtg(cfg: TrainConfig, ds: OfflineDataset, data: PreparedData, run_dir: Path,
+                log: Logger) -> tuple[np.ndarray, dict[str, Any]]:
+    """RTG for plan search from the critic (or the uniform spread), plus how close it is to the truth."""
+    from training.models.return_critic import (
+        CriticConfig,
+        ReturnDecompositionDT,
+        predict_rtg,
+        train_critic,
+        uniform_rtg,
+    )
+
+    starts, ends = ds.episode_bounds()
+    returns = ds.episode_returns()
+    if cfg.rtg_source == "uniform":
+        out = uniform_rtg(starts, ends, returns)
+    else:
+        ccfg = CriticConfig(context_length=cfg.context_length, embed_dim=cfg.critic_embed, n_layers=cfg.critic_layers,
+                            max_timestep=cfg.max_timestep, steps=cfg.critic_steps,
+                            batch_episodes=cfg.critic_batch_episodes, lr=cfg.critic_lr)
+        path = run_dir / "critic.pt"
+        if path.is_file():
+            model = ReturnDecompositionDT(ds.obs_dim, ds.act_dim, ccfg)
+            model.load_state_dict(torch.load(path, weights_only=False)["model"])
+            log.line(f"[critic] loaded {path}")
+        else:
+            model = train_critic(data.states, data.actions, starts, ends, returns, cfg.rtg_scale, ccfg, cfg.seed,
+                                 log=log.line, log_every=cfg.log_every)
+            tmp = path.with_name(path.name + ".partial")
+            torch.save({"model": model.state_dict()}, tmp)
+            tmp.replace(path)
+        out = predict_rtg(model, data.states, data.actions, starts, ends, returns, cfg.rtg_scale)
+    diag: dict[str, Any] = {"rtg_source": cfg.rtg_source}
+    truth = _base_dataset_rtg(cfg, ds)
+    if truth is not None:
+        flat = np.repeat(returns, ends - starts)  # what the delayed data itself says: G everywhere
+        for name, est in (("relabelled", out), ("uniform", uniform_rtg(starts, ends, returns)), ("delayed", flat)):
+            err = est - truth
+            diag[f"rtg_rmse_{name}"] = float(np.sqrt(np.mean(err**2)))
+            diag[f"rtg_corr_{name}"] = float(np.corrcoef(est, truth)[0, 1]) if np.std(est) > 0 else 0.0
+        log.line("[critic] RTG vs the dense truth: RMSE relabelled {rtg_rmse_relabelled:.1f}, uniform "
+                 "{rtg_rmse_uniform:.1f}, delayed {rtg_rmse_delayed:.1f}; corr {rtg_corr_relabelled:.3f} / "
+                 "{rtg_corr_uniform:.3f}".format(**diag))
+    return out, diag
 
 
 def load_run(run_dir: str | Path) -> RunArtifacts:

@@ -1,0 +1,178 @@
+"""Locomotion datasets: envs, the delayed-reward protocol, behaviour-actor rollouts and `dtpro data make`.
+
+Everything runs the real MuJoCo envs; the behaviour actor is a randomly initialised numpy SAC actor
+(tests/test_behaviour_sac.py trains a real one with stable-baselines3), which is all the generator
+needs to be tested for determinism, resuming and bookkeeping.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from training.data.loading import load_dataset
+from training.datagen import locomotion as gen
+from training.datagen.sac_actor import SacActor
+from training.envs.locomotion import DelayedReward, delay_rewards, get_spec, make_eval_env
+from training.envs.registry import make_eval_env as registry_env
+from training.envs.registry import max_episode_steps
+
+
+def _random_actor(obs_dim: int, act_dim: int, seed: int = 0, hidden: int = 32) -> SacActor:
+    rng = np.random.default_rng(seed)
+    w = [(rng.normal(0, 0.3, (hidden, obs_dim)), rng.normal(0, 0.1, hidden)),
+         (rng.normal(0, 0.3, (hidden, hidden)), rng.normal(0, 0.1, hidden))]
+    mu = (rng.normal(0, 0.3, (act_dim, hidden)), np.zeros(act_dim))
+    ls = (rng.normal(0, 0.1, (act_dim, hidden)), np.full(act_dim, -1.0))
+    return SacActor(w, mu, ls, {"note": "random test actor"})
+
+
+@pytest.fixture()
+def behaviour_dir(tmp_path: Path) -> Path:
+    d = tmp_path / "behaviour" / "hopper"
+    d.mkdir(parents=True)
+    _random_actor(11, 3).save(d / "policy.npz")
+    return tmp_path / "behaviour"
+
+
+def test_delay_rewards_moves_each_episode_return_to_its_last_step():
+    r = np.array([1.0, 2.0, 3.0, -1.0, 5.0, 0.5], np.float32)
+    starts, ends = np.array([0, 3, 5]), np.array([3, 5, 6])
+    out = delay_rewards(r, starts, ends)
+    np.testing.assert_allclose(out, [0, 0, 6, 0, 4, 0.5])
+
+
+def test_delayed_env_pays_the_same_return_at_the_end_only():
+    dense, delayed = make_eval_env("hopper-medium"), make_eval_env("hopper-medium-delayed")
+    assert isinstance(delayed, DelayedReward)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (1000, 3)).astype(np.float32)
+    totals = []
+    for env in (dense, delayed):
+        env.reset(seed=7)
+        rewards, done, t = [], False, 0
+        while not done:
+            _, r, term, trunc, _ = env.step(actions[t])
+            rewards.append(r)
+            done, t = term or trunc, t + 1
+        totals.append(rewards)
+    d, late = np.array(totals[0]), np.array(totals[1])
+    assert len(d) == len(late) and len(d) < 1000  # random actions make the hopper fall: a terminal
+    assert np.all(late[:-1] == 0.0) and late[-1] == pytest.approx(d.sum())
+
+
+def test_registry_covers_both_families():
+    assert registry_env("hopper-medium").observation_space.shape == (11,)
+    assert registry_env("walker2d-medium-replay").observation_space.shape == (17,)
+    assert registry_env("maze2d-umaze-dense").observation_space.shape == (4,)
+    assert max_episode_steps("halfcheetah-medium") == 1000
+    with pytest.raises(KeyError, match="no evaluation env for dataset id 'hopper-expert'"):
+        registry_env("hopper-expert")
+
+
+def test_sac_actor_roundtrip_and_sampling(tmp_path: Path):
+    a = _random_actor(11, 3, seed=1)
+    a.save(tmp_path / "p.npz")
+    b = SacActor.load(tmp_path / "p.npz")
+    obs = np.random.default_rng(0).normal(size=(5, 11))
+    np.testing.assert_allclose(a.act(obs), b.act(obs), atol=1e-6)
+    s1 = b.act(obs, np.random.default_rng(3))
+    s2 = b.act(obs, np.random.default_rng(3))
+    assert np.array_equal(s1, s2) and np.all(np.abs(s1) <= 1.0)
+    assert not np.allclose(s1, b.act(obs))  # stochastic differs from the mean action
+    assert b.meta["note"] == "random test actor"
+
+
+def test_medium_generation_is_deterministic_and_resumes_bit_identically(tmp_path, monkeypatch, behaviour_dir):
+    monkeypatch.setattr(gen, "CHUNK_STEPS", 600)  # 3 chunks of whole episodes
+    spec = get_spec("hopper-medium")
+    policy = behaviour_dir / "hopper" / "policy.npz"
+    full = gen.generate_medium(spec, policy, n_steps=1500, seed=4, progress=False, checkpoint_dir=tmp_path / "c1")
+    assert full.n_steps == 1500
+    assert not np.any(full.terminals & full.timeouts)
+    assert full.terminals.any()  # the random actor falls over: real terminations are kept
+    assert full.terminals[-1] or full.timeouts[-1]
+    # kill after the first chunk: keep only it, regenerate the rest
+    chunks = sorted((tmp_path / "c1").glob("chunk*.npz"))
+    assert len(chunks) == 3
+    for c in chunks[1:]:
+        c.unlink()
+    resumed = gen.generate_medium(spec, policy, n_steps=1500, seed=4, progress=False, checkpoint_dir=tmp_path / "c1")
+    fresh = gen.generate_medium(spec, policy, n_steps=1500, seed=4, progress=False, checkpoint_dir=None)
+    for name in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        assert np.array_equal(getattr(full, name), getattr(resumed, name)), name
+        assert np.array_equal(getattr(full, name), getattr(fresh, name)), name
+    other = gen.generate_medium(spec, policy, n_steps=1500, seed=5, progress=False)
+    assert not np.array_equal(other.observations, full.observations)
+
+
+def test_data_make_writes_medium_and_delayed_with_reference_scores(tmp_path, behaviour_dir, capsys):
+    from training.cli import main
+
+    out = tmp_path / "data"
+    for did in ("hopper-medium", "hopper-medium-delayed"):
+        rc = main(["data", "make", did, "--steps", "800", "--out-dir", str(out), "--behaviour-dir",
+                   str(behaviour_dir), "--no-progress"])
+        assert rc == 0
+    dense = load_dataset("hopper-medium", out)
+    delayed = load_dataset("hopper-medium-delayed", out)
+    side = json.loads((out / "hopper-medium-delayed.json").read_text())
+    assert side["ref_max_score"] == 3234.3 and side["reference_scores"]["random"]["n_episodes"] == 100
+    assert side["base_dataset_id"] == "hopper-medium" and side["target_return"] == 3600.0
+    assert np.array_equal(dense.observations, delayed.observations)
+    np.testing.assert_allclose(dense.episode_returns(), delayed.episode_returns(), rtol=1e-5)
+    starts, ends = delayed.episode_bounds()
+    inner = np.ones(delayed.n_steps, bool)
+    inner[ends - 1] = False
+    assert np.all(delayed.rewards[inner] == 0.0)
+
+
+def test_data_make_without_a_behaviour_policy_says_what_to_run(tmp_path, capsys):
+    from training.cli import main
+
+    rc = main(["data", "make", "walker2d-medium", "--out-dir", str(tmp_path), "--behaviour-dir", str(tmp_path)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "walker2d/policy.npz" in err and "dtpro data behaviour walker2d" in err
+    rc = main(["data", "make", "walker2d-expert", "--out-dir", str(tmp_path)])
+    assert rc == 2 and "unknown dataset id 'walker2d-expert'" in capsys.readouterr().err
+
+
+def test_delayed_dtpro_run_relabels_rtg_with_the_critic_and_records_it(tmp_path, behaviour_dir):
+    from training.cli import main
+    from training.config import build_config
+    from training.pipeline import train_and_record
+
+    out = tmp_path / "data"
+    for did in ("hopper-medium", "hopper-medium-delayed"):
+        assert main(["data", "make", did, "--steps", "800", "--out-dir", str(out), "--behaviour-dir",
+                     str(behaviour_dir), "--no-progress"]) == 0
+    cfg = build_config(dataset="hopper-medium-delayed", preset="smoke", overrides=["critic_steps=3"],
+                       data_dir=str(out), run_dir=str(tmp_path / "run"))
+    assert cfg.rtg_source == "critic" and cfg.target_return == 3600.0  # from training/configs/
+    ledger = tmp_path / "ledger.jsonl"
+    res = train_and_record(cfg, ledger_path=ledger, quiet=True)
+    assert res["method"] == "dtpro-critic-rtg" and res["train_steps"]["critic"] == 3
+    assert (tmp_path / "run" / "critic.pt").is_file()
+    diag = res["diagnostics"]
+    # the delayed data itself knows nothing of timing: its flat RTG is the worst estimate of the truth
+    assert diag["rtg_rmse_delayed"] > diag["rtg_rmse_uniform"]
+    assert json.loads(ledger.read_text().splitlines()[0])["dataset"] == "hopper-medium-delayed"
+
+
+def test_dataset_card_is_generated_from_the_data(tmp_path, behaviour_dir):
+    from training.cli import main
+
+    out = tmp_path / "data"
+    assert main(["data", "make", "hopper-medium", "--steps", "600", "--out-dir", str(out), "--behaviour-dir",
+                 str(behaviour_dir), "--no-progress"]) == 0
+    cards = tmp_path / "cards"
+    assert main(["data", "card", "hopper-medium", "--data-dir", str(out), "--out-dir", str(cards)]) == 0
+    ds = load_dataset("hopper-medium", out)
+    text = (cards / "hopper-medium.md").read_text()
+    assert f"| episodes | {ds.n_episodes:,} |" in text and "| steps | 600 |" in text
+    assert (cards / "hopper-medium.png").stat().st_size > 1000
+    assert "[hopper-medium](hopper-medium.md)" in (cards / "README.md").read_text()
