@@ -18,7 +18,8 @@ from serving.settings import ServerSettings
 
 def uvicorn_config(settings: ServerSettings, **overrides: object) -> uvicorn.Config:
     kw: dict = {"host": settings.host, "port": settings.port, "log_level": settings.log_level,
-                "loop": "auto", "http": "auto", "lifespan": "on", "timeout_graceful_shutdown": 10}
+                "loop": "auto", "http": "auto", "lifespan": "on", "timeout_graceful_shutdown": 10,
+                "access_log": settings.access_log}
     kw.update(overrides)
     return uvicorn.Config(create_app(settings), **kw)
 

@@ -51,6 +51,11 @@ class ServerSettings(BaseSettings):
         description="comma-separated API keys; when set, /v1/* needs 'Authorization: Bearer <key>' or 'X-API-Key: <key>'",
     )
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field("info", description="uvicorn log level")
+    access_log: bool = Field(
+        False,
+        description="uvicorn's per-request access log line (off: it cost 40-50 us of server CPU per step, "
+        "docs/serving-performance.md; /metrics counts every request by route and status anyway)",
+    )
     store: Literal["memory", "redis"] = Field(
         "memory", description="episode store backend ('memory': in-process, one replica; 'redis': shared by replicas, survives restarts)"
     )

@@ -56,3 +56,11 @@ def test_default_models_dir_is_the_repo_exported_models(monkeypatch):
     monkeypatch.delenv("DTPRO_MODELS_DIR", raising=False)
     assert ServerSettings().resolved_models_dir() == REPO_MODELS_DIR
     assert REPO_MODELS_DIR.name == "exported_models" and (REPO_MODELS_DIR.parent / "serving").is_dir()
+
+
+def test_access_log_is_off_unless_asked_for(monkeypatch, tmp_path):
+    from serving.server import uvicorn_config
+
+    assert uvicorn_config(ServerSettings(models_dir=tmp_path)).access_log is False
+    monkeypatch.setenv("DTPRO_ACCESS_LOG", "true")
+    assert uvicorn_config(ServerSettings(models_dir=tmp_path)).access_log is True
