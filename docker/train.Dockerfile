@@ -6,6 +6,7 @@
 #   docker build -f docker/train.Dockerfile -t dtpro-train .          # from the repository root
 #   docker run --rm -v "$PWD:/work" dtpro-train data make maze2d-umaze-dense
 #   docker run --rm -v "$PWD:/work" dtpro-train train --dataset maze2d-umaze-dense
+#   docker run --rm -v "$PWD:/work" dtpro-train data make hopper-medium    # reads /work/behaviour_policies/
 ARG PYTHON_IMAGE=python:3.11-slim
 FROM ${PYTHON_IMAGE}
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
@@ -22,11 +23,12 @@ WORKDIR /opt/dtpro/src
 COPY pyproject.toml README.md ./
 COPY serving/ serving/
 COPY training/ training/
-# train (torch, onnx, data and env) + serve (the HTTP clients that `dtpro drive` uses). DL3013: this
+# train (torch, onnx, data and env) + serve (the HTTP clients that `dtpro drive` uses) + behaviour
+# (stable-baselines3, for `dtpro data behaviour`). DL3013: this
 # installs the project itself, whose dependencies are ranges in pyproject (torch, the one that
 # matters for size and results, is pinned exactly above)
 # hadolint ignore=DL3013
-RUN pip install --no-cache-dir ".[train,serve]" \
+RUN pip install --no-cache-dir ".[train,serve,behaviour]" \
  && python -c "import torch, sys; v = torch.__version__; sys.exit(0 if v.split('+')[0] == '${TORCH_VERSION}' and not torch.version.cuda else 'unexpected torch ' + v)"
 
 RUN useradd --uid 10001 --user-group --create-home --shell /usr/sbin/nologin dtpro \
