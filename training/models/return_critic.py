@@ -138,7 +138,7 @@ def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, en
         opt.step()
         if (step + 1) % log_every == 0 or step + 1 == cfg.steps:
             rate = (step + 1) / (time.perf_counter() - t0)
-            log(f"[critic] step {step + 1}/{cfg.steps} loss {float(loss):.3e} {rate:.1f} steps/s "
+            log(f"[critic] step {step + 1}/{cfg.steps} loss {float(loss.detach()):.3e} {rate:.1f} steps/s "
                 f"ETA {(cfg.steps - step - 1) / rate:.0f}s")
     model.eval()
     return model
