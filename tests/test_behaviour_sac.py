@@ -45,6 +45,8 @@ def test_short_run_exports_the_actor_and_replay_and_resumes(tmp_path):
     train_behaviour_policy("hopper", out, seed=0, target_return=1e9, max_steps=2250, **kw)
     meta = json.loads((out / "policy.json").read_text())
     assert [h["step"] for h in meta["history"]] == [750, 1500, 2250]
+    logged = [json.loads(x)["step"] for x in (out / "progress.jsonl").read_text().splitlines()]
+    assert logged == [750, 1500, 2250]
     with np.load(out / "replay.npz") as z:
         assert z["observations"].shape == (2250, 11)
         assert z["timeouts"][1499] or z["terminals"][1499]  # the episode cut by the resume ends there

@@ -107,6 +107,8 @@ def train_behaviour_policy(
             buf.timeouts[buf.pos - 1, 0] = 1.0
         history = [json.loads(x) for x in progress_path.read_text().splitlines() if x.strip()]
         history = [h for h in history if h["step"] <= model.num_timesteps]
+        # evaluations after the checkpoint are redone: drop them from the log too
+        progress_path.write_text("".join(json.dumps(h) + "\n" for h in history))
         print(f"[{env_name}-sac] resuming at step {model.num_timesteps} from {ckpt}", flush=True)
     else:
         model = SAC("MlpPolicy", env, seed=seed, learning_starts=LEARNING_STARTS, buffer_size=buffer_size,
