@@ -55,3 +55,13 @@ def test_short_run_exports_the_actor_and_replay_and_resumes(tmp_path):
     train_behaviour_policy("hopper", tmp_path / "other", seed=0, target_return=-1e9, max_steps=3000, **kw)
     meta = json.loads((tmp_path / "other" / "policy.json").read_text())
     assert meta["reached_target"] is True and meta["stop_step"] == 750
+
+
+def test_resume_from_an_older_checkpoint_redoes_later_evaluations_once(tmp_path):
+    out = tmp_path / "hopper"
+    kw = {"eval_every": 750, "eval_episodes": 1, "checkpoint_every": 1500, "buffer_size": 5000, "target_return": 1e9}
+    train_behaviour_policy("hopper", out, seed=1, max_steps=2250, **kw)  # last checkpoint at 1500, evals to 2250
+    train_behaviour_policy("hopper", out, seed=1, max_steps=3000, **kw)  # resumes at 1500: 2250 is redone
+    logged = [json.loads(x)["step"] for x in (out / "progress.jsonl").read_text().splitlines()]
+    assert logged == [750, 1500, 2250, 3000]
+    assert [h["step"] for h in json.loads((out / "policy.json").read_text())["history"]] == logged
