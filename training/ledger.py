@@ -82,7 +82,7 @@ def render_table(rows: list[dict[str, Any]]) -> str:
             for k, v in r["wall_s"].items():
                 walls[k].append(v)
         wall_txt = ", ".join(
-            f"{k.removesuffix('_s')} {np.mean(walls[k]) / 60:.1f}" for k in ("stage1_s", "stage2_s", "eval_s") if k in walls
+            f"{k.removesuffix('_s')} {np.mean(walls[k]) / 60:.1f}" for k in ("critic_s", "stage1_s", "stage2_s", "eval_s") if k in walls
         )
         lines.append(
             f"| {dataset} | {method} | {len(rs)} | {_pm([r['normalized_score'] for r in rs])} | "
