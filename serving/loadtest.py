@@ -599,8 +599,9 @@ async def open_loop(
             step = 0
             for i in idx:
                 intended = float(due[i])
-                wait = intended - time.perf_counter()
-                if wait > 0:
+                # asyncio runs a timer up to its clock resolution early (and on another clock than
+                # perf_counter), so sleep until the intended time has really passed: never send early
+                while (wait := intended - time.perf_counter()) > 0:
                     await asyncio.sleep(wait)
                 measured = t_measure <= intended < t_end
                 if eid is None:
