@@ -188,3 +188,40 @@ def test_committed_hopper_behaviour_policy_is_a_medium_level_hopper():
     returns = evaluate_actor(actor, "Hopper-v5", n_episodes=3, seed=123, stochastic=True)
     # random actions score ~16, the D4RL medium level is 1422: a broken export or env would fall far short
     assert returns.mean() > 1000, returns
+
+
+def test_a_delayed_hopper_bundle_is_served_and_driven_over_http(tmp_path, behaviour_dir, live_server_factory):
+    """Locomotion end to end: train (smoke) → ONNX bundle → real uvicorn → `dtpro drive` on the delayed env."""
+    from serving.driver import drive
+    from training.cli import main
+    from training.config import build_config
+    from training.export import export_bundle
+    from training.trainer import train
+
+    out = tmp_path / "data"
+    assert main(["data", "make", "hopper-medium-delayed", "--steps", "600", "--out-dir", str(out),
+                 "--behaviour-dir", str(behaviour_dir), "--no-progress"]) == 0
+    cfg = build_config(dataset="hopper-medium-delayed", preset="smoke", overrides=["critic_steps=2"],
+                       data_dir=str(out), run_dir=str(tmp_path / "run"), eval_episodes=1)
+    art = train(cfg, quiet=True)
+    side = json.loads((out / "hopper-medium-delayed.json").read_text())
+    env = make_eval_env("hopper-medium-delayed")
+    models = tmp_path / "models"
+    export_bundle(art, models / "hopper-smoke", "hopper-smoke",
+                  {"ref_min_score": side["ref_min_score"], "ref_max_score": side["ref_max_score"]},
+                  max_episode_steps("hopper-medium-delayed"), env.action_space.low, env.action_space.high)
+    server = live_server_factory(models_dir=models)
+    report = drive(server.url, episodes=2, seed=5)
+    assert report.env_id == "hopper-medium-delayed" and len(report.episodes) == 2
+    assert all(0 < e.length <= 1000 and e.normalized_score is not None for e in report.episodes)
+
+    # over HTTP, step by step, the same episodes as the bundle run in process on the same seeds
+    from serving.bundle import load_bundle
+    from training.evaluate import evaluate_actor
+    from training.features import Normalizer
+
+    bundle = load_bundle(models / "hopper-smoke")
+    norm = Normalizer.from_dict(bundle.manifest.model_dump())
+    ev, res = evaluate_actor(bundle, norm, "hopper-medium-delayed", 2, 5, report.target_return, None)
+    assert [e.length for e in report.episodes] == res.lengths.tolist()
+    np.testing.assert_allclose([e.return_ for e in report.episodes], res.returns, rtol=1e-6)
