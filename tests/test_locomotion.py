@@ -180,12 +180,12 @@ def test_dataset_card_is_generated_from_the_data(tmp_path, behaviour_dir):
 
 def test_committed_hopper_behaviour_policy_is_a_medium_level_hopper():
     """The actor shipped in behaviour_policies/ regenerates hopper-medium: it must still hop like one."""
-    from training.datagen.sac_actor import evaluate_actor
+    from training.datagen.sac_actor import sac_episode_returns
 
     path = Path(__file__).resolve().parents[1] / "behaviour_policies" / "hopper" / "policy.npz"
     actor = SacActor.load(path)
     assert actor.meta["reached_target"] is True and actor.meta["gym_id"] == "Hopper-v5"
-    returns = evaluate_actor(actor, "Hopper-v5", n_episodes=3, seed=123, stochastic=True)
+    returns = sac_episode_returns(actor, "Hopper-v5", n_episodes=3, seed=123, stochastic=True)
     # random actions score ~16, the D4RL medium level is 1422: a broken export or env would fall far short
     assert returns.mean() > 1000, returns
 

@@ -22,8 +22,7 @@ def card_summary(dataset_id: str, data_dir: str | Path, behaviour_dir: str | Pat
     ds = load_dataset(dataset_id, data_dir)
     meta = ds.metadata
     ret = ds.episode_returns()
-    starts, ends = ds.episode_bounds()
-    lengths = ends - starts
+    stats = ds.stats().to_dict()
     lo, hi = meta.get("ref_min_score"), meta.get("ref_max_score")
     out: dict[str, Any] = {
         "dataset_id": dataset_id,
@@ -31,19 +30,9 @@ def card_summary(dataset_id: str, data_dir: str | Path, behaviour_dir: str | Pat
         "generator": meta.get("generator"),
         "seed": meta.get("seed"),
         "reward_type": meta.get("reward_type"),
-        "n_steps": ds.n_steps,
-        "n_episodes": int(starts.size),
-        "obs_dim": ds.obs_dim,
-        "act_dim": ds.act_dim,
+        **{k: v for k, v in stats.items() if k not in ("state_mean", "state_std")},
         "terminals": int(ds.terminals.sum()),
         "timeouts": int(ds.timeouts.sum()),
-        "return_mean": float(ret.mean()),
-        "return_std": float(ret.std()),
-        "return_min": float(ret.min()),
-        "return_max": float(ret.max()),
-        "length_mean": float(lengths.mean()),
-        "length_min": int(lengths.min()),
-        "length_max": int(lengths.max()),
         "ref_min_score": lo,
         "ref_max_score": hi,
         "generation_wall_s": meta.get("generation_wall_s"),

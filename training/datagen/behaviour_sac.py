@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from training.datagen.sac_actor import SacActor, evaluate_actor
+from training.datagen.sac_actor import SacActor, sac_episode_returns
 from training.envs.locomotion import LOCOMOTION_ENVS, MEDIUM_LEVEL_RETURN
 
 LEARNING_STARTS = 10_000
@@ -132,7 +132,7 @@ def train_behaviour_policy(
             if n % eval_every:
                 return True
             actor = export_actor(self.model, meta_base)
-            rets = evaluate_actor(actor, gym_id, eval_episodes, seed=10_000 + seed, stochastic=True)
+            rets = sac_episode_returns(actor, gym_id, eval_episodes, seed=10_000 + seed, stochastic=True)
             el = time.perf_counter() - t_start
             rate = (n - step0) / max(el, 1e-9)
             rec = {"step": n, "eval_mean": float(rets.mean()), "eval_std": float(rets.std()),

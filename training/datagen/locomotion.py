@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 import zipfile
 from collections.abc import Callable
@@ -33,6 +32,7 @@ from tqdm.auto import tqdm
 
 from training.data.d4rl_io import write_d4rl_hdf5
 from training.data.dataset import OfflineDataset
+from training.datagen.chunks import save_chunk
 from training.datagen.sac_actor import SacActor
 from training.envs.locomotion import D4RL_REF_MIN, LocomotionSpec, delay_rewards, get_spec
 
@@ -112,14 +112,6 @@ def _load_chunk(path: Path, key: dict[str, Any]) -> dict[str, np.ndarray] | None
         return None  # damaged or incomplete: regenerate
 
 
-def _save_chunk(path: Path, key: dict[str, Any], chunk: dict[str, np.ndarray]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "wb") as f:
-        np.savez(f, key=np.array(json.dumps(key, sort_keys=True)), **chunk)
-    os.replace(tmp, path)
-
-
 def generate_medium(spec: LocomotionSpec, policy_path: Path, n_steps: int = DEFAULT_N_STEPS, seed: int = 0,
                     progress: bool = True, checkpoint_dir: Path | None = None) -> OfflineDataset:
     """``n_steps`` of stochastic rollouts of the behaviour actor; the last episode is cut (timeout)."""
@@ -150,7 +142,7 @@ def generate_medium(spec: LocomotionSpec, policy_path: Path, n_steps: int = DEFA
 
             chunk = _rollout_chunk(actor, spec.gym_id, seed, k, lengths[k], on_steps)
             if checkpoint_dir is not None:
-                _save_chunk(checkpoint_dir / f"chunk{k:05d}-{lengths[k]}.npz", keys[k], chunk)
+                save_chunk(checkpoint_dir / f"chunk{k:05d}-{lengths[k]}.npz", keys[k], chunk)
             chunks[k] = chunk
     arrays = {a: np.concatenate([c[a] for c in chunks if c is not None])[:n_steps] for a in _ARRAYS}
     if not (arrays["terminals"][-1] or arrays["timeouts"][-1]):

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 import zipfile
 from collections.abc import Callable
@@ -42,6 +41,7 @@ from tqdm.auto import tqdm
 
 from training.data.d4rl_io import write_d4rl_hdf5
 from training.data.dataset import OfflineDataset
+from training.datagen.chunks import save_chunk
 from training.envs.maze2d import (
     GOAL_RADIUS,
     Maze2dSpec,
@@ -157,15 +157,6 @@ def _load_chunk(path: Path, key: dict[str, Any], length: int) -> dict[str, np.nd
         return None  # a damaged or incomplete file is simply regenerated
 
 
-def _save_chunk(path: Path, key: dict[str, Any], chunk: dict[str, np.ndarray]) -> None:
-    """Write atomically, so a run killed mid-write never leaves a chunk that looks finished."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "wb") as f:
-        np.savez(f, key=np.array(json.dumps(key, sort_keys=True)), **chunk)
-    os.replace(tmp, path)
-
-
 def generate_maze2d(
     dataset_id: str,
     n_steps: int | None = None,
@@ -213,7 +204,7 @@ def generate_maze2d(
                 continue
             chunk = _generate_chunk(spec, seed, k, lengths[k], bar.update)
             if ckpt is not None:
-                _save_chunk(_chunk_path(ckpt, spec, seed, k), _chunk_key(spec, seed, k), chunk)
+                save_chunk(_chunk_path(ckpt, spec, seed, k), _chunk_key(spec, seed, k), chunk)
             chunks[k] = chunk
 
     parts = [c for c in chunks if c is not None]

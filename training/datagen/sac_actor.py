@@ -64,7 +64,7 @@ class SacActor:
         return np.tanh(mu + np.exp(log_std) * rng.standard_normal(mu.shape)).astype(np.float32)
 
 
-def evaluate_actor(actor: SacActor, gym_id: str, n_episodes: int, seed: int, stochastic: bool = True) -> np.ndarray:
+def sac_episode_returns(actor: SacActor, gym_id: str, n_episodes: int, seed: int, stochastic: bool = True) -> np.ndarray:
     """Episode returns of ``actor`` on ``gym_id``; episode i is ``reset(seed=seed + i)``."""
     import gymnasium as gym
 
