@@ -49,10 +49,9 @@ from pydantic import BaseModel
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fastapi import Request  # noqa: E402  (module level: FastAPI resolves the string annotations here)
-
 from serving import loadtest as lt  # noqa: E402
 from serving.bundle import read_manifest  # noqa: E402
+from serving.routes import Service  # noqa: E402  (module level: FastAPI resolves the string annotations here)
 from serving.schemas import StepRequest, StepResponse  # noqa: E402
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results"
@@ -365,11 +364,15 @@ def profile_app(models_dir: Path, model_name: str, n: int = 2000, stub_model: bo
     app = create_app(ServerSettings(models_dir=models_dir, default_model=model_name, log_level="warning",
                                     warmup_runs=1, batch_max_size=batch_max_size))
 
-    # what-if: the same step without FastAPI's dependency tree (auth, runtime, service resolved per
-    # request); the service call, validation and response model are the same
-    @app.post("/whatif/{episode_id}/step", response_model=StepResponse)
-    async def step_no_deps(episode_id: str, body: StepRequest, request: Request) -> StepResponse:
-        return await request.app.state.runtime.service.step(episode_id, body)
+    # the baseline in the same process: the same step through FastAPI's generic route handler, with the
+    # dependency tree the step route had before serving/step_route.py (API key, settings, runtime, service)
+    from fastapi import Depends
+
+    from serving.dependencies import require_api_key
+
+    @app.post("/generic/{episode_id}/step", response_model=StepResponse, dependencies=[Depends(require_api_key)])
+    async def step_generic(episode_id: str, body: StepRequest, service: Service) -> StepResponse:
+        return await service.step(episode_id, body)
 
     async def call(method: str, path: str, body: bytes = b"") -> tuple[int, bytes]:
         scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
@@ -424,11 +427,14 @@ def profile_app(models_dir: Path, model_name: str, n: int = 2000, stub_model: bo
                 return 1e6 * (lt.own_cpu_s() - c0) / k
 
             await steps(0, 100)
-            step_us = await steps(100, n)
-            whatif_us = await steps(100 + n, n, "/whatif")
+            step_us, generic_us, k = [], [], 100
+            for _ in range(3):  # alternated, so that a noisy spell hits both
+                step_us.append(await steps(k, n))
+                generic_us.append(await steps(k + n, n, "/generic"))
+                k += 2 * n
             await healthz(100)
-            return {"step_cpu_us": step_us, "step_without_fastapi_dependencies_cpu_us": whatif_us,
-                    "healthz_cpu_us": await healthz(n)}
+            return {"step_cpu_us": min(step_us), "step_fastapi_generic_route_cpu_us": min(generic_us),
+                    "step_ratio_generic_over_ours": min(generic_us) / min(step_us), "healthz_cpu_us": await healthz(n)}
 
     return asyncio.run(main())
 
@@ -531,18 +537,21 @@ def _env_pool(env_id: str, n: int) -> list[Any]:
 
 
 def run_interleaved(servers: dict[str, lt.SpawnedServer], env_pool: list[Any], trajs: list, concurrencies: list[int],
-                    rates: list[float], duration: float, warmup: float, slots: int) -> list[dict]:
+                    rates: list[float], duration: float, warmup: float, slots: int,
+                    clients: dict[str, lt.ClientKind] | None = None) -> list[dict]:
     """Every server up at once; each load point runs on each server in turn (then the next point), so
     a noisy spell of the shared machine hits all variants alike. An open-loop sweep stops for a
     server once it is past capacity (achieved < 80% of offered, or p99 > 2 s)."""
     import contextlib
 
     runs: list[dict] = []
+    clients = clients or {}
     with contextlib.ExitStack() as stack:
         live = {label: stack.enter_context(srv) for label, srv in servers.items()}
         for c in concurrencies:
             for label, srv in live.items():
-                r = lt.run_sync(lt.closed_loop(srv.url, c, duration, warmup, envs=env_pool, server_pid=srv.pid))
+                r = lt.run_sync(lt.closed_loop(srv.url, c, duration, warmup, envs=env_pool, server_pid=srv.pid,
+                                               client=clients.get(label, "lean")))
                 runs.append({"label": label, **r.to_dict()})
                 print(lt.format_run(runs[-1]), flush=True)
         saturated: set[str] = set()
@@ -550,7 +559,8 @@ def run_interleaved(servers: dict[str, lt.SpawnedServer], env_pool: list[Any], t
             for label, srv in live.items():
                 if label in saturated:
                     continue
-                r = lt.run_sync(lt.open_loop(srv.url, rate, duration, warmup, trajs, slots=slots, server_pid=srv.pid))
+                r = lt.run_sync(lt.open_loop(srv.url, rate, duration, warmup, trajs, slots=slots, server_pid=srv.pid,
+                                             client=clients.get(label, "lean")))
                 runs.append({"label": label, **r.to_dict()})
                 print(lt.format_run(runs[-1]), flush=True)
                 if r.achieved_rate < 0.8 * rate or r.latency.get("p99_ms", 0) > 2000:
@@ -610,10 +620,14 @@ def main() -> int:
     p.add_argument("--slots", type=int, default=256, help="open loop: episodes the requests go round-robin over")
     p.add_argument("--duration", type=float, default=8.0, help="measured seconds per point")
     p.add_argument("--warmup", type=float, default=2.0, help="excluded seconds before each point")
-    p.add_argument("--variants", default="naive,unbatched,batched", help="which servers to run")
+    p.add_argument("--variants", default="naive,unbatched,batched,stream",
+                   help="which servers to run: naive, unbatched, batched, stream (batched, stepped over WebSockets), base (see --ab-src)")
     p.add_argument("--batch-setting", action="append", default=[], metavar="KEY=VALUE",
                    help="extra DTPRO_* setting of the batched server, e.g. batch_window_ms=1 (repeatable)")
     p.add_argument("--unbatched-setting", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--ab-src", default=None, metavar="DIR",
+                   help="A/B of code: also run the batched server from another checkout of this repo (variant 'base'), "
+                        "e.g. after `git worktree add /tmp/base HEAD~1`")
     p.add_argument("--profile", action="store_true", help="also the per-stage costs and py-spy profiles of our servers")
     p.add_argument("--quick", action="store_true", help="short smoke run: 1.5 s points, fewer rates")
     p.add_argument("--out", default=str(DEFAULT_OUT / "loadtest.json"))
@@ -667,20 +681,28 @@ def main() -> int:
 
     batched_env = {"DTPRO_BATCH_MAX_SIZE": "16", **settings(args.batch_setting)}
 
+    base_rev = _git_rev(args.ab_src) if args.ab_src else None
     servers = {
         "naive": lambda: _naive_server(bundle, args.run_dir),
+        # the other checkout's code: python -m uvicorn imports `serving` from its working directory first
+        "base": lambda: lt.SpawnedServer({**common, **batched_env}, cwd=args.ab_src),
+        # the same batched server, its episodes stepped over WebSocket streams instead of HTTP requests
+        "stream": lambda: lt.SpawnedServer({**common, **batched_env}),
         "unbatched": lambda: lt.SpawnedServer({**common, "DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)}),
         "batched": lambda: lt.SpawnedServer({**common, **batched_env}),
     }
-    labels = {"naive": "naive baseline", "unbatched": "ours, unbatched", "batched": "ours, batched"}
+    labels = {"naive": "naive baseline", "unbatched": "ours, unbatched", "batched": "ours, batched",
+              "base": f"ours, batched @ {base_rev}", "stream": "ours, batched, WebSocket stream"}
     chosen = args.variants.split(",")
+    if args.ab_src and "base" not in chosen:
+        chosen.append("base")
     runs = run_interleaved({labels[v]: servers[v]() for v in chosen}, env_pool, trajs, concurrencies, rates,
-                           args.duration, args.warmup, args.slots)
+                           args.duration, args.warmup, args.slots, clients={labels["stream"]: "ws"})
     profiles: dict[str, Any] = {}
     if args.profile:
         prof_dir = out_json.parent / "profiles"
         prof_dir.mkdir(parents=True, exist_ok=True)
-        profiles = profile_under_load({labels[v]: servers[v]() for v in chosen if v != "naive"}, env_pool, concurrencies,
+        profiles = profile_under_load({labels[v]: servers[v]() for v in chosen if v not in ("naive", "base", "stream")}, env_pool, concurrencies,
                                       prof_dir)
         profiles["app CPU per request, in process, model stubbed (µs)"] = {
             "unbatched": profile_app(models_dir, bundle.name, 3000),
@@ -700,6 +722,7 @@ def main() -> int:
     print("model floor (end):", {k: {b: round(v["steps_per_s"]) for b, v in per.items()} for k, per in floor_end.items()}, flush=True)
     floor = best_floor(floor_start, floor_end)
     targets = evaluate_targets(runs, floor, labels["batched"], labels["naive"])
+    stream_targets = evaluate_targets(runs, floor, labels["stream"], labels["naive"]) if "stream" in chosen else None
     client_cpu = {f"{r['label']} {r['mode']} {r['concurrency'] if r['mode'] == 'closed' else r['offered_rate']}":
                   {"client_share_of_machine": r["cpu"].get("client_share_of_machine"),
                    "client_cpu_us_per_step": r["cpu"].get("client_cpu_us_per_step"),
@@ -716,7 +739,8 @@ def main() -> int:
         "setup": {"client": "serving.loadtest lean HTTP/1.1 client, one keep-alive connection per episode, uvloop, this process",
                   "servers": "each in its own subprocess, uvicorn (httptools, uvloop), loopback, access log off",
                   "duration_s": args.duration, "warmup_s": args.warmup, "open_loop_slots": args.slots,
-                  "batched_settings": batched_env,
+                  "batched_settings": batched_env, "ab_src": args.ab_src, "ab_rev": base_rev,
+                  "rev": _git_rev(str(ROOT)),
                   "unbatched_settings": {"DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)}},
         "model_floor": {"start": floor_start, "end": floor_end, "best_steps_per_s": {str(k): v for k, v in floor.items()}},
         "stage_profile_us": stages,
@@ -724,17 +748,29 @@ def main() -> int:
         "runs": runs,
         "overload": overload,
         "targets": targets,
+        "targets_websocket_stream": stream_targets,
         "client_cpu": client_cpu,
     }
     out_json.write_text(json.dumps(rec, indent=2) + "\n")
     lt.plot_sweep(runs + ([overload] if overload else []), out_png, floor=floor,
                   title=f"dtpro serving on {os.cpu_count()} cores: {bundle.name} (embed {tc.get('embed_dim')}, "
                         f"{tc.get('n_layers')} layers, K={manifest.context_length}); client on the same machine")
-    print("targets:")
-    for k, v in targets.items():
-        print(f"  {'MET ' if v['met'] else 'MISS'} {k}: {({kk: vv for kk, vv in v.items() if kk != 'met'})}")
+    for title, tg in (("targets (HTTP):", targets), ("targets (WebSocket stream):", stream_targets)):
+        if tg:
+            print(title)
+            for k, v in tg.items():
+                print(f"  {'MET ' if v['met'] else 'MISS'} {k}: {({kk: vv for kk, vv in v.items() if kk != 'met'})}")
     print(f"wrote {out_json} and {out_png}")
     return 0
+
+
+def _git_rev(src: str) -> str:
+    """``<short rev>`` of a checkout, ``+dirty`` when its tracked files differ from it."""
+    def git(*a: str) -> str:
+        return subprocess.run(["git", "-C", src, *a], capture_output=True, text=True).stdout.strip()
+
+    rev = git("rev-parse", "--short", "HEAD") or "unknown"
+    return rev + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
 def _naive_server(bundle: Path, run_dir: str | None) -> lt.SpawnedServer:

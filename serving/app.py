@@ -16,6 +16,7 @@ from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 
 from fastapi import FastAPI
+from starlette.routing import WebSocketRoute
 
 from serving.batching import MicroBatcher, batchable
 from serving.dependencies import Runtime
@@ -27,6 +28,7 @@ from serving.middleware import BodyLimitMiddleware
 from serving.model_registry import ModelRegistry
 from serving.routes import api, probes
 from serving.settings import ServerSettings
+from serving.step_stream import step_stream
 
 log = logging.getLogger("dtpro.serving")
 
@@ -35,6 +37,11 @@ Serves DT-Pro / Decision Transformer policy bundles: one context window per epis
 
 Every error is `{"error": {"code": str, "message": str}}`. A retried step (same index, same body)
 returns the same action; any other index than the next is a 409.
+
+Fast clients can stream an episode's steps over one WebSocket, `/v1/episodes/{episode_id}/stream`
+(not listed below: OpenAPI has no WebSockets): send each StepRequest as a text frame, get each
+StepResponse back in order, or an error frame `{"status": int, "error": {...}}` that keeps the
+stream open. Same keys, same semantics as the step route.
 """
 
 
@@ -132,6 +139,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, on_reject=metrics.count_error)
     app.include_router(api)
     app.include_router(probes)
+    # a Starlette route, not in OpenAPI (which has no WebSockets); described in DESCRIPTION and docs/serving.md
+    app.router.routes.append(WebSocketRoute("/v1/episodes/{episode_id}/stream", step_stream))
     return app
 
 

@@ -164,10 +164,15 @@ class MicroBatcher:
     def queued(self) -> int:
         return self._queued
 
+    @property
+    def full(self) -> bool:
+        """True when :meth:`infer` would refuse a step (``max_queued`` steps wait or run)."""
+        return self._queued >= self.max_queued
+
     # ------------------------------------------------------------------------------ the entry point
     async def infer(self, ring: ContextRing, state_norm: np.ndarray, rtg_scaled: np.float32, timestep: int) -> tuple[np.ndarray, np.ndarray]:
         """``(z_t, a_t)`` for one step, computed in a batch with whatever else is stepping now."""
-        if self._queued >= self.max_queued:
+        if self.full:
             self.stats.overloaded += 1
             raise BatcherOverloaded(self.max_queued)
         loop = asyncio.get_running_loop()

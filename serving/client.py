@@ -9,8 +9,12 @@ error); ending one is never retried (a second DELETE would be a 404).
 Responses are parsed into :mod:`serving.schemas` models, ignoring fields this client does not know,
 so an older client keeps working against a newer server.
 
+``client.stream(episode_id)`` steps an episode over one WebSocket instead
+(``/v1/episodes/{id}/stream``, serving/step_stream.py): less work per step on both sides, same
+semantics; a dropped stream is reopened and the step resent.
+
     with DTProClient("http://127.0.0.1:8000") as c:
-        ep = c.episode()                       # POST /v1/episodes
+        ep = c.episode()                       # POST /v1/episodes (stream=True: steps over a WebSocket)
         action = ep.step(obs)                  # step 0
         action = ep.step(obs, reward=r)        # step 1, 2, … (indices tracked for you)
         summary = ep.end()
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import time
 from collections.abc import Sequence
 from typing import Any, TypeVar
@@ -71,11 +76,42 @@ def _parse(resp: httpx.Response, model: type[M]) -> M:
     raise DTProError(resp.status_code, "bad_response", f"unexpected response: {resp.text[:200]!r}", ra)
 
 
+def _parse_frame(text: str | bytes) -> StepResponse:
+    """A step stream's reply: the StepResponse, or :class:`DTProError` for an error frame."""
+    try:
+        data: Any = json.loads(text)
+    except ValueError:
+        data = None
+    if isinstance(data, dict) and "error" not in data:
+        return StepResponse.model_validate({k: v for k, v in data.items() if k in StepResponse.model_fields})
+    err = data.get("error") if isinstance(data, dict) else None
+    if isinstance(err, dict) and "code" in err:
+        ra = data.get("retry_after_s")
+        raise DTProError(int(data.get("status", 0)), str(err["code"]), str(err.get("message", "")),
+                         float(ra) if isinstance(ra, (int, float)) else None)
+    raise DTProError(0, "bad_response", f"unexpected stream frame: {str(text)[:200]!r}")
+
+
+def _denied(exc: Exception) -> DTProError:
+    """The HTTP refusal of a stream's handshake (websockets' InvalidStatus) as the server's error."""
+    resp = getattr(exc, "response", None)
+    status = int(getattr(resp, "status_code", 0) or 0)
+    try:
+        err = json.loads(bytes(getattr(resp, "body", b"") or b""))["error"]
+        return DTProError(status, str(err["code"]), str(err.get("message", "")))
+    except (ValueError, KeyError, TypeError):
+        return DTProError(status, "bad_response", f"stream refused: {exc}")
+
+
 class _Common:
-    def __init__(self, base_url: str, api_key: str | None, retries: int, backoff_s: float) -> None:
+    def __init__(self, base_url: str, api_key: str | None, retries: int, backoff_s: float, timeout: float = 10.0) -> None:
         self.base_url = base_url.rstrip("/")
-        self.retries, self.backoff_s = retries, backoff_s
+        self.retries, self.backoff_s, self.timeout = retries, backoff_s, timeout
         self.headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+
+    def _stream_url(self, episode_id: str) -> str:
+        scheme, _, rest = self.base_url.partition("://")
+        return f"{'wss' if scheme == 'https' else 'ws'}://{rest}/v1/episodes/{episode_id}/stream"
 
     def _delay(self, attempt: int) -> float:
         return self.backoff_s * (2**attempt)
@@ -96,7 +132,7 @@ class DTProClient(_Common):
         backoff_s: float = 0.05,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
-        super().__init__(base_url, api_key, retries, backoff_s)
+        super().__init__(base_url, api_key, retries, backoff_s, timeout)
         self._http = httpx.Client(base_url=self.base_url, headers=self.headers, timeout=timeout, transport=transport)
 
     def __enter__(self) -> DTProClient:
@@ -146,15 +182,73 @@ class DTProClient(_Common):
     def ready(self) -> Readiness:
         return _parse(self._http.get("/readyz"), Readiness)
 
-    def episode(self, model: str | None = None, target_return: float | None = None) -> Episode:
-        return Episode(self, self.create_episode(model, target_return))
+    def stream(self, episode_id: str) -> StepStream:
+        """The episode's steps over one WebSocket (opened at the first step); close it, or use ``with``."""
+        return StepStream(self, episode_id)
+
+    def episode(self, model: str | None = None, target_return: float | None = None, stream: bool = False) -> Episode:
+        return Episode(self, self.create_episode(model, target_return), stream)
+
+
+class StepStream:
+    """Steps of one episode over ``/v1/episodes/{id}/stream`` (sync). A dropped or timed-out stream
+    is closed, reopened and the step resent: the server answers a resent step from its record."""
+
+    def __init__(self, client: DTProClient, episode_id: str) -> None:
+        self.client, self.episode_id = client, episode_id
+        self._ws: Any = None
+
+    def _open(self) -> Any:
+        from websockets.exceptions import InvalidStatus
+        from websockets.sync.client import connect
+
+        try:
+            ws = connect(self.client._stream_url(self.episode_id), additional_headers=self.client.headers,
+                         open_timeout=self.client.timeout, max_size=None, compression=None)
+            # entered by hand: this stream outlives any one block; close() closes it (websockets >= 17.1
+            # warns about a connection used without entering it)
+            return ws.__enter__()
+        except InvalidStatus as exc:
+            raise _denied(exc) from None
+
+    def step(self, observation: Sequence[float] | np.ndarray, reward: float = 0.0, step: int = 0) -> StepResponse:
+        from websockets.exceptions import ConnectionClosed
+
+        text = json.dumps(self.client._step_body(observation, reward, step))
+        c = self.client
+        for attempt in range(c.retries + 1):
+            try:
+                if self._ws is None:
+                    self._ws = self._open()
+                self._ws.send(text)
+                return _parse_frame(self._ws.recv(timeout=c.timeout))
+            except (ConnectionClosed, OSError, TimeoutError):
+                self.close()  # a late reply on this connection must not answer the next request
+                if attempt == c.retries:
+                    raise
+                time.sleep(c._delay(attempt))
+        raise AssertionError("unreachable")
+
+    def close(self) -> None:
+        ws, self._ws = self._ws, None
+        if ws is not None:
+            with contextlib.suppress(Exception):
+                ws.close()
+
+    def __enter__(self) -> StepStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class Episode:
-    """One episode on a :class:`DTProClient` that numbers the steps itself."""
+    """One episode on a :class:`DTProClient` that numbers the steps itself (over HTTP, or with
+    ``stream=True`` over one WebSocket)."""
 
-    def __init__(self, client: DTProClient, info: EpisodeCreated) -> None:
+    def __init__(self, client: DTProClient, info: EpisodeCreated, stream: bool = False) -> None:
         self.client, self.info, self.next_step = client, info, 0
+        self._stream = StepStream(client, info.episode_id) if stream else None
 
     @property
     def id(self) -> str:
@@ -162,11 +256,16 @@ class Episode:
 
     def step(self, observation: Sequence[float] | np.ndarray, reward: float = 0.0) -> np.ndarray:
         """Send S_t (and the reward for the previous action); the action as a float32 array."""
-        resp = self.client.step(self.id, observation, reward, self.next_step)
+        if self._stream is not None:
+            resp = self._stream.step(observation, reward, self.next_step)
+        else:
+            resp = self.client.step(self.id, observation, reward, self.next_step)
         self.next_step += 1
         return np.asarray(resp.action, np.float32)
 
     def end(self) -> EpisodeSummary:
+        if self._stream is not None:
+            self._stream.close()
         return self.client.end_episode(self.id)
 
     def __enter__(self) -> Episode:
@@ -189,7 +288,7 @@ class AsyncDTProClient(_Common):
         backoff_s: float = 0.05,
         transport: httpx.AsyncBaseTransport | None = None,
     ) -> None:
-        super().__init__(base_url, api_key, retries, backoff_s)
+        super().__init__(base_url, api_key, retries, backoff_s, timeout)
         self._http = httpx.AsyncClient(base_url=self.base_url, headers=self.headers, timeout=timeout, transport=transport)
 
     async def __aenter__(self) -> AsyncDTProClient:
@@ -237,3 +336,55 @@ class AsyncDTProClient(_Common):
 
     async def ready(self) -> Readiness:
         return _parse(await self._http.get("/readyz"), Readiness)
+
+    def stream(self, episode_id: str) -> AsyncStepStream:
+        """The episode's steps over one WebSocket (opened at the first step); ``async with`` closes it."""
+        return AsyncStepStream(self, episode_id)
+
+
+class AsyncStepStream:
+    """:class:`StepStream` for asyncio: one request at a time per stream (await each step)."""
+
+    def __init__(self, client: AsyncDTProClient, episode_id: str) -> None:
+        self.client, self.episode_id = client, episode_id
+        self._ws: Any = None
+
+    async def _open(self) -> Any:
+        from websockets.asyncio.client import connect
+        from websockets.exceptions import InvalidStatus
+
+        try:
+            return await connect(self.client._stream_url(self.episode_id), additional_headers=self.client.headers,
+                                 open_timeout=self.client.timeout, max_size=None, compression=None)
+        except InvalidStatus as exc:
+            raise _denied(exc) from None
+
+    async def step(self, observation: Sequence[float] | np.ndarray, reward: float = 0.0, step: int = 0) -> StepResponse:
+        from websockets.exceptions import ConnectionClosed
+
+        text = json.dumps(self.client._step_body(observation, reward, step))
+        c = self.client
+        for attempt in range(c.retries + 1):
+            try:
+                if self._ws is None:
+                    self._ws = await self._open()
+                await self._ws.send(text)
+                return _parse_frame(await asyncio.wait_for(self._ws.recv(), c.timeout))
+            except (ConnectionClosed, OSError, asyncio.TimeoutError):  # asyncio's is not the builtin on 3.10
+                await self.aclose()  # a late reply on this connection must not answer the next request
+                if attempt == c.retries:
+                    raise
+                await asyncio.sleep(c._delay(attempt))
+        raise AssertionError("unreachable")
+
+    async def aclose(self) -> None:
+        ws, self._ws = self._ws, None
+        if ws is not None:
+            with contextlib.suppress(Exception):
+                await ws.close()
+
+    async def __aenter__(self) -> AsyncStepStream:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()

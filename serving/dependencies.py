@@ -13,6 +13,9 @@ from typing import Annotated
 
 from fastapi import Depends, Request, Security
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
+from starlette.datastructures import Headers
+from starlette.requests import HTTPConnection
 
 from serving.episode_service import EpisodeService
 from serving.episode_store import EpisodeStore
@@ -41,12 +44,17 @@ async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
-async def get_runtime(request: Request) -> Runtime:
+def runtime_of(request: HTTPConnection) -> Runtime:
+    """The started app's runtime, or 503 ``not_ready`` (a plain function: the step route and stream call it directly)."""
     rt: Runtime | None = getattr(request.app.state, "runtime", None)
     if rt is None or not rt.ready:
         raise ApiError(ErrorCode.not_ready, "models are not loaded and warmed yet (or the server is shutting down)",
                        headers={"Retry-After": "1"})
     return rt
+
+
+async def get_runtime(request: Request) -> Runtime:
+    return runtime_of(request)
 
 
 async def get_service(rt: Annotated[Runtime, Depends(get_runtime)]) -> EpisodeService:
@@ -67,16 +75,29 @@ def _matches(candidate: str, keys: list[str]) -> bool:
     return ok
 
 
+def check_api_key(keys: list[str], bearer: str | None, api_key: str | None) -> None:
+    """401 unless no keys are configured or one of the two credentials is a configured key."""
+    if not keys:
+        return
+    for candidate in (bearer, api_key):
+        if candidate and _matches(candidate, keys):
+            return
+    raise ApiError(ErrorCode.unauthorized, "missing or invalid API key (send 'Authorization: Bearer <key>' or 'X-API-Key: <key>')",
+                   headers={"WWW-Authenticate": "Bearer"})
+
+
+def check_api_key_headers(keys: list[str], headers: Headers) -> None:
+    """:func:`require_api_key` read straight from the headers, parsed as its two security schemes parse them."""
+    if not keys:
+        return
+    scheme, credentials = get_authorization_scheme_param(headers.get("authorization"))
+    bearer = credentials if scheme.lower() == "bearer" and credentials else None
+    check_api_key(keys, bearer, headers.get("x-api-key"))
+
+
 async def require_api_key(
     settings: Annotated[ServerSettings, Depends(get_settings)],
     bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)],
     api_key: Annotated[str | None, Security(_api_key)],
 ) -> None:
-    keys = settings.api_keys
-    if not keys:
-        return
-    for candidate in (bearer.credentials if bearer else None, api_key):
-        if candidate and _matches(candidate, keys):
-            return
-    raise ApiError(ErrorCode.unauthorized, "missing or invalid API key (send 'Authorization: Bearer <key>' or 'X-API-Key: <key>')",
-                   headers={"WWW-Authenticate": "Bearer"})
+    check_api_key(settings.api_keys, bearer.credentials if bearer else None, api_key)

@@ -76,10 +76,11 @@ def _pick_model(client: DTProClient, model: str | None) -> ModelInfo:
     raise DTProError(404, "model_not_found", f"no model named {name!r} on the server; it has {[m.name for m in listing.models]}")
 
 
-def run_episode(client: DTProClient, env: Any, info: ModelInfo, seed: int, target_return: float | None, record_actions: bool = False) -> EpisodeReport:
-    """One full episode: reset(seed), then step until the env terminates or truncates."""
+def run_episode(client: DTProClient, env: Any, info: ModelInfo, seed: int, target_return: float | None, record_actions: bool = False,
+                stream: bool = False) -> EpisodeReport:
+    """One full episode: reset(seed), then step until the env terminates or truncates (``stream``: over a WebSocket)."""
     obs, _ = env.reset(seed=seed)
-    with client.episode(info.name, target_return) as ep:
+    with client.episode(info.name, target_return, stream=stream) as ep:
         total, length, reward, actions = 0.0, 0, 0.0, []
         while True:
             action = ep.step(obs, reward)
@@ -107,12 +108,13 @@ def drive(
     api_key: str | None = None,
     record_actions: bool = False,
     timeout: float = 10.0,
+    stream: bool = False,
 ) -> DriveReport:
     with DTProClient(url, api_key=api_key, timeout=timeout) as client:
         info = _pick_model(client, model)
         env = make_env(info.env_id)
         try:
-            reports = [run_episode(client, env, info, seed + i, target_return, record_actions) for i in range(episodes)]
+            reports = [run_episode(client, env, info, seed + i, target_return, record_actions, stream) for i in range(episodes)]
         finally:
             env.close()
     target = info.default_target_return if target_return is None else target_return

@@ -136,6 +136,18 @@ class EpisodeService:
         )
 
     # ------------------------------------------------------------------------------------ step
+    def check_admission(self) -> None:
+        """503 ``capacity_exhausted`` when no model's batcher could queue one more step.
+
+        Called before the body is parsed, so that past capacity a refusal costs little CPU. With
+        several models a step is refused here only if every batched model is full (the step's own
+        model, known after the store lookup, is checked exactly by its batcher later); unbatched
+        models have no queue bound, so a server with one never sheds here.
+        """
+        if self.batchers and len(self.batchers) == len(self.registry.models) and all(b.full for b in self.batchers.values()):
+            raise ApiError(ErrorCode.capacity_exhausted, "the server is at capacity (every model has its maximum of steps waiting); "
+                           "retry the same step later", headers={"Retry-After": "1"})
+
     async def step(self, episode_id: str, req: StepRequest) -> StepResponse:
         t0 = time.perf_counter()
         digest = request_hash(req)

@@ -90,7 +90,7 @@ def error_response(code: ErrorCode, message: str, headers: dict[str, str] | None
     return JSONResponse(error_body(code, message), status_code=STATUS[code], headers=headers)
 
 
-def _describe_validation(exc: RequestValidationError) -> str:
+def describe_validation(exc: RequestValidationError) -> str:
     parts = []
     for e in exc.errors()[:5]:  # a fuzzer can produce thousands; the first few say enough
         if e.get("type") == "json_invalid":
@@ -125,7 +125,7 @@ def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> 
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        return respond(ErrorCode.validation_error, _describe_validation(exc))
+        return respond(ErrorCode.validation_error, describe_validation(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:

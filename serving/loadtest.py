@@ -45,7 +45,7 @@ from urllib.parse import urlsplit
 import numpy as np
 
 PERCENTILES = (50.0, 90.0, 99.0, 99.9)
-ClientKind = Literal["lean", "httpx"]
+ClientKind = Literal["lean", "httpx", "ws"]
 
 
 # ------------------------------------------------------------------------------------ statistics
@@ -288,17 +288,70 @@ class ApiCallError(Exception):
 
 
 class EpisodeApi:
-    """The four calls a simulation makes, on one connection (lean) or one shared httpx client."""
+    """The four calls a simulation makes, on one connection (lean) or one shared httpx client;
+    ``ws``: create and end on a lean connection, the steps over the episode's WebSocket stream."""
 
     def __init__(self, url: str, api_key: str | None, timeout_s: float, counters: ClientCounters,
                  kind: ClientKind = "lean", shared_httpx: Any = None) -> None:
-        self.kind = kind
-        self.http = LeanHttp(url, api_key, timeout_s, counters=counters) if kind == "lean" else None
+        self.kind, self.timeout_s, self.counters = kind, timeout_s, counters
+        self.http = LeanHttp(url, api_key, timeout_s, counters=counters) if kind in ("lean", "ws") else None
         self.httpx = shared_httpx
+        u = urlsplit(url)
+        self._ws_base = f"{'wss' if u.scheme == 'https' else 'ws'}://{u.netloc}"
+        self._ws_headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self._ws: Any = None
+        self._ws_episode: str | None = None
 
     def close(self) -> None:
+        if self._ws is not None:
+            self._ws.transport.abort()
+            self._ws = None
         if self.http is not None:
             self.http.close()
+
+    async def _close_stream(self) -> None:
+        ws, self._ws, self._ws_episode = self._ws, None, None
+        if ws is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(ws.close(), 1.0)
+
+    async def _step_ws(self, episode_id: str, body: dict) -> dict[str, Any]:
+        from websockets.asyncio.client import connect
+        from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+        text = json.dumps(body, separators=(",", ":"))
+        for attempt in range(4):
+            try:
+                if self._ws is None or self._ws_episode != episode_id:
+                    await self._close_stream()
+                    # no permessage-deflate: compressing 100-byte frames only costs CPU on both ends
+                    self._ws = await connect(f"{self._ws_base}/v1/episodes/{episode_id}/stream", additional_headers=self._ws_headers,
+                                             compression=None, max_size=None, open_timeout=self.timeout_s)
+                    self._ws_episode = episode_id
+                    self.counters.connects += 1
+                await self._ws.send(text)
+                reply = await asyncio.wait_for(self._ws.recv(), self.timeout_s)
+            except InvalidStatus as exc:
+                try:
+                    code = str(json.loads(bytes(exc.response.body or b""))["error"]["code"])
+                except (ValueError, KeyError, TypeError):
+                    code = ""
+                raise ApiCallError(str(exc.response.status_code), code) from None
+            except asyncio.TimeoutError:
+                self.counters.timeouts += 1
+                await self._close_stream()  # a late reply must not answer the next step
+                raise ApiCallError("timeout") from None
+            except (ConnectionClosed, OSError):
+                await self._close_stream()
+                if attempt == 3:
+                    raise ApiCallError("reset") from None
+                self.counters.resets_retried += 1  # steps are idempotent: resend on a new stream
+                continue
+            data = json.loads(reply)
+            if "error" in data:
+                raise ApiCallError(str(data.get("status", "")), str(data["error"].get("code", "")), float(data.get("retry_after_s", 1.0)))
+            return data
+        raise AssertionError("unreachable")
 
     async def _call(self, method: str, path: str, body: dict | None, ok: int, idempotent: bool) -> dict[str, Any]:
         if self.http is None:
@@ -346,9 +399,13 @@ class EpisodeApi:
 
     async def step(self, episode_id: str, observation: list[float], reward: float, step: int) -> dict[str, Any]:
         body = {"observation": observation, "reward": reward, "step": step}
+        if self.kind == "ws":
+            return await self._step_ws(episode_id, body)
         return await self._call("POST", f"/v1/episodes/{episode_id}/step", body, 200, idempotent=True)
 
     async def end(self, episode_id: str) -> dict[str, Any]:
+        if self._ws_episode == episode_id:
+            await self._close_stream()
         return await self._call("DELETE", f"/v1/episodes/{episode_id}", None, 200, idempotent=False)
 
 

@@ -23,6 +23,7 @@ from serving.schemas import (
     StepRequest,
     StepResponse,
 )
+from serving.step_route import StepRoute
 
 
 def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
@@ -42,10 +43,14 @@ async def create_episode(service: Service, body: CreateEpisodeRequest | None = N
     return await service.create(body or CreateEpisodeRequest())
 
 
-@api.post("/episodes/{episode_id}/step", response_model=StepResponse, responses=_errors(404, 409), tags=["episodes"],
-          summary="Send observation S_t (and the reward for a_{t-1}); get action a_t")
 async def step_episode(episode_id: str, body: StepRequest, service: Service) -> StepResponse:
-    return await service.step(episode_id, body)
+    # The declaration OpenAPI is built from; StepRoute's own handler serves the requests (serving/step_route.py).
+    return await service.step(episode_id, body)  # pragma: no cover - StepRoute does not call it
+
+
+api.add_api_route("/episodes/{episode_id}/step", step_episode, methods=["POST"], route_class_override=StepRoute,
+                  response_model=StepResponse, responses=_errors(404, 409), tags=["episodes"],
+                  summary="Send observation S_t (and the reward for a_{t-1}); get action a_t")
 
 
 @api.get("/episodes/{episode_id}", response_model=EpisodeStatus, responses=_errors(404), tags=["episodes"],

@@ -19,7 +19,11 @@ from serving.settings import ServerSettings
 def uvicorn_config(settings: ServerSettings, **overrides: object) -> uvicorn.Config:
     kw: dict = {"host": settings.host, "port": settings.port, "log_level": settings.log_level,
                 "loop": "auto", "http": "auto", "lifespan": "on", "timeout_graceful_shutdown": 10,
-                "access_log": settings.access_log}
+                "access_log": settings.access_log,
+                # a WebSocket frame above the body limit closes the stream (1009), as an oversized body gets 413
+                "ws_max_size": settings.max_body_bytes,
+                # no permessage-deflate: compressing ~100-byte step frames costs CPU and saves nothing
+                "ws_per_message_deflate": False}
     kw.update(overrides)
     return uvicorn.Config(create_app(settings), **kw)
 

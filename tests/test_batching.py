@@ -245,3 +245,64 @@ def test_past_the_queue_bound_the_server_answers_503_and_the_step_can_be_resent(
         if r.status_code == 503:
             assert r.json()["error"]["code"] == "capacity_exhausted"
             assert r.headers["retry-after"] == "1"
+
+
+def test_a_full_server_sheds_steps_before_parsing_their_body(live_server_factory, smoke_bundle_dir, tmp_path):
+    """With one model and its queue full, a step is refused with 503 before its body is read: even a
+    malformed body gets the 503, and once the queue drains the same body gets its 422."""
+    import shutil
+    import threading
+
+    shutil.copytree(smoke_bundle_dir, tmp_path / smoke_bundle_dir.name)
+    srv = live_server_factory(models_dir=tmp_path, batch_max_size=1, batch_max_queued=2, worker_threads=1)
+    bundle = srv.app.state.runtime.registry.get(None).bundle
+    release, act = threading.Event(), bundle.act
+
+    def held_act(*args, **kwargs):
+        release.wait(30)
+        return act(*args, **kwargs)
+
+    bundle.act = held_act
+    body = {"observation": [0.5, -0.25, 0.0, 0.1], "reward": 0.0, "step": 0}
+    batcher = next(iter(srv.app.state.runtime.service.batchers.values()))
+
+    async def main() -> tuple[list[int], httpx.Response, httpx.Response]:
+        async with httpx.AsyncClient(base_url=srv.url, timeout=60) as h:
+            eids = [(await h.post("/v1/episodes", json={})).json()["episode_id"] for _ in range(3)]
+            try:
+                pending = [asyncio.create_task(h.post(f"/v1/episodes/{e}/step", json=body)) for e in eids[:2]]
+                for _ in range(3000):  # one step runs (held), one waits: the queue bound is reached
+                    if batcher.queued == 2:
+                        break
+                    await asyncio.sleep(0.01)
+                assert batcher.queued == 2
+                shed = await h.post(f"/v1/episodes/{eids[2]}/step", content=b"{not json", headers={"content-type": "application/json"})
+            finally:
+                release.set()
+            codes = [(await t).status_code for t in pending]
+            after = await h.post(f"/v1/episodes/{eids[2]}/step", content=b"{not json", headers={"content-type": "application/json"})
+            return codes, shed, after
+
+    try:
+        codes, shed, after = asyncio.run(main())
+    finally:
+        bundle.act = act
+    assert codes == [200, 200]
+    assert shed.status_code == 503 and shed.json()["error"]["code"] == "capacity_exhausted", shed.text
+    assert shed.headers["retry-after"] == "1"
+    assert batcher.stats.overloaded == 0  # refused at the door, not by the batcher
+    assert after.status_code == 422 and after.json()["error"]["code"] == "validation_error"
+
+
+def test_the_step_route_refuses_a_dependency_its_handler_would_skip():
+    from fastapi import APIRouter, Depends
+
+    from serving.routes import step_episode
+    from serving.step_route import StepRoute
+
+    async def audit() -> None:
+        return None
+
+    router = APIRouter(dependencies=[Depends(audit)])
+    with pytest.raises(TypeError, match="audit"):
+        router.add_api_route("/x/{episode_id}/step", step_episode, methods=["POST"], route_class_override=StepRoute)

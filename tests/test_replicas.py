@@ -31,6 +31,8 @@ import httpx
 import numpy as np
 import pytest
 
+from serving.client import DTProClient
+
 redis = pytest.importorskip("redis", reason="redis-py is not installed (the serve extra)")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -378,12 +380,14 @@ def test_docker_nginx_conf_balances_the_replicas_and_fails_over(pair, smoke_bund
                 got.append(_step(h, eid, _body(ref, t)).json()["action"])
             served = [_steps_served(a.url) - before[0], _steps_served(b.url) - before[1]]
             assert min(served) >= 10 and sum(served) == 40, served  # round-robin, no affinity
+            with DTProClient(url) as c, c.stream(eid) as s:  # the WebSocket stream passes through nginx too
+                got += [s.step(ref.observations[t], ref.rewards[t], t).action for t in range(40, 50)]
             a.kill()  # nginx finds it refusing and resends to b: the client sees nothing
-            for t in range(40, 80):
+            for t in range(50, 90):
                 r = _step(h, eid, _body(ref, t))
                 assert r.status_code == 200, r.text
                 got.append(r.json()["action"])
-        np.testing.assert_array_equal(np.asarray(got, np.float32), ref.actions[:80])
+        np.testing.assert_array_equal(np.asarray(got, np.float32), ref.actions[:90])
     finally:
         lb.terminate()
         lb.wait(timeout=10)

@@ -63,6 +63,21 @@ def test_api_keys_401_without_or_with_a_wrong_key_and_both_headers_work(keyed):
         assert httpx.get(f"{url}{path}").status_code == 200
 
 
+def test_the_step_route_checks_the_key_too(keyed, http):
+    """The step route has its own handler (serving/step_route.py): it must refuse exactly as the others do."""
+    eid = http.post("/v1/episodes", json={}).json()["episode_id"]
+    body = {"observation": OBS, "reward": 0.0, "step": 0}
+    for headers in ({}, {"X-API-Key": "wrong"}, {"Authorization": "Bearer wrong"}, {"Authorization": f"Basic {KEYS[0]}"}):
+        r = httpx.post(f"{keyed.url}/v1/episodes/{eid}/step", json=body, headers=headers)
+        assert_error(r, 401, "unauthorized")
+        assert r.headers["www-authenticate"] == "Bearer"
+    # refused before anything else: an unknown episode and a malformed body are still a 401
+    assert_error(httpx.post(f"{keyed.url}/v1/episodes/nope/step", content=b"{not json"), 401, "unauthorized")
+    for headers in ({"Authorization": f"bearer {KEYS[1]}"}, {"X-API-Key": KEYS[0]}):
+        assert httpx.post(f"{keyed.url}/v1/episodes/{eid}/step", json=body, headers=headers).status_code == 200
+        body["step"] += 1
+
+
 def test_no_keys_configured_means_an_open_server(live_server):
     assert httpx.get(f"{live_server.url}/v1/models").status_code == 200
 
@@ -144,6 +159,15 @@ def test_422_wrong_length_reward_and_schema_errors(http, episode):
     for raw in (b"{not json", b"", b"null"):
         r = http.post(f"/v1/episodes/{episode}/step", content=raw, headers={"content-type": "application/json"})
         assert_error(r, 422, "validation_error")
+    for ctype in (None, "text/plain", "application/x-www-form-urlencoded"):  # JSON sent as something else
+        raw = json.dumps({"observation": OBS, "reward": 0.0, "step": 0}).encode()
+        r = http.post(f"/v1/episodes/{episode}/step", content=raw, headers={"content-type": ctype} if ctype else {})
+        assert "content-type application/json" in assert_error(r, 422, "validation_error")
+    for ctype in ("application/json; charset=utf-8", "application/vnd.dtpro+json"):  # both count as JSON
+        assert_error(http.post(f"/v1/episodes/{episode}/step", content=b'{"observation": [1, 2], "step": 0}',
+                               headers={"content-type": ctype}), 422, "invalid_observation")
+    msg = assert_error(http.post(f"/v1/episodes/{episode}/step", json={"observation": OBS, "stepp": 0}), 422, "validation_error")
+    assert "step: Field required" in msg and "stepp" in msg  # the message names the fields
     assert_error(http.post("/v1/episodes", json={"model": "dtpro-smoke", "colour": "red"}), 422, "validation_error")
     assert_error(http.post("/v1/episodes", content=b'{"target_return": Infinity}', headers={"content-type": "application/json"}),
                  422, "validation_error")

@@ -313,8 +313,9 @@ def _cmd_drive(args: argparse.Namespace) -> int:
 
     try:
         report = drive(args.url, args.episodes, args.seed, args.model, args.target_return,
-                       api_key=args.api_key or os.environ.get("DTPRO_API_KEY") or None, timeout=args.timeout)
-    except (DTProError, httpx.TransportError) as exc:
+                       api_key=args.api_key or os.environ.get("DTPRO_API_KEY") or None, timeout=args.timeout,
+                       stream=args.stream)
+    except (DTProError, httpx.TransportError, OSError) as exc:
         print(f"error: {args.url}: {exc}", file=sys.stderr)
         return 2
     summary = report.summary()
@@ -364,6 +365,7 @@ def _add_serving(sub: argparse._SubParsersAction) -> None:
     dr.add_argument("--target-return", type=float, default=None, help="target return (default: the model's)")
     dr.add_argument("--api-key", default=None, help="API key (default: env DTPRO_API_KEY)")
     dr.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in seconds")
+    dr.add_argument("--stream", action="store_true", help="step each episode over one WebSocket (/v1/episodes/{id}/stream)")
     dr.add_argument("--json-out", default=None, help="also write the full report (every episode) to this JSON file")
     dr.set_defaults(func=_cmd_drive)
 
@@ -408,7 +410,8 @@ def _add_loadtest(sub: argparse._SubParsersAction) -> None:
     lt.add_argument("--slots", type=int, default=256, help="open loop: episodes the requests go round-robin over")
     lt.add_argument("--duration", type=float, default=10.0, help="measured seconds per point")
     lt.add_argument("--warmup", type=float, default=2.0, help="seconds excluded before each measurement")
-    lt.add_argument("--client", choices=("lean", "httpx"), default="lean", help="HTTP client of the generator")
+    lt.add_argument("--client", choices=("lean", "httpx", "ws"), default="lean",
+                    help="client of the generator: lean HTTP/1.1, httpx (serving.client), or ws (steps over each episode's WebSocket stream)")
     lt.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in seconds")
     lt.add_argument("--seed", type=int, default=0, help="env reset seeds start here")
     lt.add_argument("--api-key", default=None, help="API key (default: env DTPRO_API_KEY)")
