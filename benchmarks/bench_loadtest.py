@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import datetime as _dt
 import json
 import math
@@ -542,7 +543,6 @@ def run_interleaved(servers: dict[str, lt.SpawnedServer], env_pool: list[Any], t
     """Every server up at once; each load point runs on each server in turn (then the next point), so
     a noisy spell of the shared machine hits all variants alike. An open-loop sweep stops for a
     server once it is past capacity (achieved < 80% of offered, or p99 > 2 s)."""
-    import contextlib
 
     runs: list[dict] = []
     clients = clients or {}
@@ -708,15 +708,29 @@ def main() -> int:
             "unbatched": profile_app(models_dir, bundle.name, 3000),
             "batched": profile_app(models_dir, bundle.name, 3000, batch_max_size=int(batched_env["DTPRO_BATCH_MAX_SIZE"]))}
 
-    # past capacity: open loop at 2x the batched server's closed-loop best, with a small queue bound → 503s, not resets
+    # past capacity: open loop at 2x the batched server's closed-loop best, with a small queue bound → 503s, not resets;
+    # with --ab-src the other checkout's server takes the same overload, alternating, twice each
     overload: dict[str, Any] | None = None
-    if "batched" in args.variants:
+    overload_ab: list[dict[str, Any]] = []
+    if "batched" in chosen:
         best = max((r["achieved_rate"] for r in runs if r["label"] == labels["batched"] and r["mode"] == "closed"), default=500.0)
         rate = 2.0 * best
-        with lt.SpawnedServer({**common, **batched_env, "DTPRO_BATCH_MAX_QUEUED": "64"}) as srv:
-            r = lt.run_sync(lt.open_loop(srv.url, rate, args.duration, args.warmup, trajs, slots=args.slots, server_pid=srv.pid))
-        overload = {"label": "ours, batched, queue bound 64, 2x capacity", **r.to_dict()}
-        print(lt.format_run(overload), flush=True)
+        bounded = {**common, **batched_env, "DTPRO_BATCH_MAX_QUEUED": "64"}
+        with contextlib.ExitStack() as stack:
+            srv = stack.enter_context(lt.SpawnedServer(bounded))
+            base_srv = stack.enter_context(lt.SpawnedServer(bounded, cwd=args.ab_src)) if args.ab_src else None
+            for rnd in range(2 if base_srv else 1):
+                for label, s_ in (("ours, batched, queue bound 64, 2x capacity", srv),
+                                  (f"ours, batched @ {base_rev}, queue bound 64, 2x capacity", base_srv)):
+                    if s_ is None:
+                        continue
+                    r = lt.run_sync(lt.open_loop(s_.url, rate, args.duration, args.warmup, trajs, slots=args.slots, server_pid=s_.pid))
+                    rec = {"label": label, "round": rnd, **r.to_dict()}
+                    print(lt.format_run(rec), flush=True)
+                    if s_ is srv and overload is None:
+                        overload = rec
+                    else:
+                        overload_ab.append(rec)
 
     floor_end = model_floor(bundle, concurrencies, floor_secs)
     print("model floor (end):", {k: {b: round(v["steps_per_s"]) for b, v in per.items()} for k, per in floor_end.items()}, flush=True)
@@ -747,6 +761,7 @@ def main() -> int:
         "pyspy_profiles": profiles or None,
         "runs": runs,
         "overload": overload,
+        "overload_ab": overload_ab or None,
         "targets": targets,
         "targets_websocket_stream": stream_targets,
         "client_cpu": client_cpu,
