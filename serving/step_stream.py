@@ -61,6 +61,11 @@ async def step_stream(websocket: WebSocket) -> None:
         count_error(exc.code.value)
         await _deny(websocket, exc)
         return
+    except StoreUnavailable as exc:
+        log.warning("episode store unavailable: %s (cause: %r)", exc, exc.__cause__)
+        count_error(ErrorCode.store_unavailable.value)
+        await _deny(websocket, ApiError(ErrorCode.store_unavailable, str(exc), headers={"Retry-After": "1"}))
+        return
     max_chars = app.state.settings.max_body_bytes
     await websocket.accept()
     while True:

@@ -320,4 +320,9 @@ def test_an_unreachable_redis_answers_503_and_the_process_stays_alive(live_serve
             assert resp.json()["error"]["code"] == "store_unavailable"
             assert resp.headers["retry-after"] == "1"
             assert "127.0.0.1" not in resp.json()["error"]["message"]  # where Redis is stays in the log
+        from serving.client import DTProClient, DTProError
+
+        with DTProClient(srv.url, retries=0) as c, pytest.raises(DTProError) as e:  # a stream's handshake: the same 503
+            c.stream("abc").step(OBS0, 0.0, 0)
+        assert (e.value.status, e.value.code) == (503, "store_unavailable")
         assert h.get("/healthz").status_code == 200
