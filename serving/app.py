@@ -139,7 +139,7 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, on_reject=metrics.count_error)
     app.include_router(api)
     app.include_router(probes)
-    # a Starlette route, not in OpenAPI (which has no WebSockets); described in DESCRIPTION and docs/serving.md
+    # a Starlette route, not in OpenAPI (which has no WebSockets); described in DESCRIPTION, README and docs/decisions.md
     app.router.routes.append(WebSocketRoute("/v1/episodes/{episode_id}/stream", step_stream))
     return app
 
