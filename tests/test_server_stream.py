@@ -100,7 +100,8 @@ def test_handshake_refusals_are_http_errors_with_the_usual_body(live_server_fact
         with pytest.raises(DTProError) as e, c.stream("no-such-episode") as s:
             s.step(OBS, 0.0, 0)
         assert (e.value.status, e.value.code) == (404, "episode_not_found")
-        assert len(c.stream(eid).step(OBS, 0.0, 0).action) == 2  # with the key: streams
+        with c.stream(eid) as s:  # with the key: it streams
+            assert len(s.step(OBS, 0.0, 0).action) == 2
     with DTProClient(srv.url, api_key="wrong") as bad, pytest.raises(DTProError) as e:
         bad.stream(eid).step(OBS, 0.0, 1)
     assert (e.value.status, e.value.code) == (401, "unauthorized")
@@ -141,3 +142,48 @@ def test_the_load_generator_steps_over_streams(live_server):
     r = lt.run_sync(lt.closed_loop(live_server.url, 2, 120.0, 0.0, lambda: make_env("maze2d-umaze-dense"), max_steps=40, client="ws"))
     assert r.steps_ok == 40 and r.error_count == 0 and r.client == "ws"
     assert r.transport["connects"] == 2 + 2  # per episode: one lean HTTP connection (create/end) and one stream
+
+
+def test_dtpro_serve_closes_a_stream_whose_frame_exceeds_the_body_limit(models_dir):
+    """Under `dtpro serve`'s uvicorn config an oversized frame closes the stream with 1009 (as an oversized body gets 413)."""
+    import socket
+    import threading
+    import time
+
+    import uvicorn
+    from websockets.exceptions import ConnectionClosedError
+
+    from serving.server import uvicorn_config
+    from serving.settings import ServerSettings
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    url = f"http://127.0.0.1:{sock.getsockname()[1]}"
+    server = uvicorn.Server(uvicorn_config(ServerSettings(models_dir=models_dir, default_model="dtpro-smoke", log_level="warning",
+                                                          max_body_bytes=4096)))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 60
+        while not server.started:
+            assert thread.is_alive() and time.monotonic() < deadline
+            time.sleep(0.01)
+        with DTProClient(url) as c:
+            eid = c.create_episode().episode_id
+            with c.stream(eid) as s:
+                assert len(s.step(OBS, 0.0, 0).action) == 2
+
+        async def oversized() -> int | None:
+            async with connect(_ws_url(url, eid), compression=None) as ws:
+                await ws.send(json.dumps({"observation": [0.0] * 1000, "reward": 0.0, "step": 1}))  # ~5 KB
+                with pytest.raises(ConnectionClosedError) as e:
+                    await ws.recv()
+                return e.value.rcvd.code if e.value.rcvd else None
+
+        assert asyncio.run(oversized()) == 1009
+        with DTProClient(url) as c, c.stream(eid) as s:  # the episode is untouched: step 1 is still the next one
+            assert s.step(OBS, 0.0, 1).step == 1
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+        sock.close()
