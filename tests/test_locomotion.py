@@ -178,16 +178,19 @@ def test_dataset_card_is_generated_from_the_data(tmp_path, behaviour_dir):
     assert "[hopper-medium](hopper-medium.md)" in (cards / "README.md").read_text()
 
 
-def test_committed_hopper_behaviour_policy_is_a_medium_level_hopper():
-    """The actor shipped in behaviour_policies/ regenerates hopper-medium: it must still hop like one."""
+# random actions score ~16 / ~1 / ~-280 (ref_min on v5); the D4RL medium levels are 1422 / 2852 / 4770:
+# a broken export or env would fall far short of these bounds
+@pytest.mark.parametrize(("env_name", "gym_id", "bound"), [("hopper", "Hopper-v5", 1000.0), ("walker2d", "Walker2d-v5", 1500.0),
+                                                           ("halfcheetah", "HalfCheetah-v5", 3000.0)])
+def test_committed_behaviour_policies_are_medium_level(env_name, gym_id, bound):
+    """The actors shipped in behaviour_policies/ regenerate the *-medium datasets: each must still move like one."""
     from training.datagen.sac_actor import sac_episode_returns
 
-    path = Path(__file__).resolve().parents[1] / "behaviour_policies" / "hopper" / "policy.npz"
+    path = Path(__file__).resolve().parents[1] / "behaviour_policies" / env_name / "policy.npz"
     actor = SacActor.load(path)
-    assert actor.meta["reached_target"] is True and actor.meta["gym_id"] == "Hopper-v5"
-    returns = sac_episode_returns(actor, "Hopper-v5", n_episodes=3, seed=123, stochastic=True)
-    # random actions score ~16, the D4RL medium level is 1422: a broken export or env would fall far short
-    assert returns.mean() > 1000, returns
+    assert actor.meta["reached_target"] is True and actor.meta["gym_id"] == gym_id
+    returns = sac_episode_returns(actor, gym_id, n_episodes=3, seed=123, stochastic=True)
+    assert returns.mean() > bound, returns
 
 
 def test_a_delayed_hopper_bundle_is_served_and_driven_over_http(tmp_path, behaviour_dir, live_server_factory):
