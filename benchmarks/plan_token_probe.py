@@ -7,6 +7,12 @@ Same run, same evaluation seeds, three plan sources:
 If the scores of the three are within noise, the policy ignores z and DT-Pro can only differ from DT
 through its extra token. Prints the ratio of each to `real` and writes a JSON record.
 
+``--coverage``: also how far the plan encoder's run-time input is from the data it was trained on.
+During the `real` evaluation it records R̂_t (what the encoder gets with S_t) and z_t, and reports the
+share of steps whose R̂_t is above the 99th percentile / the maximum of the dataset's R̂ at the same
+episode step (buckets of 10 steps), and the Mahalanobis distance of z_t to the dataset's z, against
+the same distance of dataset z themselves. ``--target-return`` evaluates at another target.
+
     python benchmarks/plan_token_probe.py runs/hopper-medium/dtpro-s0 --episodes 50
 """
 
@@ -35,10 +41,60 @@ class _ReplacedPlans:
         return self.actor.act(**kw)
 
 
+class _Recording:
+    """The real actor, recording each call's encoder input R̂ (scaled) and output z. The rollout calls it
+    once per step for every env of its lockstep batch, finished ones included: call k is step k, and
+    env i's rows count while k < its episode length."""
+
+    def __init__(self, actor) -> None:
+        self.actor, self.rtg, self.z = actor, [], []
+        self.context_length, self.max_timestep, self.plan_dim = actor.context_length, actor.max_timestep, actor.plan_dim
+
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+        z = self.actor.plan(states_norm, rtg_scaled)
+        self.rtg.append(np.asarray(rtg_scaled, np.float64).ravel())
+        self.z.append(np.asarray(z, np.float64))
+        return z
+
+    def act(self, **kw) -> np.ndarray:
+        return self.actor.act(**kw)
+
+
+def coverage(rec: _Recording, lengths: np.ndarray, ds, pool: np.ndarray, rtg_scale: float, bucket: int = 10, seed: int = 0) -> dict:
+    """Run-time encoder inputs and plans against the dataset's (see the module docstring)."""
+    starts, ends = ds.episode_bounds()
+    t_data = np.concatenate([np.arange(e - s) for s, e in zip(starts, ends)]) // bucket
+    rtg_data = ds.returns_to_go()
+    steps = np.arange(len(rec.rtg))[:, None]
+    alive = steps < np.asarray(lengths)[None, :]  # (calls, envs)
+    t_run = np.broadcast_to(steps, alive.shape)[alive] // bucket
+    rtg_run = np.stack(rec.rtg)[alive] * rtg_scale
+    z_run = np.stack(rec.z)[alive]
+    nb = int(max(t_data.max(), t_run.max())) + 1
+    p99, mx = np.full(nb, -np.inf), np.full(nb, -np.inf)
+    for b in np.unique(t_data):
+        vals = rtg_data[t_data == b]
+        p99[b], mx[b] = np.percentile(vals, 99), vals.max()
+    mean = pool.mean(axis=0)
+    prec = np.linalg.pinv(np.cov(pool, rowvar=False))
+
+    def maha(z: np.ndarray) -> np.ndarray:
+        d = z - mean
+        return np.sqrt(np.einsum("ij,jk,ik->i", d, prec, d))
+
+    sample = pool[np.random.default_rng(seed).integers(0, len(pool), 20_000)]
+    return {"steps": int(rtg_run.size), "rtg_above_data_p99_at_step": float(np.mean(rtg_run > p99[t_run])),
+            "rtg_above_data_max_at_step": float(np.mean(rtg_run > mx[t_run])),
+            "z_mahalanobis_run_mean": float(maha(z_run).mean()),
+            "z_mahalanobis_data_mean": float(maha(sample).mean()), "bucket_steps": bucket}
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir")
     p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--target-return", type=float, default=None, help="evaluate at this target (default: the run's)")
+    p.add_argument("--coverage", action="store_true", help="also measure the encoder's run-time input against the data")
     p.add_argument("--out", default=None, help="JSON record (default benchmarks/results/plan_token_probe-<dataset>-<run>.json)")
     args = p.parse_args()
 
@@ -56,21 +112,31 @@ def main() -> int:
     base = TorchActor(art.policy, art.coder.encoder)
     env_id = env_id_of(art.dataset, art.cfg)
     refs = reference_scores(art.dataset)
+    target = art.target_return if args.target_return is None else args.target_return
     rows = {}
+    rec = _Recording(base)
     for mode in ("real", "zeros", "shuffled"):
-        actor = base if mode == "real" else _ReplacedPlans(base, mode, pool, seed=art.cfg.seed)
+        actor = (rec if args.coverage else base) if mode == "real" else _ReplacedPlans(base, mode, pool, seed=art.cfg.seed)
         t = time.perf_counter()
-        ev, _ = evaluate_actor(actor, art.normalizer, env_id, args.episodes, art.cfg.eval_seed, art.target_return, refs)
+        ev, res = evaluate_actor(actor, art.normalizer, env_id, args.episodes, art.cfg.eval_seed, target, refs)
+        if mode == "real":
+            lengths = res.lengths
         rows[mode] = {"normalized_score_mean": ev.get("normalized_score_mean"), "normalized_score_std": ev.get("normalized_score_std"),
                       "return_mean": ev["return_mean"], "return_std": ev["return_std"], "wall_s": round(time.perf_counter() - t, 1)}
     real = rows["real"]["return_mean"]
     for mode, r in rows.items():
         print(f"{mode:9s} normalized {r['normalized_score_mean']:6.1f} ± {r['normalized_score_std']:5.1f}  "
               f"return {r['return_mean']:8.1f}  ratio to real {r['return_mean'] / real:5.3f}")
-    out = Path(args.out or f"benchmarks/results/plan_token_probe-{env_id}-{Path(args.run_dir).name}.json")
+    cov = coverage(rec, lengths, art.dataset, pool, art.cfg.rtg_scale) if args.coverage else None
+    if cov:
+        print(f"encoder input at run time: R̂ above the data's p99 at that step {100 * cov['rtg_above_data_p99_at_step']:.1f}% "
+              f"of steps, above its max {100 * cov['rtg_above_data_max_at_step']:.1f}%; z Mahalanobis distance "
+              f"{cov['z_mahalanobis_run_mean']:.2f} (dataset z: {cov['z_mahalanobis_data_mean']:.2f})")
+    suffix = "" if args.target_return is None else f"-target{args.target_return:g}"
+    out = Path(args.out or f"benchmarks/results/plan_token_probe-{env_id}-{Path(args.run_dir).name}{suffix}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"run_dir": args.run_dir, "dataset": env_id, "episodes": args.episodes,
-                               "eval_seed": art.cfg.eval_seed, "results": rows,
+                               "eval_seed": art.cfg.eval_seed, "target_return": target, "results": rows, "coverage": cov,
                                "ratio_to_real": {m: r["return_mean"] / real for m, r in rows.items()}}, indent=2) + "\n")
     print(f"wrote {out}")
     return 0
