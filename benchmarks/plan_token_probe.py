@@ -4,6 +4,8 @@ Same run, same evaluation seeds, three plan sources:
   real     z_t = f_θ(S_t, R̂_t), as trained
   zeros    z_t = 0
   shuffled z_t = the frozen encoder's z of a random dataset step (right distribution, wrong content)
+  clamped  z_t = f_θ(S_t, min(R̂_t, the data's 99th-percentile R̂ at that episode step)), with --coverage
+           (the policy's own RTG token is unchanged: only the encoder's input is kept inside the data)
 If the scores of the three are within noise, the policy ignores z and DT-Pro can only differ from DT
 through its extra token. Prints the ratio of each to `real` and writes a JSON record.
 
@@ -58,6 +60,30 @@ class _Recording:
 
     def act(self, **kw) -> np.ndarray:
         return self.actor.act(**kw)
+
+
+class _ClampedPlans:
+    """The real encoder, its R̂ input clamped to ``cap[step // bucket]`` (scaled units); call k = step k."""
+
+    def __init__(self, actor, cap_scaled: np.ndarray, bucket: int) -> None:
+        self.actor, self.cap, self.bucket, self.calls = actor, cap_scaled, bucket, 0
+        self.context_length, self.max_timestep, self.plan_dim = actor.context_length, actor.max_timestep, actor.plan_dim
+
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+        cap = self.cap[min(self.calls // self.bucket, len(self.cap) - 1)]
+        self.calls += 1
+        return self.actor.plan(states_norm, np.minimum(rtg_scaled, cap).astype(np.float32))
+
+    def act(self, **kw) -> np.ndarray:
+        return self.actor.act(**kw)
+
+
+def rtg_p99_by_step(ds, bucket: int = 10) -> np.ndarray:
+    """The dataset's 99th percentile of R̂ (reward units) per bucket of episode steps."""
+    starts, ends = ds.episode_bounds()
+    t_data = np.concatenate([np.arange(e - s) for s, e in zip(starts, ends)]) // bucket
+    rtg = ds.returns_to_go()
+    return np.array([np.percentile(rtg[t_data == b], 99) for b in range(int(t_data.max()) + 1)])
 
 
 def coverage(rec: _Recording, lengths: np.ndarray, ds, pool: np.ndarray, rtg_scale: float, bucket: int = 10, seed: int = 0) -> dict:
@@ -115,8 +141,14 @@ def main() -> int:
     target = art.target_return if args.target_return is None else args.target_return
     rows = {}
     rec = _Recording(base)
-    for mode in ("real", "zeros", "shuffled"):
-        actor = (rec if args.coverage else base) if mode == "real" else _ReplacedPlans(base, mode, pool, seed=art.cfg.seed)
+    modes = ("real", "zeros", "shuffled") + (("clamped",) if args.coverage else ())
+    for mode in modes:
+        if mode == "real":
+            actor = rec if args.coverage else base
+        elif mode == "clamped":
+            actor = _ClampedPlans(base, rtg_p99_by_step(art.dataset) / art.cfg.rtg_scale, 10)
+        else:
+            actor = _ReplacedPlans(base, mode, pool, seed=art.cfg.seed)
         t = time.perf_counter()
         ev, res = evaluate_actor(actor, art.normalizer, env_id, args.episodes, art.cfg.eval_seed, target, refs)
         if mode == "real":
