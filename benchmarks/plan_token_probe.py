@@ -78,19 +78,21 @@ class _ClampedPlans:
         return self.actor.act(**kw)
 
 
+def _rtg_by_step(ds, bucket: int) -> tuple[np.ndarray, np.ndarray]:
+    """The dataset's R̂ (reward units) and the bucket of episode steps of each row."""
+    starts, ends = ds.episode_bounds()
+    return ds.returns_to_go(), np.concatenate([np.arange(e - s) for s, e in zip(starts, ends)]) // bucket
+
+
 def rtg_p99_by_step(ds, bucket: int = 10) -> np.ndarray:
     """The dataset's 99th percentile of R̂ (reward units) per bucket of episode steps."""
-    starts, ends = ds.episode_bounds()
-    t_data = np.concatenate([np.arange(e - s) for s, e in zip(starts, ends)]) // bucket
-    rtg = ds.returns_to_go()
+    rtg, t_data = _rtg_by_step(ds, bucket)
     return np.array([np.percentile(rtg[t_data == b], 99) for b in range(int(t_data.max()) + 1)])
 
 
 def coverage(rec: _Recording, lengths: np.ndarray, ds, pool: np.ndarray, rtg_scale: float, bucket: int = 10, seed: int = 0) -> dict:
     """Run-time encoder inputs and plans against the dataset's (see the module docstring)."""
-    starts, ends = ds.episode_bounds()
-    t_data = np.concatenate([np.arange(e - s) for s, e in zip(starts, ends)]) // bucket
-    rtg_data = ds.returns_to_go()
+    rtg_data, t_data = _rtg_by_step(ds, bucket)
     steps = np.arange(len(rec.rtg))[:, None]
     alive = steps < np.asarray(lengths)[None, :]  # (calls, envs)
     t_run = np.broadcast_to(steps, alive.shape)[alive] // bucket

@@ -48,7 +48,7 @@ def is_json_media_type(content_type: str | None) -> bool:
     return main == "application" and (sub == "json" or sub.endswith("+json"))
 
 
-def parse_step_request(body: bytes, content_type: str | None) -> StepRequest:
+def parse_step_request(body: bytes | str, content_type: str | None) -> StepRequest:
     """The body as a :class:`StepRequest`, or a :class:`RequestValidationError` (422) saying what is wrong."""
     if not is_json_media_type(content_type):
         shown = "none" if not content_type else repr(content_type[:100])

@@ -44,6 +44,12 @@ def _error_frame(code: ErrorCode, message: str, retry_after_s: float | None = No
     return json.dumps(frame)
 
 
+def _store_error(exc: StoreUnavailable) -> ApiError:
+    """The 503 the HTTP handler answers for a store outage (the cause goes to the log, not the client)."""
+    log.warning("episode store unavailable: %s (cause: %r)", exc, exc.__cause__)
+    return ApiError(ErrorCode.store_unavailable, str(exc), headers={"Retry-After": "1"})
+
+
 def _retry_after(exc: ApiError) -> float | None:
     value = exc.headers.get("Retry-After")
     return float(value) if value is not None else None
@@ -62,9 +68,9 @@ async def step_stream(websocket: WebSocket) -> None:
         await _deny(websocket, exc)
         return
     except StoreUnavailable as exc:
-        log.warning("episode store unavailable: %s (cause: %r)", exc, exc.__cause__)
-        count_error(ErrorCode.store_unavailable.value)
-        await _deny(websocket, ApiError(ErrorCode.store_unavailable, str(exc), headers={"Retry-After": "1"}))
+        err = _store_error(exc)
+        count_error(err.code.value)
+        await _deny(websocket, err)
         return
     max_chars = app.state.settings.max_body_bytes
     await websocket.accept()
@@ -82,7 +88,7 @@ async def step_stream(websocket: WebSocket) -> None:
             if len(text) > max_chars:
                 raise ApiError(ErrorCode.payload_too_large, f"frame of {len(text)} characters exceeds the limit of {max_chars} bytes")
             service.check_admission()
-            resp = await service.step(episode_id, parse_step_request(text.encode(), _JSON))
+            resp = await service.step(episode_id, parse_step_request(text, _JSON))
             out = resp.__pydantic_serializer__.to_json(resp).decode()
         except ApiError as exc:
             count_error(exc.code.value)
@@ -91,9 +97,9 @@ async def step_stream(websocket: WebSocket) -> None:
             count_error(ErrorCode.validation_error.value)
             out = _error_frame(ErrorCode.validation_error, describe_validation(exc))
         except StoreUnavailable as exc:
-            log.warning("episode store unavailable: %s (cause: %r)", exc, exc.__cause__)
-            count_error(ErrorCode.store_unavailable.value)
-            out = _error_frame(ErrorCode.store_unavailable, str(exc), 1.0)
+            err = _store_error(exc)
+            count_error(err.code.value)
+            out = _error_frame(err.code, err.message, _retry_after(err))
         except Exception:  # a bug, not the client's fault: the stream and the server carry on
             log.exception("unhandled error on the step stream of %s", episode_id)
             count_error(ErrorCode.internal_error.value)
