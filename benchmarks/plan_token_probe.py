@@ -28,21 +28,6 @@ from pathlib import Path
 import numpy as np
 
 
-class _ReplacedPlans:
-    def __init__(self, actor, mode: str, pool: np.ndarray, seed: int) -> None:
-        self.actor, self.mode, self.pool = actor, mode, pool
-        self.rng = np.random.default_rng(seed)
-        self.context_length, self.max_timestep, self.plan_dim = actor.context_length, actor.max_timestep, actor.plan_dim
-
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
-        if self.mode == "zeros":
-            return np.zeros((states_norm.shape[0], self.plan_dim), np.float32)
-        return self.pool[self.rng.integers(0, len(self.pool), size=states_norm.shape[0])]
-
-    def act(self, **kw) -> np.ndarray:
-        return self.actor.act(**kw)
-
-
 class _Recording:
     """The real actor, recording each call's encoder input R̂ (scaled) and output z. The rollout calls it
     once per step for every env of its lockstep batch, finished ones included: call k is step k, and
@@ -129,6 +114,7 @@ def main() -> int:
     import torch
 
     from training.evaluate import env_id_of, evaluate_actor, reference_scores
+    from training.rollout import ReplacedPlans
     from training.torch_actor import TorchActor
     from training.trainer import load_run
 
@@ -136,8 +122,8 @@ def main() -> int:
     art = load_run(args.run_dir)
     if art.coder is None:
         raise SystemExit(f"{args.run_dir} is a plain DT run: it has no plan token")
-    pool = np.load(Path(args.run_dir) / "plans.npy")
-    base = TorchActor(art.policy, art.coder.encoder)
+    pool = art.plans  # standardized dataset z (identity stats for runs from before standardization)
+    base = TorchActor(art.policy, art.coder.encoder, plan_stats=art.plan_stats)
     env_id = env_id_of(art.dataset, art.cfg)
     refs = reference_scores(art.dataset)
     target = art.target_return if args.target_return is None else args.target_return
@@ -150,7 +136,7 @@ def main() -> int:
         elif mode == "clamped":
             actor = _ClampedPlans(base, rtg_p99_by_step(art.dataset) / art.cfg.rtg_scale, 10)
         else:
-            actor = _ReplacedPlans(base, mode, pool, seed=art.cfg.seed)
+            actor = ReplacedPlans(base, {"zeros": "zeroed"}.get(mode, mode), pool, seed=art.cfg.seed)
         t = time.perf_counter()
         ev, res = evaluate_actor(actor, art.normalizer, env_id, args.episodes, art.cfg.eval_seed, target, refs)
         if mode == "real":

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -99,6 +99,14 @@ class Bundle:
     policy: ort.InferenceSession
     encoder: ort.InferenceSession | None
     decoder: ort.InferenceSession | None
+    # z standardization from the manifest (None: a bundle from before it, used as trained: identity)
+    _plan_mean: np.ndarray | None = field(init=False, default=None, repr=False)
+    _plan_std: np.ndarray | None = field(init=False, default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.manifest.plan_mean is not None and self.manifest.plan_std is not None:
+            self._plan_mean = np.asarray(self.manifest.plan_mean, np.float32)
+            self._plan_std = np.asarray(self.manifest.plan_std, np.float32)
 
     # ---- the Actor interface (same contract as training.torch_actor.TorchActor)
     @property
@@ -114,8 +122,13 @@ class Bundle:
         return self.manifest.plan_dim
 
     def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+        """The fresh latent plans z_t, standardized with the manifest's plan_mean/plan_std: what the
+        policy was trained on. (B, obs_dim), (B, 1) -> (B, plan_dim)."""
         assert self.encoder is not None, "plain-DT bundles have no plan encoder"
-        return self.encoder.run(None, {"states": states_norm.astype(np.float32), "rtg": rtg_scaled.astype(np.float32)})[0]
+        z = self.encoder.run(None, {"states": states_norm.astype(np.float32), "rtg": rtg_scaled.astype(np.float32)})[0]
+        if self._plan_mean is None:
+            return z
+        return ((z - self._plan_mean) / self._plan_std).astype(np.float32, copy=False)
 
     def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
         feeds = {

@@ -7,6 +7,7 @@ A bundle is a folder ``exported_models/<name>/`` with ``plan_encoder.onnx`` (DT-
 
 from __future__ import annotations
 
+import math
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -54,6 +55,10 @@ class Manifest(BaseModel):
     state_mean: list[float]
     state_std: list[float]
     rtg_scale: float = Field(gt=0)
+    # z standardization: the policy sees (z - plan_mean) / plan_std of the plan encoder's output.
+    # Absent in bundles from before it (format 1 still): identity, as those policies were trained.
+    plan_mean: list[float] | None = None
+    plan_std: list[float] | None = None
     action_low: list[float]
     action_high: list[float]
     default_target_return: float
@@ -81,6 +86,15 @@ class Manifest(BaseModel):
             problems.append("action_low must be <= action_high")
         if self.method == "dtpro" and (self.plan_encoder is None or self.plan_dim == 0):
             problems.append("a dtpro bundle needs plan_encoder and plan_dim > 0")
+        if (self.plan_mean is None) != (self.plan_std is None):
+            problems.append("plan_mean and plan_std come together (both or neither)")
+        if self.plan_mean is not None and self.plan_std is not None:
+            if len(self.plan_mean) != self.plan_dim or len(self.plan_std) != self.plan_dim:
+                problems.append(f"plan_mean/plan_std must have plan_dim={self.plan_dim} entries")
+            if any(not (s > 0 and math.isfinite(s)) for s in self.plan_std):
+                problems.append("plan_std entries must be finite and > 0")
+            if any(not math.isfinite(m) for m in self.plan_mean):
+                problems.append("plan_mean entries must be finite")
         if len(self.token_layout) != self.tokens_per_step:
             problems.append("token_layout must list tokens_per_step tokens")
         if problems:

@@ -23,7 +23,7 @@ DATASET = "maze2d-umaze-dense"
 def pair(smoke_bundle_dir):
     bundle = load_bundle(smoke_bundle_dir)
     art = load_run(smoke_bundle_dir.parent / "run-dtpro")
-    return bundle, TorchActor(art.policy, art.coder.encoder), art
+    return bundle, TorchActor(art.policy, art.coder.encoder, plan_stats=art.plan_stats), art
 
 
 def _window(b, k, valid, obs_dim=4, act_dim=2, plan_dim=4, seed=0):
@@ -85,9 +85,48 @@ def test_manifest_carries_what_acting_needs(smoke_bundle_dir, pair):
     m = json.loads((smoke_bundle_dir / "manifest.json").read_text())
     assert m["state_mean"] == pytest.approx(art.normalizer.state_mean.tolist())
     assert m["rtg_scale"] == art.cfg.rtg_scale and m["context_length"] == art.cfg.context_length
-    assert m["token_layout"] == ["rtg", "state", "plan", "action"] and m["action_read_token"] == "plan"
+    assert m["token_layout"] == ["rtg", "state+plan", "action"] and m["action_read_token"] == "state+plan"
     assert m["training_config_hash"] == art.cfg.hash()
     assert set(m["policy"]) >= {"file", "sha256", "inputs", "outputs"}
+
+
+def test_plan_statistics_round_trip_and_change_the_served_action_as_in_torch(smoke_bundle_dir, pair, tmp_path):
+    """z mean/std go from the run into the manifest; the bundle standardizes z exactly as torch does,
+    and the statistics matter: without them (an old bundle) the plans and the actions differ."""
+    bundle, torch_actor, art = pair
+    m = json.loads((smoke_bundle_dir / "manifest.json").read_text())
+    assert m["plan_mean"] == pytest.approx(art.plan_stats.plan_mean.tolist())
+    assert m["plan_std"] == pytest.approx(art.plan_stats.plan_std.tolist())
+    assert not np.allclose(m["plan_std"], 1.0)  # a trained encoder's raw z is far from unit scale
+    rng = np.random.default_rng(2)
+    s = rng.normal(size=(5, 4)).astype(np.float32)
+    r = rng.normal(size=(5, 1)).astype(np.float32)
+    with torch.no_grad():
+        raw = art.coder.encoder(torch.from_numpy(s), torch.from_numpy(r)).numpy()
+    np.testing.assert_allclose(bundle.plan(s, r), (raw - art.plan_stats.plan_mean) / art.plan_stats.plan_std,
+                               atol=1e-4, rtol=1e-5)
+    # An old bundle without the fields still loads and uses z as it comes (identity).
+    old = _copy(smoke_bundle_dir, tmp_path)
+    mo = json.loads((old / "manifest.json").read_text())
+    del mo["plan_mean"], mo["plan_std"]
+    (old / "manifest.json").write_text(json.dumps(mo))
+    legacy = load_bundle(old)
+    np.testing.assert_allclose(legacy.plan(s, r), raw, atol=1e-5, rtol=0)
+    # Served actions over an episode: bundle == torch, and != the same policy fed raw z.
+    norm = Normalizer.from_dict(bundle.manifest.model_dump())
+    env = make_eval_env(DATASET)
+    lo, hi = env.action_space.low, env.action_space.high
+    envs = [make_eval_env(DATASET)]
+    a = run_episodes(bundle, norm, envs, [21], art.target_return, lo, hi, record_actions=True)
+    b = run_episodes(torch_actor, art.normalizer, envs, [21], art.target_return, lo, hi, record_actions=True)
+    c = run_episodes(legacy, norm, envs, [21], art.target_return, lo, hi, record_actions=True)
+    np.testing.assert_allclose(a.actions[0], b.actions[0], atol=1e-5, rtol=0)
+    assert not np.allclose(a.actions[0], c.actions[0], atol=1e-4)
+    # Inconsistent statistics are refused at load, naming the field.
+    mo["plan_mean"], mo["plan_std"] = m["plan_mean"], [0.0] * len(m["plan_std"])
+    (old / "manifest.json").write_text(json.dumps(mo))
+    with pytest.raises(BundleError, match="plan_std"):
+        load_bundle(old)
 
 
 def _copy(src, tmp_path):

@@ -19,7 +19,7 @@ from training.models.plan_coder import (
 )
 
 OBS, ACT, PLAN, K = 5, 3, 4, 6
-MODES = ["separate", "fused", "off"]
+MODES = ["fused", "before_state", "separate", "off"]
 IMPLS = ["matmul", "sdpa"]
 ATOL = 1e-5
 
@@ -61,7 +61,7 @@ def test_shapes_and_bounds(mode: str) -> None:
     assert out.shape == (3, K, ACT)
     assert model.predict_last_action(**w).shape == (3, ACT)
     assert out.abs().max() < 1  # tanh head
-    assert model.tokens_per_step == (4 if mode == "separate" else 3)
+    assert model.tokens_per_step == (4 if mode in ("separate", "before_state") else 3)
     if mode == "off":  # plans are optional for plain DT and ignored if given
         w_none = {**w, "plans": None}
         torch.testing.assert_close(run(model, w_none), out)
@@ -167,14 +167,51 @@ def test_matmul_and_sdpa_agree(mode: str) -> None:
     torch.testing.assert_close(run(model, w), a, atol=ATOL, rtol=0)
 
 
-def test_off_is_separate_minus_plan_embedding() -> None:
-    sep, fused, off = (make_dt(m, seed=7).state_dict() for m in MODES)
-    assert set(sep) - set(off) == {"embed_plan.weight", "embed_plan.bias"}
-    assert set(off) <= set(sep) and set(fused) == set(sep)
+@pytest.mark.parametrize("plan_embed", ["mlp", "linear"])
+def test_off_is_dtpro_minus_plan_embedding(plan_embed: str) -> None:
+    fused, before, sep, off = (make_dt(m, seed=7, plan_embed=plan_embed).state_dict() for m in MODES)
+    extra = {"embed_plan.0.weight", "embed_plan.0.bias", "embed_plan.2.weight", "embed_plan.2.bias"}
+    assert set(sep) - set(off) == (extra if plan_embed == "mlp" else {"embed_plan.weight", "embed_plan.bias"})
+    assert set(off) <= set(sep) and set(fused) == set(sep) == set(before)
     for key, v in off.items():
         assert sep[key].shape == v.shape
         # Same seed -> same initial shared weights: the DT baseline starts where DT-Pro does.
         torch.testing.assert_close(sep[key], v, atol=0, rtol=0)
+        torch.testing.assert_close(fused[key], v, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_readout_token_holds_the_state(mode: str) -> None:
+    """With attention cut (every attention output projection zeroed), a token's output depends on its
+    own input only, so the action reveals which token feeds the head. The fused, before_state and
+    off layouts read a_t at a token built from S_t; the old "separate" layout read it at the z token,
+    so there S_t does not reach the action at all, and z does."""
+    model = make_dt(mode, n_layers=1)
+    with torch.no_grad():
+        for block in model.blocks:
+            block.attn.proj.weight.zero_()
+            block.attn.proj.bias.zero_()
+    w = window(b=1)
+    base = run(model, w)[:, -1]
+    s2 = dict(w, states=w["states"].clone())
+    s2["states"][:, -1] += 3.0
+    z2 = dict(w, plans=w["plans"].clone())
+    z2["plans"][:, -1] += 3.0
+    moved_by_state = not torch.allclose(run(model, s2)[:, -1], base)
+    moved_by_plan = not torch.allclose(run(model, z2)[:, -1], base)
+    assert model.token_layout[model.action_read_offset] == model.action_read_token
+    if mode == "separate":
+        assert model.action_read_token == "plan"
+        assert not moved_by_state and moved_by_plan
+    else:
+        assert "state" in model.action_read_token
+        assert moved_by_state
+        assert moved_by_plan == (mode == "fused")  # before_state: z reaches a_t only through attention
+
+
+def test_fused_layout_has_three_tokens_per_step() -> None:
+    assert make_dt("fused").tokens_per_step == make_dt("off").tokens_per_step == 3
+    assert make_dt("before_state").tokens_per_step == make_dt("separate").tokens_per_step == 4
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -209,6 +246,8 @@ def test_bad_config_is_rejected() -> None:
         DecisionTransformer(OBS, ACT, None, plan_token_mode="separate")
     with pytest.raises(ValueError):
         DecisionTransformer(OBS, ACT, PLAN, plan_token_mode="both")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="plan_embed"):
+        DecisionTransformer(OBS, ACT, PLAN, plan_embed="conv")  # type: ignore[arg-type]
     with pytest.raises(ValueError):  # window longer than the context the masks were built for
         run(make_dt("off"), window(k=K + 1))
 
@@ -271,9 +310,9 @@ def test_encoder_shapes() -> None:
 
 @pytest.mark.parametrize("n_memory", [1, 3])
 @pytest.mark.parametrize("impl", IMPLS)
-def test_decoder_is_causal_over_queries(impl: str, n_memory: int) -> None:
-    """Query i sees its own target RTG and all previous subgoals (RTG and state), nothing else."""
-    dec = make_decoder(attn_impl=impl, n_memory=n_memory)
+def test_teacher_decoder_is_causal_over_queries(impl: str, n_memory: int) -> None:
+    """Teacher queries: query i sees its own target RTG and all previous subgoals (RTG and state)."""
+    dec = make_decoder(attn_impl=impl, n_memory=n_memory, query_mode="teacher")
     g = torch.Generator().manual_seed(0)
     z, rtg = torch.randn(2, PLAN, generator=g), torch.randn(2, N_SUB, generator=g)
     states = torch.randn(2, N_SUB, OBS, generator=g)
@@ -297,8 +336,54 @@ def test_decoder_is_causal_over_queries(impl: str, n_memory: int) -> None:
         assert not torch.isclose(out, base).all(dim=-1).any()
 
 
+@pytest.mark.parametrize("impl", IMPLS)
+def test_rtg_decoder_reads_every_subgoal_from_z(impl: str) -> None:
+    """RTG queries never see a subgoal state: the whole plan must come from z (and the RTGs)."""
+    dec = make_decoder(attn_impl=impl, query_mode="rtg")
+    g = torch.Generator().manual_seed(0)
+    z, rtg = torch.randn(2, PLAN, generator=g), torch.randn(2, N_SUB, generator=g)
+    states = torch.randn(2, N_SUB, OBS, generator=g)
+    with torch.no_grad():
+        base = dec(z, rtg, states)
+        torch.testing.assert_close(dec(z, rtg, torch.randn_like(states) * 10), base, atol=0, rtol=0)
+        torch.testing.assert_close(dec.decode_autoregressive(z, rtg), base, atol=1e-6, rtol=0)
+        out = dec(z + 1.0, rtg, states)
+        assert not torch.isclose(out, base).all(dim=-1).any()  # every subgoal depends on z
+        for j in range(N_SUB):  # R̂^{g_j} is seen by queries >= j (causal self-attention)
+            r2 = rtg.clone()
+            r2[:, j] += 5.0
+            out = dec(z, r2, states)
+            torch.testing.assert_close(out[:, :j], base[:, :j], atol=1e-6, rtol=0)
+
+
+def test_subgoal_decode_errors_show_z_carries_the_plan() -> None:
+    """After a little training on a plan that is a function of the state, a shuffled z decodes every
+    subgoal worse than the real z with RTG queries."""
+    from training.models.plan_coder import subgoal_decode_errors
+
+    torch.manual_seed(0)
+    coder = PlanCoder(OBS, PLAN, N_SUB, eta=0.0, encoder_hidden=32, decoder_embed_dim=32, decoder_heads=4,
+                      dropout=0.0, query_mode="rtg")
+    g = torch.Generator().manual_seed(1)
+    s = torch.randn(256, OBS, generator=g)
+    batch = {"states_norm": s, "rtg_scaled": torch.zeros(256, 1),
+             "subgoal_rtg_scaled": torch.zeros(256, N_SUB),
+             "subgoal_states_norm": torch.stack([s * (i + 1) / N_SUB for i in range(N_SUB)], dim=1),
+             "next_states_norm": s, "next_rtg_scaled": torch.zeros(256, 1), "traj_ids": torch.arange(256)}
+    opt = coder.configure_optimizers(weight_decay=0.0, lr=3e-3)
+    for _ in range(150):
+        loss = coder.loss(batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    err = subgoal_decode_errors(coder, batch)
+    assert set(err) == {"teacher_forced_real", "teacher_forced_shuffled", "from_z_real", "from_z_shuffled"}
+    assert len(err["from_z_real"]) == N_SUB
+    assert all(r < 0.7 * sh for r, sh in zip(err["from_z_real"], err["from_z_shuffled"]))
+
+
 def test_decode_autoregressive_is_self_consistent() -> None:
-    dec = make_decoder()
+    dec = make_decoder(query_mode="teacher")
     z, rtg = torch.randn(3, PLAN), torch.randn(3, N_SUB)
     with torch.no_grad():
         plan = dec.decode_autoregressive(z, rtg)

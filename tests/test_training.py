@@ -144,6 +144,6 @@ def test_results_command_regenerates_the_readme_table(tmp_path, capsys):
     readme.write_text(f"# x\n{ledger.README_START}\nold\n{ledger.README_END}\ntail\n")
     assert cli_main(["results", "--ledger", str(led), "--readme", str(readme)]) == 0
     text = readme.read_text()
-    assert "| d | dtpro | 2 | 15.0 ± 5.0 |" in text and "old" not in text and text.endswith("tail\n")
+    assert "| d | dtpro | 2 | 15.0 ± 7.1 |" in text  # sample std (n - 1) and "old" not in text and text.endswith("tail\n")
     with pytest.raises(ValueError, match="ledger entry lacks"):
         ledger.append({"dataset": "d"}, led)

@@ -176,6 +176,8 @@ def _resolve_config(args: argparse.Namespace):
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from training.ledger import LEDGER, SCRATCH_LEDGER
+
     cfg = _resolve_config(args)
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
@@ -184,7 +186,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     if sys.argv[1:2] == ["train"]:
         cfg.extra.setdefault("command", " ".join(["dtpro", *sys.argv[1:]]))
-    result = train_and_record(cfg, write_ledger=not args.no_ledger)
+    ledger_path = Path(args.ledger) if args.ledger else (LEDGER if args.record else SCRATCH_LEDGER)
+    result = train_and_record(cfg, write_ledger=not args.no_ledger, ledger_path=ledger_path, allow_dirty=args.allow_dirty)
+    if not args.no_ledger and result.get("normalized_score") is not None:
+        print(f"[ledger] appended to {ledger_path}", file=sys.stderr)
     print(json.dumps({k: result[k] for k in ("dataset", "method", "seed", "normalized_score", "return_mean", "wall_s", "run_dir")}))
     return 0
 
@@ -195,7 +200,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from training.trainer import load_run
 
     art = load_run(args.run_dir)
-    actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None)
+    actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None, plan_stats=art.plan_stats)
     target = args.target_return if args.target_return is not None else art.target_return
     out, _ = evaluate_actor(
         actor, art.normalizer, env_id_of(art.dataset, art.cfg), args.episodes or art.cfg.eval_episodes,
@@ -224,10 +229,17 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
         formatter_class=_Formatter,
         description="Resolves a TrainConfig (defaults < training/configs/<dataset>.json < --preset < --config < --set),\n"
         "trains with resumable checkpoints in --run-dir, evaluates the last checkpoint on the shared\n"
-        "evaluation env and appends the result to benchmarks/ledger.jsonl.",
+        "evaluation env (DT-Pro also with zeroed and shuffled z) and appends the result to a ledger:\n"
+        "runs/ledger.jsonl (scratch) by default, the committed benchmarks/ledger.jsonl with --record\n"
+        "(refused from a tree with uncommitted changes unless --allow-dirty).",
     )
     _add_config_args(tr)
-    tr.add_argument("--no-ledger", action="store_true", help="do not append the result to the ledger")
+    tr.add_argument("--record", action="store_true",
+                    help="append to the committed ledger benchmarks/ledger.jsonl (needs a clean tree)")
+    tr.add_argument("--ledger", default=None, help="append to this ledger file instead (default: runs/ledger.jsonl)")
+    tr.add_argument("--allow-dirty", action="store_true",
+                    help="allow a committed-ledger row from a tree with uncommitted changes (git_rev ends in -dirty)")
+    tr.add_argument("--no-ledger", action="store_true", help="do not append the result to any ledger")
     tr.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     tr.set_defaults(func=_cmd_train)
 
@@ -442,10 +454,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from training.data.errors import DatasetError
+    from training.ledger import DirtyTreeError
 
     try:
         return int(args.func(args) or 0)
-    except DatasetError as exc:
+    except (DatasetError, DirtyTreeError) as exc:
         # a bad file is the user's to fix: say what is wrong, no traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2

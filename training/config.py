@@ -54,6 +54,8 @@ class TrainConfig:
     decoder_layers: int = 2  # plan-decoder Transformer layers (Table 5)
     decoder_heads: int = 16  # plan-decoder heads (Table 5)
     plan_dropout: float = 0.1  # dropout in encoder and decoder (Table 5)
+    decoder_queries: str = "rtg"  # "rtg": queries from R̂^{g_i} + index, z carries the whole plan;
+    #                                "teacher": the true previous subgoal in each query (ablation)
     contrastive_weight: float = 0.1  # η in L_PC = L_Pre + η·L_Reg; 0 turns the regularizer off
     temperature: float = 0.1  # τ of the InfoNCE regularizer (paper: 0.05 / 0.1 / 0.2)
     stage1_steps: int = 20_000  # optimizer steps of plan coding
@@ -68,7 +70,10 @@ class TrainConfig:
     n_layers: int = 4  # Table 4
     n_heads: int = 4  # Table 4
     dropout: float = 0.1  # embedding/attention/residual dropout (Table 4)
-    plan_token_mode: str = "separate"  # "separate" (4 tokens/step, the paper) or "fused" (z added to S)
+    plan_token_mode: str = "fused"  # "fused" (z added to the S token, a read there; 3 tokens/step),
+    #                    "before_state" ((R̂, z, S, a), read at S) or "separate" ((R̂, S, z, a), read at z)
+    plan_embed: str = "mlp"  # how z is embedded: "mlp" (Linear-ReLU-Linear, paper D.1) or "linear"
+    standardize_plans: bool = True  # z -> (z - mean)/std over the dataset before the policy sees it
     stage2_steps: int = 100_000  # optimizer steps of the policy
     batch_size: int = 256  # Table 4
     lr: float = 1e-4  # Table 4
@@ -96,7 +101,9 @@ class TrainConfig:
         choices = {
             "method": ("dtpro", "dt"),
             "subgoal_method": ("rtg", "random", "fixed"),
-            "plan_token_mode": ("separate", "fused"),
+            "plan_token_mode": ("fused", "before_state", "separate"),
+            "plan_embed": ("mlp", "linear"),
+            "decoder_queries": ("rtg", "teacher"),
             "attn_impl": ("matmul", "sdpa"),
             "rtg_source": ("dataset", "critic", "uniform"),
         }

@@ -12,8 +12,8 @@ import numpy as np
 
 from training.config import TrainConfig
 from training.data.dataset import OfflineDataset
-from training.features import Normalizer
-from training.rollout import Actor, EpisodeResults, run_episodes
+from training.features import Normalizer, PlanStandardizer
+from training.rollout import Actor, EpisodeResults, ReplacedPlans, run_episodes
 from training.scoring import normalized_score
 
 
@@ -67,10 +67,24 @@ def evaluate_actor(
     return out, res
 
 
-def evaluate_run(policy, coder, norm: Normalizer, ds: OfflineDataset, cfg: TrainConfig, target: float) -> dict[str, Any]:
+def evaluate_run(
+    policy,
+    coder,
+    norm: Normalizer,
+    ds: OfflineDataset,
+    cfg: TrainConfig,
+    target: float,
+    plan_stats: PlanStandardizer | None = None,
+    plan_source: str = "real",
+    plan_pool: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """Evaluate a torch policy on the run's evaluation seeds. ``plan_source`` "zeroed"/"shuffled"
+    replaces z (:class:`training.rollout.ReplacedPlans`; ``plan_pool``: standardized dataset z)."""
     from training.torch_actor import TorchActor
 
-    actor = TorchActor(policy, coder.encoder if coder is not None else None)
+    actor: Actor = TorchActor(policy, coder.encoder if coder is not None else None, plan_stats=plan_stats)
+    if plan_source != "real":
+        actor = ReplacedPlans(actor, plan_source, plan_pool, seed=cfg.seed)
     out, _ = evaluate_actor(
         actor, norm, env_id_of(ds, cfg), cfg.eval_episodes, cfg.eval_seed, target, reference_scores(ds)
     )

@@ -141,9 +141,7 @@ def export_bundle(
         spec["sha256"] = sha256_file(tmp / spec["file"])
         spec["opset"] = OPSET
 
-    layout = ["rtg", "state", "plan", "action"] if policy.plan_token_mode == "separate" else (
-        ["rtg", "state+plan", "action"] if policy.plan_token_mode == "fused" else ["rtg", "state", "action"]
-    )
+    layout = list(policy.token_layout)
     from importlib.metadata import PackageNotFoundError, version
 
     try:
@@ -167,6 +165,8 @@ def export_bundle(
         "max_timestep": cfg.max_timestep,
         "max_episode_steps": int(max_episode_steps),
         **{k2: v for k2, v in art.normalizer.to_dict().items()},
+        # z standardization, applied by the server to the encoder's output (absent: identity)
+        **(art.plan_stats.to_dict() if art.plan_stats is not None and plan_dim else {}),
         "action_low": [float(x) for x in action_low],
         "action_high": [float(x) for x in action_high],
         "default_target_return": float(art.target_return),

@@ -3,7 +3,8 @@
 
 - states: ``(s - state_mean) / state_std`` with the dataset's statistics (DT / CORL convention);
 - returns-to-go: ``R̂ / rtg_scale``; the RTG itself stays in reward units and is decremented by
-  each reward as received (SPEC §3).
+  each reward as received (SPEC §3);
+- latent plans: ``(z - plan_mean) / plan_std`` with the dataset's z statistics (:class:`PlanStandardizer`).
 """
 
 from __future__ import annotations
@@ -40,3 +41,41 @@ class Normalizer:
             state_std=np.asarray(d["state_std"], dtype=np.float32),
             rtg_scale=float(d["rtg_scale"]),
         )
+
+
+@dataclass(frozen=True)
+class PlanStandardizer:
+    """z -> (z - plan_mean) / plan_std with the dataset's z statistics (SPEC §3, revised).
+
+    Computed once after plan coding over every dataset step's z from the frozen encoder, then used
+    for the policy's training windows, at evaluation and (as manifest fields) by the server. The raw
+    encoder output is ~0.01 in scale (the contrastive term is scale-free and shrinks it), which a
+    policy then treats as a constant; standardized, each dimension has mean 0 and std 1.
+    """
+
+    plan_mean: np.ndarray
+    plan_std: np.ndarray
+
+    # Dimensions whose std falls below this are left unscaled (a constant z dimension would blow up).
+    MIN_STD = 1e-6
+
+    @classmethod
+    def fit(cls, plans: np.ndarray) -> PlanStandardizer:
+        plans = np.asarray(plans, dtype=np.float64)
+        std = plans.std(axis=0)
+        std = np.where(std > cls.MIN_STD, std, 1.0)
+        return cls(plans.mean(axis=0).astype(np.float32), std.astype(np.float32))
+
+    @classmethod
+    def identity(cls, plan_dim: int) -> PlanStandardizer:
+        return cls(np.zeros(plan_dim, np.float32), np.ones(plan_dim, np.float32))
+
+    def __call__(self, z: np.ndarray) -> np.ndarray:
+        return ((np.asarray(z, dtype=np.float32) - self.plan_mean) / self.plan_std).astype(np.float32)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"plan_mean": self.plan_mean.astype(float).tolist(), "plan_std": self.plan_std.astype(float).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PlanStandardizer:
+        return cls(np.asarray(d["plan_mean"], np.float32), np.asarray(d["plan_std"], np.float32))

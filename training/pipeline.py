@@ -12,14 +12,44 @@ from training.config import TrainConfig
 from training.evaluate import evaluate_run
 
 
-def train_and_record(cfg: TrainConfig, write_ledger: bool = True, ledger_path: Path | None = None, quiet: bool = False) -> dict[str, Any]:
+def train_and_record(
+    cfg: TrainConfig,
+    write_ledger: bool = True,
+    ledger_path: Path | None = None,
+    quiet: bool = False,
+    allow_dirty: bool = False,
+) -> dict[str, Any]:
+    """Train, evaluate the last checkpoint (DT-Pro: with real, zeroed and shuffled z), write
+    result.json and append a ledger row.
+
+    The row names the commit the run was *started* at. Appending to the committed ledger
+    (:data:`training.ledger.LEDGER`) from a tree with uncommitted changes is refused before any
+    training unless ``allow_dirty`` (the row's git_rev then ends in ``-dirty``).
+    """
     from training.trainer import train
 
+    path = ledger_path or ledger.SCRATCH_LEDGER
+    rev = ledger.git_rev()
+    if write_ledger and ledger.is_committed_ledger(path) and rev.endswith("-dirty") and not allow_dirty:
+        raise ledger.DirtyTreeError(
+            f"the working tree has uncommitted changes ({rev}): a row in {path} must name the commit it was "
+            "trained at. Commit first, write to a scratch ledger (the default), or pass --allow-dirty"
+        )
     t0 = time.perf_counter()
     art = train(cfg, quiet=quiet)
     t = time.perf_counter()
-    ev = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return)
+    ev = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return, art.plan_stats)
     art.wall_s["eval_s"] = time.perf_counter() - t
+    plan_ablation: dict[str, Any] = {}
+    if cfg.method == "dtpro":
+        for source in ("zeroed", "shuffled"):
+            t = time.perf_counter()
+            ab = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return,
+                              art.plan_stats, plan_source=source, plan_pool=art.plans)
+            art.wall_s[f"eval_{source}_s"] = time.perf_counter() - t
+            plan_ablation[source] = {"normalized_score": ab.get("normalized_score_mean"), "return_mean": ab["return_mean"]}
+            if not quiet and ab.get("normalized_score_mean") is not None:
+                print(f"[eval] {source} z: normalized {ab['normalized_score_mean']:.1f}", flush=True)
     art.wall_s["total_s"] = time.perf_counter() - t0
     score = ev.get("normalized_score_mean")
     if not quiet:
@@ -31,12 +61,16 @@ def train_and_record(cfg: TrainConfig, write_ledger: bool = True, ledger_path: P
         method = f"{cfg.method}-{cfg.subgoal_method}-subgoals"
     if cfg.method == "dtpro" and cfg.rtg_source != "dataset":
         method += f"-{cfg.rtg_source}-rtg"
-    result = {
+    result: dict[str, Any] = {
         "dataset": str(ev["dataset_id"]),
         "method": method,
         "seed": cfg.seed,
         "normalized_score": score,
         "normalized_score_std_episodes": ev.get("normalized_score_std"),
+        **({"normalized_score_zeroed_z": plan_ablation["zeroed"]["normalized_score"],
+            "normalized_score_shuffled_z": plan_ablation["shuffled"]["normalized_score"],
+            "return_mean_zeroed_z": plan_ablation["zeroed"]["return_mean"],
+            "return_mean_shuffled_z": plan_ablation["shuffled"]["return_mean"]} if plan_ablation else {}),
         "return_mean": ev["return_mean"],
         "return_std_episodes": ev["return_std"],
         "eval_episodes": ev["n_episodes"],
@@ -54,5 +88,5 @@ def train_and_record(cfg: TrainConfig, write_ledger: bool = True, ledger_path: P
         result["diagnostics"] = art.diagnostics
     (art.run_dir / "result.json").write_text(json.dumps({**result, "eval": ev}, indent=2) + "\n")
     if write_ledger and score is not None:
-        ledger.append(result, ledger_path or ledger.LEDGER)
+        ledger.append(result, path, rev=rev)
     return result

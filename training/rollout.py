@@ -6,9 +6,10 @@ code, not of two implementations kept in step by hand.
 
 Per step t of an episode (SPEC §3, §5):
   1. R̂_t = target_return − Σ_{i<t} r_i   (reward units; scaled only when fed to a network)
-  2. z_t = f_θ(norm(S_t), R̂_t / rtg_scale)   — one-step replanning (DT-Pro only)
+  2. z_t = std(f_θ(norm(S_t), R̂_t / rtg_scale)) — one-step replanning (DT-Pro only), standardized
+     with the dataset's z mean/std
   3. append (R̂_t, S_t, z_t, a_t = 0, t) to the window of the last K steps
-  4. a_t = policy(window)  (reads the z_t token, or S_t for plain DT), clipped to the action bounds
+  4. a_t = policy(window)  (reads the token its layout names, e.g. S_t + z_t), clipped to the action bounds
   5. write a_t into the window's last slot
 """
 
@@ -30,7 +31,7 @@ class Actor(Protocol):
     plan_dim: int  # 0 for plain DT
 
     def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
-        """(B, obs_dim), (B, 1) -> z (B, plan_dim)."""
+        """(B, obs_dim), (B, 1) -> z (B, plan_dim), standardized: what the policy consumes."""
 
     def act(
         self,
@@ -42,6 +43,38 @@ class Actor(Protocol):
         attention_mask: np.ndarray,
     ) -> np.ndarray:
         """A batch of left-padded windows -> the last step's action (B, act_dim)."""
+
+
+PLAN_SOURCES = ("real", "zeroed", "shuffled")
+
+
+class ReplacedPlans:
+    """An Actor whose plans are replaced: the check that a trained DT-Pro *uses* z (SPEC §3).
+
+    ``"zeroed"``: z = 0, i.e. the dataset's mean z once standardized (no plan information, the most
+    typical value). ``"shuffled"``: z of random dataset steps (``pool``: standardized z, one row per
+    step; the right distribution, the wrong content). Everything else is ``actor``'s own. A DT-Pro whose
+    real-z score does not beat both is not using its plan.
+    """
+
+    def __init__(self, actor: Actor, source: str, pool: np.ndarray | None = None, seed: int = 0) -> None:
+        if source not in ("zeroed", "shuffled"):
+            raise ValueError(f"plan source must be zeroed|shuffled, got {source!r}")
+        if source == "shuffled" and (pool is None or len(pool) == 0):
+            raise ValueError("shuffled plans need a pool of dataset z")
+        self.actor, self.source, self.pool = actor, source, pool
+        self.rng = np.random.default_rng(seed)
+        self.context_length, self.max_timestep, self.plan_dim = actor.context_length, actor.max_timestep, actor.plan_dim
+
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+        b = states_norm.shape[0]
+        if self.source == "zeroed":
+            return np.zeros((b, self.plan_dim), np.float32)
+        assert self.pool is not None
+        return np.asarray(self.pool[self.rng.integers(0, len(self.pool), size=b)], np.float32)
+
+    def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
+        return self.actor.act(rtg, states, plans, actions, timesteps, attention_mask)
 
 
 class ContextWindow:

@@ -1,17 +1,29 @@
-"""The torch implementation of :class:`training.rollout.Actor` (eval mode, no grad)."""
+"""The torch implementation of :class:`training.rollout.Actor` (eval mode, no grad).
+
+``plan`` returns the z the policy consumes: the encoder's output, standardized with the run's
+dataset z statistics when it has them.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
 
+from training.features import PlanStandardizer
 from training.models.decision_transformer import DecisionTransformer
 from training.models.plan_coder import PlanEncoder
 
 
 class TorchActor:
-    def __init__(self, policy: DecisionTransformer, encoder: PlanEncoder | None, skip_final_layer: bool = True):
+    def __init__(
+        self,
+        policy: DecisionTransformer,
+        encoder: PlanEncoder | None,
+        skip_final_layer: bool = True,
+        plan_stats: PlanStandardizer | None = None,
+    ):
         self.policy = policy.eval()
+        self.plan_stats = plan_stats
         self.encoder = encoder.eval() if encoder is not None else None
         self.context_length = policy.context_length
         self.max_timestep = policy.max_timestep
@@ -21,8 +33,8 @@ class TorchActor:
     @torch.no_grad()
     def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
         assert self.encoder is not None
-        z = self.encoder(torch.from_numpy(states_norm), torch.from_numpy(rtg_scaled))
-        return z.numpy()
+        z = self.encoder(torch.from_numpy(states_norm), torch.from_numpy(rtg_scaled)).numpy()
+        return z if self.plan_stats is None else self.plan_stats(z)
 
     @torch.no_grad()
     def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:

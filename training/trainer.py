@@ -6,7 +6,9 @@ run ends with the same weights as an uninterrupted one. The run directory holds:
 
   config.json      the resolved TrainConfig (and its hash)
   stage1.pt        plan coder (encoder + decoder) + optimiser + RNG state; "done" when finished
-  plans.npy        z for every dataset step from the frozen encoder (computed once)
+  plans.npy        z for every dataset step from the frozen encoder (computed once, raw)
+  plan_stats.json  the dataset's z mean/std (the policy sees standardized z) and the per-subgoal
+                   decode errors with real vs shuffled z
   stage2.pt        policy + optimiser + RNG state
   metrics.jsonl    one line per logged step and per evaluation
   result.json      final evaluation and wall time per stage (also appended to the ledger)
@@ -28,9 +30,9 @@ import torch
 from training.config import TrainConfig
 from training.data.dataset import OfflineDataset
 from training.data.loading import load_dataset
-from training.features import Normalizer
+from training.features import Normalizer, PlanStandardizer
 from training.models.decision_transformer import DecisionTransformer
-from training.models.plan_coder import PlanCoder
+from training.models.plan_coder import PlanCoder, subgoal_decode_errors
 from training.plan_search import build_subgoal_dataset
 from training.sequence_data import PreparedData, sample_plan_batch, sample_policy_batch
 
@@ -44,6 +46,8 @@ class RunArtifacts:
     policy: DecisionTransformer
     coder: PlanCoder | None
     target_return: float
+    plan_stats: PlanStandardizer | None = None  # z standardization (None: plain DT)
+    plans: np.ndarray | None = None  # standardized z of every dataset step (shuffled-z evaluation)
     wall_s: dict[str, float] = field(default_factory=dict)
     losses: dict[str, list[float]] = field(default_factory=dict)
     diagnostics: dict[str, Any] = field(default_factory=dict)  # e.g. RTG relabelling error
@@ -71,6 +75,10 @@ def _fmt_eta(seconds: float) -> str:
     m, s = divmod(int(seconds), 60)
     h, m = divmod(m, 60)
     return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def _fmt_list(xs: list[float]) -> str:
+    return "[" + " ".join(f"{x:.3f}" for x in xs) + "]"
 
 
 def _warmup(step: int, warmup_steps: int) -> float:
@@ -173,6 +181,7 @@ def build_plan_coder(cfg: TrainConfig, obs_dim: int) -> PlanCoder:
         decoder_heads=cfg.decoder_heads,
         dropout=cfg.plan_dropout,
         attn_impl=cfg.attn_impl,
+        query_mode=cfg.decoder_queries,
     )
 
 
@@ -190,6 +199,7 @@ def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> DecisionTransf
         dropout=cfg.dropout,
         plan_token_mode=cfg.plan_token_mode if dtpro else "off",
         attn_impl=cfg.attn_impl,
+        plan_embed=cfg.plan_embed,
     )
 
 
@@ -246,6 +256,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
 
     coder = None
     plans = None
+    plan_stats = None
     diagnostics: dict[str, Any] = {}
     if cfg.method == "dtpro":
         plan_rtg = rtg
@@ -278,10 +289,20 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         wall["stage1_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        plans_file = run_dir / "plans.npy"
-        plans = encode_all(coder, data)
-        np.save(plans_file, plans)
+        raw_plans = encode_all(coder, data)
+        np.save(run_dir / "plans.npy", raw_plans)
+        plan_stats = PlanStandardizer.fit(raw_plans) if cfg.standardize_plans else PlanStandardizer.identity(cfg.plan_dim)
+        plans = plan_stats(raw_plans)
+        decode = subgoal_decode_errors(
+            coder, _to_torch(sample_plan_batch(data, subgoals, norm, 4096, np.random.default_rng([cfg.seed, 3]))), cfg.seed
+        )
+        diagnostics["plan"] = {"raw_z_std_mean": float(raw_plans.std(axis=0).mean()),
+                               "raw_z_norm_mean": float(np.linalg.norm(raw_plans, axis=1).mean()),
+                               "decode_mse": decode}
+        (run_dir / "plan_stats.json").write_text(json.dumps({**plan_stats.to_dict(), **diagnostics["plan"]}, indent=2) + "\n")
         wall["encode_s"] = time.perf_counter() - t
+        log.line("[plan coding] raw z std {:.4f}; decode MSE per subgoal, real z {} / shuffled z {}".format(
+            diagnostics["plan"]["raw_z_std_mean"], _fmt_list(decode["from_z_real"]), _fmt_list(decode["from_z_shuffled"])))
         # Stage 2 must not touch the encoder: no gradients, eval mode (dropout off) for good.
         for p in coder.parameters():
             p.requires_grad_(False)
@@ -314,7 +335,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         policy_step, run_dir / "stage2.pt", rng2, log, cfg, on_checkpoint=eval_hook,
     )
     wall["stage2_s"] = time.perf_counter() - t
-    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, wall, losses, diagnostics)
+    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, plan_stats, plans, wall, losses, diagnostics)
 
 
 def _base_dataset_rtg(cfg: TrainConfig, ds: OfflineDataset) -> np.ndarray | None:
@@ -385,11 +406,18 @@ def load_run(run_dir: str | Path) -> RunArtifacts:
     norm = Normalizer(stats.state_mean, stats.state_std, cfg.rtg_scale)
     target = cfg.target_return or float(stats.episode_returns.max())
     coder = None
+    plan_stats = plans = None
     if cfg.method == "dtpro":
         coder = build_plan_coder(cfg, ds.obs_dim)
         coder.load_state_dict(torch.load(run_dir / "stage1.pt", weights_only=False)["model"])
         coder.eval()
+        stats_file = run_dir / "plan_stats.json"
+        # Runs from before z standardization have no plan_stats.json: identity, as they were trained.
+        plan_stats = (PlanStandardizer.from_dict(json.loads(stats_file.read_text())) if stats_file.is_file()
+                      else PlanStandardizer.identity(cfg.plan_dim))
+        if (run_dir / "plans.npy").is_file():
+            plans = plan_stats(np.load(run_dir / "plans.npy"))
     policy = build_policy(cfg, ds.obs_dim, ds.act_dim)
     policy.load_state_dict(torch.load(run_dir / "stage2.pt", weights_only=False)["model"])
     policy.eval()
-    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target)
+    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, plan_stats, plans)

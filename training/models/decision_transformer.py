@@ -5,11 +5,17 @@ Table 4 (4 layers, embed 128, 4 heads, dropout 0.1, ReLU, context K = 20).
 
 Token layout (``plan_token_mode``), per environment step t, in this order:
 
-- ``"separate"`` (DT-Pro):  (R̂_t, S_t, z_t, a_t)  -> 4 tokens/step, a_t read at the z_t token.
-- ``"fused"`` (ablation):   (R̂_t, S_t + z_t, a_t) -> 3 tokens/step, a_t read at the S_t token;
-  z_t's embedding is *added* to the state embedding, so the sequence is as long as plain DT's
-  (tests the paper's "marginal cost" claim without the extra token).
-- ``"off"`` (plain DT):     (R̂_t, S_t, a_t)       -> 3 tokens/step, a_t read at the S_t token.
+- ``"fused"`` (DT-Pro default):  (R̂_t, S_t + z_t, a_t) -> 3 tokens/step, a_t read at the S_t token;
+  z_t's embedding is *added* to the state embedding, so the sequence is as long as plain DT's.
+- ``"before_state"`` (ablation): (R̂_t, z_t, S_t, a_t)  -> 4 tokens/step, a_t read at the S_t token.
+- ``"separate"`` (ablation, the first SPEC's layout): (R̂_t, S_t, z_t, a_t) -> 4 tokens/step, a_t
+  read at the z_t token. Measured worse (docs/training.md): the token the action is read from
+  holds no state of its own.
+- ``"off"`` (plain DT):          (R̂_t, S_t, a_t)       -> 3 tokens/step, a_t read at the S_t token.
+
+z_t is embedded by ``plan_embed``: ``"mlp"`` (Linear-ReLU-Linear, paper D.1's "additional MLP to
+encode the plan") or ``"linear"``. z is expected *standardized* (dataset mean 0, std 1 per
+dimension, training.features.PlanStandardizer): the raw encoder output is ~0.01 in scale.
 
 "off" is literally this module without ``embed_plan``: every other parameter, the blocks, the heads
 and the masking are shared code, so the DT baseline cannot differ by accident. With the same seed
@@ -44,7 +50,17 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-PlanTokenMode = Literal["separate", "fused", "off"]
+PlanTokenMode = Literal["fused", "before_state", "separate", "off"]
+PlanEmbed = Literal["mlp", "linear"]
+PLAN_TOKEN_MODES = ("fused", "before_state", "separate", "off")
+
+# Per layout: the token names of one step, in order, and the one whose output predicts a_t.
+TOKEN_LAYOUTS: dict[str, tuple[tuple[str, ...], str]] = {
+    "fused": (("rtg", "state+plan", "action"), "state+plan"),
+    "before_state": (("rtg", "plan", "state", "action"), "state"),
+    "separate": (("rtg", "state", "plan", "action"), "plan"),
+    "off": (("rtg", "state", "action"), "state"),
+}
 AttnImpl = Literal["matmul", "sdpa"]
 
 
@@ -138,7 +154,7 @@ class Block(nn.Module):
 
 
 class DecisionTransformer(nn.Module):
-    """DT-Pro policy (``plan_token_mode="separate"``), its fused ablation, or plain DT (``"off"``).
+    """DT-Pro policy (``plan_token_mode`` fused / before_state / separate) or plain DT (``"off"``).
 
     Inputs of :meth:`forward` (K ≤ ``context_length``; steps are left-padded to K):
       rtg (B, K, 1) scaled returns-to-go; states (B, K, obs_dim) normalized; plans (B, K, plan_dim)
@@ -161,12 +177,15 @@ class DecisionTransformer(nn.Module):
         n_heads: int = 4,
         dropout: float = 0.1,
         activation: str = "relu",
-        plan_token_mode: PlanTokenMode = "separate",
+        plan_token_mode: PlanTokenMode = "fused",
         attn_impl: AttnImpl = "sdpa",
+        plan_embed: PlanEmbed = "mlp",
     ):
         super().__init__()
-        if plan_token_mode not in ("separate", "fused", "off"):
-            raise ValueError(f"plan_token_mode must be separate|fused|off, got {plan_token_mode!r}")
+        if plan_token_mode not in PLAN_TOKEN_MODES:
+            raise ValueError(f"plan_token_mode must be one of {PLAN_TOKEN_MODES}, got {plan_token_mode!r}")
+        if plan_embed not in ("mlp", "linear"):
+            raise ValueError(f"plan_embed must be mlp|linear, got {plan_embed!r}")
         if plan_token_mode != "off" and not plan_dim:
             raise ValueError(f"plan_token_mode={plan_token_mode!r} needs a positive plan_dim")
         if activation not in ("relu", "gelu"):
@@ -175,9 +194,11 @@ class DecisionTransformer(nn.Module):
         self.plan_dim = plan_dim if plan_token_mode != "off" else None
         self.context_length, self.max_timestep = context_length, max_timestep
         self.plan_token_mode: PlanTokenMode = plan_token_mode
-        self.tokens_per_step = 4 if plan_token_mode == "separate" else 3
+        self.plan_embed_kind: PlanEmbed = plan_embed
+        self.token_layout, self.action_read_token = TOKEN_LAYOUTS[plan_token_mode]
+        self.tokens_per_step = len(self.token_layout)
         # Index (within a step) of the token whose output predicts a_t.
-        self.action_read_offset = 2 if plan_token_mode == "separate" else 1
+        self.action_read_offset = self.token_layout.index(self.action_read_token)
 
         self.embed_timestep = nn.Embedding(max_timestep, embed_dim)
         self.embed_return = nn.Linear(1, embed_dim)
@@ -201,10 +222,15 @@ class DecisionTransformer(nn.Module):
         self.apply(self._init_weights)
         # Created (and its RNG draws taken) after everything shared, so that for a given seed DT
         # and DT-Pro start from identical shared weights.
-        self.embed_plan: nn.Linear | None = None
+        self.embed_plan: nn.Module | None = None
         if self.plan_dim is not None:
-            self.embed_plan = nn.Linear(self.plan_dim, embed_dim)
-            self._init_weights(self.embed_plan)
+            if plan_embed == "mlp":
+                self.embed_plan = nn.Sequential(
+                    nn.Linear(self.plan_dim, embed_dim), nn.ReLU(), nn.Linear(embed_dim, embed_dim)
+                )
+            else:
+                self.embed_plan = nn.Linear(self.plan_dim, embed_dim)
+            self.embed_plan.apply(self._init_weights)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -261,11 +287,13 @@ class DecisionTransformer(nn.Module):
             tok_z = self.embed_plan(clean(plans))
             if self.plan_token_mode == "separate":
                 tokens = (tok_r, tok_s, tok_z + time, tok_a)
+            elif self.plan_token_mode == "before_state":
+                tokens = (tok_r, tok_z + time, tok_s, tok_a)
             else:  # fused: z rides on the state token
                 tokens = (tok_r, tok_s + tok_z, tok_a)
         else:
             tokens = (tok_r, tok_s, tok_a)
-        # (B, K, T, E) -> (B, K*T, E): step-major interleaving r_0 s_0 [z_0] a_0 r_1 ...
+        # (B, K, T, E) -> (B, K*T, E): step-major interleaving, e.g. r_0 s_0 a_0 r_1 ...
         x = torch.stack(tokens, dim=2).reshape(b, k * t_per, -1)
         x = self.drop(self.embed_ln(x))
 

@@ -21,6 +21,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 AttnImpl = Literal["matmul", "sdpa"]
+QueryMode = Literal["rtg", "teacher"]
 
 
 def _init_weights(module: nn.Module) -> None:
@@ -149,14 +150,21 @@ class DecoderBlock(nn.Module):
 
 
 class PlanDecoder(nn.Module):
-    """g_φ: predicts subgoal states from z and the subgoal RTGs (Eq. 1), teacher-forced.
+    """g_φ: predicts subgoal states from z and the subgoal RTGs (Eq. 1).
 
-    Query token i (1-based, i = 1..n) is
-        q_i = W_r R̂^{g_i} + prev_i + p_i,
-        prev_1 = learned start embedding,  prev_i = W_p [R̂^{g_{i-1}}, S^{g_{i-1}}]  (i > 1),
-    with p_i a learned subgoal-index embedding. Causal self-attention over the n queries lets
-    query i see tokens 1..i, i.e. exactly (R̂^{g_i}, ζ^{i-1}) with ζ^{i-1} = (R̂^{g_1}, S^{g_1},
-    ..., R̂^{g_{i-1}}, S^{g_{i-1}}), never S^{g_i} itself nor anything later.
+    Query token i (1-based, i = 1..n), by ``query_mode``:
+
+    - ``"rtg"`` (default): q_i = W_r R̂^{g_i} + p_i. No query sees a true subgoal state, so every
+      subgoal must be decoded from z: z has to carry the *whole* plan. Causal self-attention over
+      the queries still lets query i read R̂^{g_1..i}.
+    - ``"teacher"`` (ablation, Eq. 1 read literally): q_i = W_r R̂^{g_i} + prev_i + p_i with
+      prev_1 a learned start embedding and prev_i = W_p [R̂^{g_{i-1}}, S^{g_{i-1}}] (i > 1), the
+      true previous subgoal (teacher forcing); causal self-attention lets query i see exactly
+      (R̂^{g_i}, ζ^{i-1}). Measured: z then only needs to carry the first subgoal (shuffling z
+      raises subgoal-1 error ~8x and the later ones by at most 0.03), because each later subgoal is
+      predictable from the one before it.
+
+    p_i is a learned subgoal-index embedding.
 
     Memory (cross-attention keys/values, "K = V = z_t"): z is projected by one Linear to
     ``n_memory`` tokens of width ``embed_dim``. Default 1 token: z itself is the whole memory, and
@@ -177,8 +185,12 @@ class PlanDecoder(nn.Module):
         dropout: float = 0.1,
         n_memory: int = 1,
         attn_impl: AttnImpl = "sdpa",
+        query_mode: QueryMode = "rtg",
     ):
         super().__init__()
+        if query_mode not in ("rtg", "teacher"):
+            raise ValueError(f"query_mode must be rtg|teacher, got {query_mode!r}")
+        self.query_mode: QueryMode = query_mode
         if embed_dim % n_heads:
             raise ValueError(f"n_heads={n_heads} must divide embed_dim={embed_dim}")
         self.obs_dim, self.plan_dim, self.n_subgoals = obs_dim, plan_dim, n_subgoals
@@ -208,13 +220,16 @@ class PlanDecoder(nn.Module):
     ) -> torch.Tensor:
         """z (B, plan_dim), subgoal_rtg (B, n), subgoal_states (B, n, obs_dim) -> (B, n, obs_dim).
 
+        ``subgoal_states`` is read only by the ``"teacher"`` queries (may be None for ``"rtg"``);
         ``subgoal_states[:, n-1]`` is never used (no query comes after the last subgoal).
         """
         b, n = subgoal_rtg.shape
         rtg = subgoal_rtg.unsqueeze(-1)
-        prev = self.embed_prev(torch.cat([rtg, subgoal_states], dim=-1))[:, : n - 1]
-        start = self.start.expand(b, 1, self.embed_dim)
-        x = self.embed_target_rtg(rtg) + torch.cat([start, prev], dim=1) + self.pos[:n]
+        x = self.embed_target_rtg(rtg) + self.pos[:n]
+        if self.query_mode == "teacher":
+            prev = self.embed_prev(torch.cat([rtg, subgoal_states], dim=-1))[:, : n - 1]
+            start = self.start.expand(b, 1, self.embed_dim)
+            x = x + torch.cat([start, prev], dim=1)
         x = self.drop(x)
         memory = self.z_to_memory(z).view(b, self.n_memory, self.embed_dim)
         causal = self.causal[:n, :n]
@@ -223,14 +238,17 @@ class PlanDecoder(nn.Module):
         return self.head(self.ln_f(x))
 
     def decode_autoregressive(self, z: torch.Tensor, subgoal_rtg: torch.Tensor) -> torch.Tensor:
-        """Decode the plan without ground-truth subgoals: S^{g_i} predicted from the decoder's own
-        earlier predictions (for plan visualisation). -> (B, n, obs_dim).
+        """Decode the plan from z (and the subgoal RTGs) alone, without ground-truth subgoals: with
+        ``"teacher"`` queries S^{g_i} is predicted from the decoder's own earlier predictions (for
+        plan visualisation). -> (B, n, obs_dim).
 
         n teacher-forced passes; pass i fills slot i. Because query i only reads slots < i, the
         not-yet-filled (zero) slots never matter. n is static, so this unrolls under export.
         """
         b, n = subgoal_rtg.shape
         states = z.new_zeros(b, n, self.obs_dim)
+        if self.query_mode == "rtg":  # no query reads a subgoal state: one pass is the whole plan
+            return self.forward(z, subgoal_rtg, states)
         for i in range(n):
             pred = self.forward(z, subgoal_rtg, states)
             states = torch.cat([states[:, :i], pred[:, i : i + 1], states[:, i + 1 :]], dim=1)
@@ -300,6 +318,7 @@ class PlanCoder(nn.Module):
         n_memory: int = 1,
         dropout: float = 0.1,
         attn_impl: AttnImpl = "sdpa",
+        query_mode: QueryMode = "rtg",
     ):
         super().__init__()
         self.eta, self.temperature = eta, temperature
@@ -314,6 +333,7 @@ class PlanCoder(nn.Module):
             dropout,
             n_memory,
             attn_impl,
+            query_mode,
         )
 
     def encode(self, states_norm: torch.Tensor, rtg_scaled: torch.Tensor) -> torch.Tensor:
@@ -336,3 +356,24 @@ class PlanCoder(nn.Module):
         self, weight_decay: float, lr: float, betas: tuple[float, float] = (0.9, 0.999)
     ) -> torch.optim.AdamW:
         return _adamw(self, weight_decay, lr, betas)
+
+
+@torch.no_grad()
+def subgoal_decode_errors(coder: PlanCoder, batch: dict[str, torch.Tensor], seed: int = 0) -> dict[str, list[float]]:
+    """Per-subgoal MSE (normalized states) of the decoder with the real z and with z shuffled
+    across the batch, teacher-forced (the training loss) and decoded from z alone.
+
+    The gap between real and shuffled z at subgoal i says how much of subgoal i z carries: a
+    decoder whose later subgoals come out as well with a shuffled z is not reading them from z.
+    """
+    coder.eval()
+    z = coder.encoder(batch["states_norm"], batch["rtg_scaled"])
+    perm = torch.randperm(z.shape[0], generator=torch.Generator().manual_seed(seed))
+    truth, rtg = batch["subgoal_states_norm"], batch["subgoal_rtg_scaled"]
+    out: dict[str, list[float]] = {}
+    for name, zz in (("real", z), ("shuffled", z[perm])):
+        tf = coder.decoder(zz, rtg, truth)
+        ar = coder.decoder.decode_autoregressive(zz, rtg)
+        out[f"teacher_forced_{name}"] = ((tf - truth) ** 2).mean(dim=(0, 2)).tolist()
+        out[f"from_z_{name}"] = ((ar - truth) ** 2).mean(dim=(0, 2)).tolist()
+    return out
