@@ -45,9 +45,16 @@ def test_dtpro_and_dt_train_evaluate_and_reach_the_ledger(tiny_dataset, tmp_path
         assert TrainConfig.load(tmp_path / method / "config.json") == cfg
     rows = ledger.load(led)
     assert [r["method"] for r in rows] == ["dtpro", "dt"]
+    # every DT-Pro row proves (or disproves) that it uses z: the same policy with zeroed and shuffled z
+    assert np.isfinite(rows[0]["normalized_score_zeroed_z"]) and np.isfinite(rows[0]["normalized_score_shuffled_z"])
+    assert "normalized_score_zeroed_z" not in rows[1]
+    decode = rows[0]["diagnostics"]["plan"]["decode_mse"]
+    assert len(decode["from_z_real"]) == len(decode["from_z_shuffled"]) == rows[0]["config"]["n_subgoals"]
+    stats = json.loads((tmp_path / "dtpro" / "plan_stats.json").read_text())
+    assert len(stats["plan_mean"]) == len(stats["plan_std"]) == rows[0]["config"]["plan_dim"]
     assert rows[0]["wall_s"]["stage1_s"] > 0 and "stage1_s" not in rows[1]["wall_s"]
     table = ledger.render_table(rows)
-    assert "| maze2d-umaze-dense | dtpro | 1 |" in table
+    assert "| maze2d-umaze-dense | dtpro | fused, mlp z, std z, rtg dec | 1 |" in table
     # stage-1 losses are logged separately
     lines = [json.loads(x) for x in (tmp_path / "dtpro" / "metrics.jsonl").read_text().splitlines()]
     assert {"l_pre", "l_reg"} <= set(next(r for r in lines if r["stage"] == "plan coding"))
@@ -132,6 +139,23 @@ def test_config_layers_and_validation(tmp_path):
                                                         overrides=["n_subgoals=7", "bf16=true"]).hash(include_seed=False)
 
 
+def test_results_table_shows_setup_plan_ablation_and_commit(tmp_path):
+    led = tmp_path / "ledger.jsonl"
+    base = {"dataset": "d", "train_steps": {"stage1": 1, "stage2": 2}, "return_mean": 1.0,
+            "wall_s": {"stage2_s": 60.0}, "variant": "v"}
+    cfg = {"plan_token_mode": "fused", "plan_embed": "mlp", "standardize_plans": True, "decoder_queries": "rtg"}
+    for seed, (a, b, c) in enumerate(((30.0, 10.0, 12.0), (40.0, 14.0, 16.0))):
+        ledger.append({**base, "method": "dtpro", "seed": seed, "normalized_score": a, "config": cfg,
+                       "normalized_score_zeroed_z": b, "normalized_score_shuffled_z": c}, led, rev="abc1234")
+    ledger.append({**base, "method": "dtpro", "seed": 0, "normalized_score": 5.0, "config": {}, "variant": "old"}, led,
+                  rev="0ld")
+    table = ledger.render_table(ledger.load(led))
+    assert "| d | dtpro | fused, mlp z, std z, rtg dec | 2 | 35.0 ± 7.1 | 12.0 ± 2.8 | 14.0 ± 2.8 |" in table
+    assert "| abc1234 |" in table
+    # rows from before the switches: the first layout, and no ablation scores
+    assert "| d | dtpro | separate, linear z, raw z, teacher dec | 1 | 5.0 | — | — |" in table
+
+
 def test_results_command_regenerates_the_readme_table(tmp_path, capsys):
     from training.cli import main as cli_main
 
@@ -144,6 +168,128 @@ def test_results_command_regenerates_the_readme_table(tmp_path, capsys):
     readme.write_text(f"# x\n{ledger.README_START}\nold\n{ledger.README_END}\ntail\n")
     assert cli_main(["results", "--ledger", str(led), "--readme", str(readme)]) == 0
     text = readme.read_text()
-    assert "| d | dtpro | 2 | 15.0 ± 7.1 |" in text  # sample std (n - 1) and "old" not in text and text.endswith("tail\n")
+    # mean ± sample std (n - 1)
+    assert "| d | dtpro | separate, linear z, raw z, teacher dec | 2 | 15.0 ± 7.1 |" in text
+    assert "old" not in text and text.endswith("tail\n")
     with pytest.raises(ValueError, match="ledger entry lacks"):
         ledger.append({"dataset": "d"}, led)
+
+
+def test_policy_trains_on_standardized_plans(tiny_dataset, tmp_path):
+    """Stage 2 sees z standardized with the dataset's z mean/std; the raw encoder output is tiny."""
+    from training.features import PlanStandardizer
+
+    art = train(smoke_cfg(tiny_dataset, tmp_path / "s"), quiet=True)
+    raw = np.load(tmp_path / "s" / "plans.npy")
+    np.testing.assert_allclose(art.plans.mean(axis=0), 0.0, atol=1e-3)
+    np.testing.assert_allclose(art.plans.std(axis=0), 1.0, atol=1e-3)
+    np.testing.assert_allclose(art.plans, art.plan_stats(raw), atol=1e-6)
+    loaded = load_run(tmp_path / "s").plan_stats  # plan_stats.json round trip, exact in float32
+    np.testing.assert_array_equal(loaded.plan_mean, art.plan_stats.plan_mean)
+    np.testing.assert_array_equal(loaded.plan_std, art.plan_stats.plan_std)
+    off = train(smoke_cfg(tiny_dataset, tmp_path / "raw", standardize_plans=False), quiet=True)
+    ident = PlanStandardizer.identity(off.cfg.plan_dim)
+    np.testing.assert_array_equal(off.plan_stats.plan_std, ident.plan_std)
+    np.testing.assert_array_equal(off.plans, np.load(tmp_path / "raw" / "plans.npy"))
+
+
+def test_replaced_plans_zero_or_shuffle_z_and_nothing_else():
+    from training.rollout import ReplacedPlans
+
+    class Fixed:
+        context_length, max_timestep, plan_dim = 4, 10, 3
+
+        def plan(self, states_norm, rtg_scaled):
+            return np.full((states_norm.shape[0], 3), 7.0, np.float32)
+
+        def act(self, rtg, states, plans, actions, timesteps, attention_mask):
+            return plans[:, -1, :2]
+
+    pool = np.arange(30, dtype=np.float32).reshape(10, 3)
+    s, r = np.zeros((5, 2), np.float32), np.zeros((5, 1), np.float32)
+    zero = ReplacedPlans(Fixed(), "zeroed")
+    np.testing.assert_array_equal(zero.plan(s, r), np.zeros((5, 3)))
+    shuf = ReplacedPlans(Fixed(), "shuffled", pool, seed=0)
+    z = shuf.plan(s, r)
+    assert all(any(np.array_equal(row, p) for p in pool) for row in z)  # rows of the pool, not the encoder's 7s
+    assert not np.array_equal(z, ReplacedPlans(Fixed(), "shuffled", pool, seed=1).plan(s, r))
+    w = np.ones((1, 4, 3), np.float32)
+    np.testing.assert_array_equal(shuf.act(w, w, w * 2, w, w, w), np.full((1, 2), 2.0))  # act is the actor's
+    with pytest.raises(ValueError, match="pool"):
+        ReplacedPlans(Fixed(), "shuffled")
+
+
+def _git_repo(path):
+    import subprocess
+
+    def git(*a):
+        subprocess.run(["git", *a], cwd=path, check=True, capture_output=True)
+
+    (path / "benchmarks").mkdir(parents=True)
+    (path / "benchmarks" / "ledger.jsonl").write_text("")
+    (path / "code.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("-c", "user.email=t@t", "-c", "user.name=t", "add", ".")
+    git("-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "init")
+    return path
+
+
+def test_committed_ledger_refuses_a_dirty_tree_and_names_the_commit(tiny_dataset, tmp_path, monkeypatch, capsys):
+    from pathlib import Path
+
+    from training.cli import main as cli_main
+
+    repo = _git_repo(tmp_path / "repo")
+    monkeypatch.chdir(repo)
+    rev = ledger.git_rev()
+    assert rev and not rev.endswith("-dirty")
+    (repo / "benchmarks" / "ledger.jsonl").write_text("{}\n")  # rows appended by a study do not count
+    assert ledger.git_rev() == rev
+    (repo / "benchmarks" / "ledger.jsonl").write_text("")
+    (repo / "code.py").write_text("x = 2\n")  # an uncommitted change to tracked code
+    assert ledger.git_rev() == rev + "-dirty"
+    cfg = smoke_cfg(tiny_dataset, repo / "runs" / "d")
+    with pytest.raises(ledger.DirtyTreeError, match="uncommitted changes"):
+        train_and_record(cfg, ledger_path=Path("benchmarks/ledger.jsonl"), quiet=True)
+    assert not (repo / "runs" / "d").exists(), "refused before any training"
+    args = ["train", "--dataset", DATASET, "--data-dir", str(tiny_dataset), "--preset", "smoke", "--record",
+            "--run-dir", str(repo / "runs" / "c")]
+    assert cli_main(args) == 2
+    assert "--allow-dirty" in capsys.readouterr().err
+    # A scratch ledger (the default) takes the run; the row names the dirty start commit.
+    train_and_record(cfg, ledger_path=Path("runs/ledger.jsonl"), quiet=True)
+    assert ledger.load(Path("runs/ledger.jsonl"))[0]["git_rev"] == rev + "-dirty"
+    assert (repo / "benchmarks" / "ledger.jsonl").read_text() == ""
+    # From a clean tree the committed ledger takes it, naming the commit.
+    (repo / "code.py").write_text("x = 1\n")
+    train_and_record(smoke_cfg(tiny_dataset, repo / "runs" / "e"), ledger_path=Path("benchmarks/ledger.jsonl"), quiet=True)
+    assert ledger.load(Path("benchmarks/ledger.jsonl"))[0]["git_rev"] == rev
+
+
+def test_plans_command_draws_a_tiny_run(tiny_dataset, tmp_path, capsys):
+    from training.cli import main as cli_main
+
+    train(smoke_cfg(tiny_dataset, tmp_path / "p"), quiet=True)
+    out = tmp_path / "plans.png"
+    assert cli_main(["plans", str(tmp_path / "p"), "--out", str(out), "--starts", "2"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    train(smoke_cfg(tiny_dataset, tmp_path / "q", method="dt"), quiet=True)
+    assert cli_main(["plans", str(tmp_path / "q"), "--out", str(out)]) == 2
+    assert "plain DT" in capsys.readouterr().err
+    assert cli_main(["plans", str(tmp_path / "nope")]) == 2
+
+
+def test_skip_if_recorded_does_not_train_a_config_twice(tiny_dataset, tmp_path, capsys):
+    from training.cli import main as cli_main
+
+    led = tmp_path / "ledger.jsonl"
+    args = ["train", "--dataset", DATASET, "--data-dir", str(tiny_dataset), "--preset", "smoke", "--ledger", str(led),
+            "--set", "eval_episodes=1", "--skip-if-recorded"]
+    assert cli_main([*args, "--run-dir", str(tmp_path / "a")]) == 0
+    assert len(ledger.load(led)) == 1
+    # same config (another run dir does not change it): skipped, nothing trained
+    assert cli_main([*args, "--run-dir", str(tmp_path / "b")]) == 0
+    assert "already recorded" in capsys.readouterr().out
+    assert len(ledger.load(led)) == 1 and not (tmp_path / "b").exists()
+    assert cli_main([*args, "--run-dir", str(tmp_path / "c"), "--seed", "1"]) == 0  # another seed runs
+    assert len(ledger.load(led)) == 2

@@ -187,6 +187,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if sys.argv[1:2] == ["train"]:
         cfg.extra.setdefault("command", " ".join(["dtpro", *sys.argv[1:]]))
     ledger_path = Path(args.ledger) if args.ledger else (LEDGER if args.record else SCRATCH_LEDGER)
+    if args.skip_if_recorded:
+        from training.ledger import load
+
+        same = [r for r in load(ledger_path) if r.get("config_hash") == cfg.hash()]
+        if same:
+            print(f"already recorded in {ledger_path} ({same[-1].get('git_rev')}, {same[-1].get('date')}): "
+                  f"{cfg.dataset} {cfg.method} seed {cfg.seed}, config {cfg.hash()}; skipped")
+            return 0
     result = train_and_record(cfg, write_ledger=not args.no_ledger, ledger_path=ledger_path, allow_dirty=args.allow_dirty)
     if not args.no_ledger and result.get("normalized_score") is not None:
         print(f"[ledger] appended to {ledger_path}", file=sys.stderr)
@@ -222,6 +230,21 @@ def _cmd_results(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_plans(args: argparse.Namespace) -> int:
+    from training.plan_figure import PlanFigureError, draw_plans
+
+    if not (Path(args.run_dir) / "config.json").is_file():
+        print(f"error: {args.run_dir} is not a run folder (no config.json); train one with dtpro train", file=sys.stderr)
+        return 2
+    try:
+        out = draw_plans(args.run_dir, args.out, n_starts=args.starts, seed=args.seed)
+    except PlanFigureError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
+
+
 def _add_training(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser(
         "train",
@@ -240,6 +263,8 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--allow-dirty", action="store_true",
                     help="allow a committed-ledger row from a tree with uncommitted changes (git_rev ends in -dirty)")
     tr.add_argument("--no-ledger", action="store_true", help="do not append the result to any ledger")
+    tr.add_argument("--skip-if-recorded", action="store_true",
+                    help="do nothing if the ledger already has a row with this exact config (seed included)")
     tr.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     tr.set_defaults(func=_cmd_train)
 
@@ -249,6 +274,16 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--seed", type=int, default=None, help="first evaluation seed (default: the run's eval_seed)")
     ev.add_argument("--target-return", type=float, default=None, help="target return in reward units (default: the run's)")
     ev.set_defaults(func=_cmd_eval)
+
+    pl = sub.add_parser("plans", help="draw decoded plans vs plan-search subgoals on the maze (PNG)",
+                        formatter_class=_Formatter,
+                        description="For a few start states of a DT-Pro Maze2d run: the subgoals plan search found in\n"
+                        "the data next to the subgoals the plan decoder produces from z alone (paper D.4).")
+    pl.add_argument("run_dir", help="a DT-Pro run folder on a maze2d dataset")
+    pl.add_argument("--out", default=None, help="PNG path (default docs/plans/<dataset>.png)")
+    pl.add_argument("--starts", type=int, default=4, help="number of start states (distinct cells)")
+    pl.add_argument("--seed", type=int, default=0, help="which start states are picked")
+    pl.set_defaults(func=_cmd_plans)
 
     rs = sub.add_parser("results", help="rebuild the results table from the ledger", formatter_class=_Formatter)
     rs.add_argument("--ledger", default="benchmarks/ledger.jsonl", help="ledger file")

@@ -37,10 +37,15 @@ README_END = "<!-- results:end -->"
 
 
 def git_rev() -> str:
-    """Short HEAD commit, with ``-dirty`` when tracked files have uncommitted changes."""
+    """Short HEAD commit, with ``-dirty`` when tracked files have uncommitted changes.
+
+    The committed ledger itself does not count: a study appends its rows one run at a time and
+    commits them afterwards, and a row does not change the code that trains the next run.
+    """
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/",
+                                f":(exclude,top){LEDGER.as_posix()}"], capture_output=True, text=True).stdout
         return out.stdout.strip() + ("-dirty" if dirty.strip() else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -82,13 +87,32 @@ def _pm(values: list[float]) -> str:
     return f"{a.mean():.1f} ± {a.std(ddof=1):.1f}" if a.size > 1 else f"{a.mean():.1f}"
 
 
+# What a DT-Pro row's config did not say before these switches existed: the first layout.
+_LEGACY = {"plan_token_mode": "separate", "plan_embed": "linear", "standardize_plans": False, "decoder_queries": "teacher"}
+
+
+def setup_label(row: dict[str, Any]) -> str:
+    """The DT-Pro design a row was trained with (layout, z embedding, z scaling, decoder queries)."""
+    if not str(row.get("method", "")).startswith("dtpro"):
+        return "—"
+    cfg = {**_LEGACY, **row.get("config", {})}
+    return (f"{cfg['plan_token_mode']}, {cfg['plan_embed']} z, {'std' if cfg['standardize_plans'] else 'raw'} z, "
+            f"{cfg['decoder_queries']} dec")
+
+
+def _mean_or_dash(rows: list[dict[str, Any]], key: str) -> str:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return _pm(vals) if len(vals) == len(rows) else "—"
+
+
 def render_table(rows: list[dict[str, Any]]) -> str:
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         groups[(r["dataset"], r["method"], r.get("variant", "?"))].append(r)
     lines = [
-        "| dataset | method | seeds | normalized score | return | stage-1 / stage-2 steps | wall per stage (min) | variant |",
-        "|---|---|---|---|---|---|---|---|",
+        "| dataset | method | DT-Pro setup | seeds | normalized score | zeroed z | shuffled z | return "
+        "| stage-1 / stage-2 steps | wall per stage (min) | variant | commit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (dataset, method, variant), rs in sorted(groups.items()):
         steps = rs[-1]["train_steps"]
@@ -100,14 +124,18 @@ def render_table(rows: list[dict[str, Any]]) -> str:
             f"{k.removesuffix('_s')} {np.mean(walls[k]) / 60:.1f}" for k in ("critic_s", "stage1_s", "stage2_s", "eval_s") if k in walls
         )
         lines.append(
-            f"| {dataset} | {method} | {len(rs)} | {_pm([r['normalized_score'] for r in rs])} | "
+            f"| {dataset} | {method} | {setup_label(rs[-1])} | {len(rs)} | {_pm([r['normalized_score'] for r in rs])} | "
+            f"{_mean_or_dash(rs, 'normalized_score_zeroed_z')} | {_mean_or_dash(rs, 'normalized_score_shuffled_z')} | "
             f"{_pm([r['return_mean'] for r in rs])} | {steps.get('stage1', 0)} / {steps.get('stage2', 0)} | "
-            f"{wall_txt} | `{variant}` |"
+            f"{wall_txt} | `{variant}` | {', '.join(sorted({str(r.get('git_rev', '?')) for r in rs}))} |"
         )
     lines.append("")
     lines.append(
-        "Normalized score: mean ± std over seeds of each run's mean over its evaluation episodes "
-        "(100·(return − ref_min)/(ref_max − ref_min), SPEC §2). Last checkpoint, not the best."
+        "Normalized score: mean ± sample std (n − 1) over seeds of each run's mean over its evaluation "
+        "episodes (100·(return − ref_min)/(ref_max − ref_min), SPEC §2). Last checkpoint, not the best. "
+        "Zeroed / shuffled z: the same DT-Pro policy evaluated on the same seeds with z = 0 (the standardized "
+        "dataset mean) or z of random dataset steps; a DT-Pro that uses its plan scores above both. "
+        "Setup: token layout, z embedding, z standardized or raw, plan-decoder queries (docs/training.md)."
     )
     return "\n".join(lines)
 

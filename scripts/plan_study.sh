@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# The DT-Pro studies of issue 13, as ledger rows (--record: the tree must be committed and clean).
+#
+#   bash scripts/plan_study.sh readout            # maze2d-umaze-dense: token layout x z embedding, 2 seeds
+#   bash scripts/plan_study.sh main DATASET...    # DT vs default DT-Pro, seeds 0 1 2 (SEEDS=...)
+#
+# Two lanes of one torch thread each (2 cores). A run whose exact config (seed included) already has
+# a row in benchmarks/ledger.jsonl is skipped (--skip-if-recorded), so rerunning after an
+# interruption resumes: unfinished runs continue from their checkpoints. Datasets missing from datasets/ are generated first. Logs: runs/logs/<run>.log.
+# Wall time on the 2-core dev machine (two lanes): a CPU-preset maze run is 8-10 min (DT) and
+# 10-12 min (DT-Pro, plan coding and three evaluations included); the readout study is ~50 min,
+# `main` ~35 min per dataset.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DTPRO=${DTPRO:-.venv/bin/dtpro}
+PRESET=${PRESET:-cpu}
+SEEDS=${SEEDS:-"0 1 2"}
+mkdir -p runs/logs
+
+run() {  # dataset method seed [key=value ...]
+  local ds=$1 method=$2 seed=$3 tag="" sets=()
+  shift 3
+  for kv in "$@"; do sets+=(--set "$kv"); tag="$tag-${kv#*=}"; done
+  local dir="runs/$ds/$method$tag-s$seed"
+  echo "$(date -u +%H:%M:%S) start $dir"
+  "$DTPRO" train --dataset "$ds" --method "$method" --seed "$seed" --preset "$PRESET" --record --skip-if-recorded \
+    --run-dir "$dir" --set num_threads=1 "${sets[@]}" > "runs/logs/$ds-$method$tag-s$seed.log" 2>&1
+  echo "$(date -u +%H:%M:%S) done  $dir"
+}
+
+lanes() {  # each argument is one run's "dataset method seed [key=value ...]"; alternate between two lanes
+  local a=() b=() i=0
+  for spec in "$@"; do
+    if [ $((i % 2)) -eq 0 ]; then a+=("$spec"); else b+=("$spec"); fi
+    i=$((i + 1))
+  done
+  ( for s in "${a[@]}"; do run $s; done ) & local pa=$!
+  ( for s in ${b[@]+"${b[@]}"}; do run $s; done ) & local pb=$!
+  wait $pa $pb
+}
+
+need_data() { for d in "$@"; do [ -f "datasets/$d.hdf5" ] || "$DTPRO" data make "$d" --no-progress; done; }
+
+case "${1:-}" in
+  readout)
+    ds=maze2d-umaze-dense
+    need_data $ds
+    specs=()
+    for s in 0 1; do
+      specs+=("$ds dt $s")
+      for mode in fused before_state separate; do specs+=("$ds dtpro $s plan_token_mode=$mode plan_embed=mlp"); done
+      specs+=("$ds dtpro $s plan_token_mode=fused plan_embed=linear")
+    done
+    echo "readout study: ${#specs[@]} runs, expect ~50 min on 2 cores"
+    lanes "${specs[@]}"
+    ;;
+  main)
+    shift
+    [ $# -gt 0 ] || { echo "usage: $0 main DATASET..." >&2; exit 2; }
+    need_data "$@"
+    specs=()
+    for ds in "$@"; do for s in $SEEDS; do specs+=("$ds dtpro $s" "$ds dt $s"); done; done
+    echo "main study: ${#specs[@]} runs, expect ~6 min per run and lane on 2 cores (maze), more for locomotion"
+    lanes "${specs[@]}"
+    ;;
+  *)
+    echo "usage: $0 readout | main DATASET..." >&2
+    exit 2
+    ;;
+esac
+"$DTPRO" results --readme README.md
