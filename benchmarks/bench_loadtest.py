@@ -108,7 +108,11 @@ def naive_app(bundle_dir: Path, run_dir: Path | None) -> Any:
     # wait for a thread the shared machine descheduled, ~300 ms a step when another process holds a core
     torch.set_num_threads(1)
     policy, encoder, source = _torch_models(bundle_dir, run_dir)
-    actor = TorchActor(policy, encoder)
+    from training.features import PlanStandardizer
+
+    # the manifest's z statistics, as the bundle applies them (identity for a bundle without them)
+    stats = PlanStandardizer.from_dict(m.model_dump()) if m.plan_mean is not None else None
+    actor = TorchActor(policy, encoder, plan_stats=stats)
     mean, std = np.asarray(m.state_mean, np.float32), np.asarray(m.state_std, np.float32)
     low, high = np.asarray(m.action_low, np.float32), np.asarray(m.action_high, np.float32)
     k = m.context_length

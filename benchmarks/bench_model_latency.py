@@ -353,7 +353,7 @@ def main() -> None:
     if fp32.manifest.training_config_hash != art.cfg.hash():
         sys.exit(f"{bundle_dir} was not exported from {args.run_dir} (config hash differs)")
     int8 = load_bundle(quantize_bundle(bundle_dir, tmp / "int8"))
-    actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None)
+    actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None, plan_stats=art.plan_stats)
     cfg = art.cfg
     print(f"model: {model_desc}; embed {cfg.embed_dim}, {cfg.n_layers} layers, {cfg.n_heads} heads, K={cfg.context_length}")
 
