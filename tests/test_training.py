@@ -293,3 +293,32 @@ def test_skip_if_recorded_does_not_train_a_config_twice(tiny_dataset, tmp_path, 
     assert len(ledger.load(led)) == 1 and not (tmp_path / "b").exists()
     assert cli_main([*args, "--run-dir", str(tmp_path / "c"), "--seed", "1"]) == 0  # another seed runs
     assert len(ledger.load(led)) == 2
+
+
+def test_plan_drop_zeroes_that_share_of_z_and_keeps_old_hashes(tiny_dataset):
+    from training.data.loading import load_dataset
+    from training.features import Normalizer
+
+    base = build_config(dataset=DATASET, preset="cpu")
+    d = base.to_dict()
+    d.pop("plan_drop_prob")
+    # a config that does not use the switch hashes as configs from before it existed
+    import hashlib
+
+    legacy = {k: v for k, v in d.items() if k not in ("run_dir", "data_dir", "num_threads", "log_every",
+                                                       "checkpoint_every", "eval_every", "extra")}
+    assert base.hash() == hashlib.sha256(json.dumps(legacy, sort_keys=True).encode()).hexdigest()[:12]
+    assert build_config(dataset=DATASET, preset="cpu", overrides=["plan_drop_prob=0.25"]).hash() != base.hash()
+    with pytest.raises(ValueError, match="plan_drop_prob"):
+        build_config(dataset=DATASET, overrides=["plan_drop_prob=1.0"])
+    ds = load_dataset(DATASET, tiny_dataset)
+    st = ds.stats()
+    data = PreparedData.build(ds, Normalizer(st.state_mean, st.state_std, 100.0), ds.returns_to_go(), 1000)
+    plans = np.ones((data.n_steps, 4), np.float32)
+    kept = sample_policy_batch(data, plans, 512, 20, np.random.default_rng(0))
+    dropped = sample_policy_batch(data, plans, 512, 20, np.random.default_rng(0), plan_drop_prob=0.25)
+    real = kept["attention_mask"] > 0
+    np.testing.assert_array_equal(kept["plans"][real], 1.0)
+    share = 1.0 - dropped["plans"][real][:, 0].mean()
+    assert 0.22 < share < 0.28
+    np.testing.assert_array_equal(dropped["states"], kept["states"])  # only z is touched

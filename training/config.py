@@ -18,6 +18,11 @@ from typing import Any
 CONFIG_DIR = Path(__file__).parent / "configs"
 
 
+# Switches added after rows were recorded: at these values they change nothing, and they are left out
+# of the hash there, so a config that does not use them keeps the hash (the variant) it had before.
+HASH_NEUTRAL: dict[str, Any] = {"plan_drop_prob": 0.0}
+
+
 @dataclass
 class TrainConfig:
     # ---- run
@@ -74,6 +79,7 @@ class TrainConfig:
     #                    "before_state" ((R̂, z, S, a), read at S) or "separate" ((R̂, S, z, a), read at z)
     plan_embed: str = "mlp"  # how z is embedded: "mlp" (Linear-ReLU-Linear, paper D.1) or "linear"
     standardize_plans: bool = True  # z -> (z - mean)/std over the dataset before the policy sees it
+    plan_drop_prob: float = 0.0  # stage 2: each step's z replaced by 0 (the mean) with this probability
     stage2_steps: int = 100_000  # optimizer steps of the policy
     batch_size: int = 256  # Table 4
     lr: float = 1e-4  # Table 4
@@ -115,6 +121,8 @@ class TrainConfig:
                 raise ValueError(f"config {key}={getattr(self, key)}: must be >= 1")
         if self.embed_dim % self.n_heads or self.decoder_embed % self.decoder_heads:
             raise ValueError("config: embed_dim must be divisible by n_heads (and decoder_embed by decoder_heads)")
+        if not 0.0 <= self.plan_drop_prob < 1.0:
+            raise ValueError(f"config plan_drop_prob={self.plan_drop_prob}: must be in [0, 1)")
         if self.rtg_scale <= 0:
             raise ValueError("config rtg_scale must be > 0")
 
@@ -130,6 +138,9 @@ class TrainConfig:
         d = self.to_dict()
         for k in ("run_dir", "data_dir", "num_threads", "log_every", "checkpoint_every", "eval_every", "extra"):
             d.pop(k, None)
+        for k, neutral in HASH_NEUTRAL.items():  # switches added later: at their neutral value, as before
+            if d.get(k) == neutral:
+                d.pop(k)
         if not include_seed:
             d.pop("seed")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]

@@ -96,8 +96,11 @@ def setup_label(row: dict[str, Any]) -> str:
     if not str(row.get("method", "")).startswith("dtpro"):
         return "—"
     cfg = {**_LEGACY, **row.get("config", {})}
-    return (f"{cfg['plan_token_mode']}, {cfg['plan_embed']} z, {'std' if cfg['standardize_plans'] else 'raw'} z, "
-            f"{cfg['decoder_queries']} dec")
+    label = (f"{cfg['plan_token_mode']}, {cfg['plan_embed']} z, {'std' if cfg['standardize_plans'] else 'raw'} z, "
+             f"{cfg['decoder_queries']} dec")
+    if cfg.get("plan_drop_prob"):
+        label += f", z drop {cfg['plan_drop_prob']:g}"
+    return label
 
 
 def _mean_or_dash(rows: list[dict[str, Any]], key: str) -> str:

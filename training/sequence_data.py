@@ -56,9 +56,19 @@ class PreparedData:
 
 
 def sample_policy_batch(
-    data: PreparedData, plans: np.ndarray | None, batch_size: int, context_length: int, rng: np.random.Generator
+    data: PreparedData,
+    plans: np.ndarray | None,
+    batch_size: int,
+    context_length: int,
+    rng: np.random.Generator,
+    plan_drop_prob: float = 0.0,
 ) -> dict[str, np.ndarray]:
-    """``batch_size`` left-padded windows of ``context_length`` steps ending at random steps."""
+    """``batch_size`` left-padded windows of ``context_length`` steps ending at random steps.
+
+    ``plan_drop_prob`` > 0 replaces each step's z by 0 (the standardized mean: "no plan") with that
+    probability, so the policy also learns to act where z is uninformative or wrong. At 0 no random
+    number is drawn for it: runs without it are bit-identical to runs from before the switch.
+    """
     k = context_length
     end = rng.integers(0, data.n_steps, size=batch_size)
     idx = end[:, None] - (k - 1) + np.arange(k)[None, :]  # (B, K)
@@ -73,7 +83,10 @@ def sample_policy_batch(
         "attention_mask": m,
     }
     if plans is not None:
-        batch["plans"] = plans[idx] * m[..., None]
+        keep = m
+        if plan_drop_prob > 0:
+            keep = m * (rng.random(m.shape) >= plan_drop_prob).astype(np.float32)
+        batch["plans"] = plans[idx] * keep[..., None]
     return batch
 
 

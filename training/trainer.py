@@ -315,7 +315,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
     rng2 = np.random.default_rng([cfg.seed, 2])
 
     def policy_step(rng: np.random.Generator) -> dict[str, torch.Tensor]:
-        b = _to_torch(sample_policy_batch(data, plans, cfg.batch_size, cfg.context_length, rng))
+        b = _to_torch(sample_policy_batch(data, plans, cfg.batch_size, cfg.context_length, rng, cfg.plan_drop_prob))
         loss = policy.loss(b["rtg"], b["states"], b.get("plans"), b["actions"], b["timesteps"], b["attention_mask"])
         return {"loss": loss}
 
