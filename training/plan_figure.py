@@ -117,10 +117,11 @@ def draw_plans(run_dir: str | Path, out: str | Path | None = None, n_starts: int
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(f"episode {e}, R̂₀ = {ds.returns_to_go()[row]:.0f}", fontsize=9)
-    axes[0][0].legend(loc="lower left", fontsize=6, framealpha=0.9)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
     fig.suptitle(f"{env_id}: {cfg.n_subgoals} subgoals, plan search vs decoded from z ({Path(run_dir).name}; "
                  f"{cfg.plan_dim}-dim z, {cfg.decoder_queries} queries)", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     path_out = Path(out) if out else Path("docs/plans") / f"{env_id}.png"
     path_out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path_out, dpi=110)
