@@ -6,10 +6,11 @@
 #
 # Two lanes of one torch thread each (2 cores). A run whose exact config (seed included) already has
 # a row in benchmarks/ledger.jsonl is skipped (--skip-if-recorded), so rerunning after an
-# interruption resumes: unfinished runs continue from their checkpoints. Datasets missing from datasets/ are generated first. Logs: runs/logs/<run>.log.
-# Wall time on the 2-core dev machine (two lanes): a CPU-preset maze run is 8-10 min (DT) and
-# 10-12 min (DT-Pro, plan coding and three evaluations included); the readout study is ~50 min,
-# `main` ~35 min per dataset.
+# interruption resumes: unfinished runs continue from their checkpoints. Datasets missing from
+# datasets/ are generated first. Logs: runs/logs/<run>.log.
+# Wall time on the 2-core dev machine (two lanes, session 4): a CPU-preset run is 7-10 min (DT) and
+# 9-13 min (DT-Pro, plan coding and three evaluations included); the readout study (10 runs) is
+# ~55 min, `main` (6 runs) ~35 min per dataset.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DTPRO=${DTPRO:-.venv/bin/dtpro}
@@ -51,7 +52,7 @@ case "${1:-}" in
       for mode in fused before_state separate; do specs+=("$ds dtpro $s plan_token_mode=$mode plan_embed=mlp"); done
       specs+=("$ds dtpro $s plan_token_mode=fused plan_embed=linear")
     done
-    echo "readout study: ${#specs[@]} runs, expect ~50 min on 2 cores"
+    echo "readout study: ${#specs[@]} runs, expect ~55 min on 2 cores"
     lanes "${specs[@]}"
     ;;
   main)
@@ -60,7 +61,7 @@ case "${1:-}" in
     need_data "$@"
     specs=()
     for ds in "$@"; do for s in $SEEDS; do specs+=("$ds dtpro $s" "$ds dt $s"); done; done
-    echo "main study: ${#specs[@]} runs, expect ~6 min per run and lane on 2 cores (maze), more for locomotion"
+    echo "main study: ${#specs[@]} runs, expect ~35 min per dataset on 2 cores (7-13 min per run, two at a time)"
     lanes "${specs[@]}"
     ;;
   *)

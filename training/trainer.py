@@ -325,7 +325,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
 
         def eval_hook(step: int) -> None:
             if step % cfg.eval_every == 0 and step < cfg.stage2_steps:
-                res = evaluate_run(policy, coder, norm, ds, cfg, target)
+                res = evaluate_run(policy, coder, norm, ds, cfg, target, plan_stats)
                 log.record({"stage": "eval", "step": step, **res})
                 log.line(f"[eval] step {step}: normalized {res.get('normalized_score_mean', float('nan')):.1f}")
                 policy.train()
