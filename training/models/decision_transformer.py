@@ -43,12 +43,12 @@ Export notes (ONNX, opset 17+, dynamic batch): no data-dependent Python control 
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
+
+from training.models.attention import ATTN_IMPLS, AttnImpl, attend, merge_heads, split_heads
 
 PlanTokenMode = Literal["fused", "before_state", "separate", "off"]
 PlanEmbed = Literal["mlp", "linear"]
@@ -61,32 +61,24 @@ TOKEN_LAYOUTS: dict[str, tuple[tuple[str, ...], str]] = {
     "separate": (("rtg", "state", "plan", "action"), "plan"),
     "off": (("rtg", "state", "action"), "state"),
 }
-AttnImpl = Literal["matmul", "sdpa"]
-
-
 class CausalSelfAttention(nn.Module):
     """Multi-head self-attention with an explicit boolean mask (True = may attend).
 
-    Two interchangeable paths over the *same* parameters: ``"matmul"`` (softmax(QKᵀ/√d + mask) V,
-    written out) and ``"sdpa"`` (``F.scaled_dot_product_attention``). The implementation is an
-    attribute, so one set of weights can be benchmarked or exported either way.
+    Two interchangeable paths over the *same* parameters (``attention.attend``): ``"matmul"``
+    (softmax(QKᵀ/√d + mask) V, written out) and ``"sdpa"`` (``F.scaled_dot_product_attention``).
+    The implementation is an attribute, so one set of weights can be benchmarked or exported either
+    way.
     """
 
     def __init__(self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl):
         super().__init__()
         assert embed_dim % n_heads == 0, "n_heads must divide embed_dim"
         self.n_heads = n_heads
-        self.head_dim = embed_dim // n_heads
         self.qkv = nn.Linear(embed_dim, 3 * embed_dim)
         self.proj = nn.Linear(embed_dim, embed_dim)
         self.attn_dropout = nn.Dropout(dropout)
         self.resid_dropout = nn.Dropout(dropout)
-        self.dropout = dropout
         self.attn_impl: AttnImpl = attn_impl
-
-    def _heads(self, x: torch.Tensor) -> torch.Tensor:
-        b, n, _ = x.shape
-        return x.view(b, n, self.n_heads, self.head_dim).transpose(1, 2)  # (B, H, n, hd)
 
     def forward(
         self, x: torch.Tensor, allowed: torch.Tensor, queries: slice | None = None
@@ -103,20 +95,9 @@ class CausalSelfAttention(nn.Module):
             if queries.step in (None, 1) and queries.stop is not None:
                 k, v = k[:, : queries.stop], v[:, : queries.stop]
             allowed = allowed[:, :, queries, : k.shape[1]]
-        q, k, v = self._heads(q), self._heads(k), self._heads(v)
-        if self.attn_impl == "sdpa":
-            y = F.scaled_dot_product_attention(
-                q, k, v, attn_mask=allowed, dropout_p=self.dropout if self.training else 0.0
-            )
-        else:
-            att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(self.head_dim))
-            # -inf is safe: the diagonal is always allowed, so no row is entirely masked.
-            att = att.masked_fill(~allowed, float("-inf"))
-            att = self.attn_dropout(torch.softmax(att, dim=-1))
-            y = att @ v
-        b, _, n, _ = y.shape
-        y = y.transpose(1, 2).reshape(b, n, self.n_heads * self.head_dim)
-        return self.resid_dropout(self.proj(y))
+        q, k, v = (split_heads(t, self.n_heads) for t in (q, k, v))
+        y = attend(q, k, v, allowed, self.attn_impl, self.attn_dropout)
+        return self.resid_dropout(self.proj(merge_heads(y)))
 
 
 class MLP(nn.Module):
@@ -245,8 +226,8 @@ class DecisionTransformer(nn.Module):
 
     def set_attn_impl(self, attn_impl: AttnImpl) -> None:
         """Switch every block between the plain-matmul and the SDPA attention path."""
-        if attn_impl not in ("matmul", "sdpa"):
-            raise ValueError(f"attn_impl must be matmul|sdpa, got {attn_impl!r}")
+        if attn_impl not in ATTN_IMPLS:
+            raise ValueError(f"attn_impl must be one of {ATTN_IMPLS}, got {attn_impl!r}")
         for block in self.blocks:
             block.attn.attn_impl = attn_impl
 
@@ -302,6 +283,28 @@ class DecisionTransformer(nn.Module):
         allowed = self.causal[:n, :n] & (key_real | self.diag[:n, :n])  # (B, n, n)
         return x, allowed.unsqueeze(1)
 
+    def _actions_at(
+        self,
+        queries: slice,
+        rtg: torch.Tensor,
+        states: torch.Tensor,
+        plans: torch.Tensor | None,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        attention_mask: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """The one forward path: all blocks, the last computing only the ``queries`` positions.
+
+        The outputs at the other tokens of the final layer feed nothing, so skipping them changes
+        no number and saves most of the last layer's work (benchmarks/bench_policy_throughput.py).
+        -> tanh(action head) at those positions, (B, n_queries, act_dim).
+        """
+        x, allowed = self._embed(rtg, states, plans, actions, timesteps, attention_mask)
+        for block in self.blocks[:-1]:
+            x = block(x, allowed)
+        x = self.blocks[-1](x, allowed, queries=queries)
+        return torch.tanh(self.action_head(self.ln_f(x)))
+
     def forward(
         self,
         rtg: torch.Tensor,
@@ -311,17 +314,10 @@ class DecisionTransformer(nn.Module):
         timesteps: torch.Tensor,
         attention_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """-> action_preds (B, K, act_dim); see the class docstring for shapes.
-
-        The final block computes only the K read positions (each step's z token, or S token when
-        fused/off): the outputs at the other tokens feed nothing, so skipping them changes no
-        number and saves most of the last layer's work (benchmarks/bench_policy_throughput.py).
-        """
-        x, allowed = self._embed(rtg, states, plans, actions, timesteps, attention_mask)
-        for block in self.blocks[:-1]:
-            x = block(x, allowed)
-        x = self.blocks[-1](x, allowed, queries=slice(self.action_read_offset, None, self.tokens_per_step))
-        return torch.tanh(self.action_head(self.ln_f(x)))  # (B, K, act_dim)
+        """-> action_preds (B, K, act_dim), read at each step's read token (z token in
+        "separate", S token otherwise); see the class docstring for shapes."""
+        every_step = slice(self.action_read_offset, None, self.tokens_per_step)
+        return self._actions_at(every_step, rtg, states, plans, actions, timesteps, attention_mask)
 
     @torch.no_grad()
     def predict_last_action(
@@ -337,17 +333,15 @@ class DecisionTransformer(nn.Module):
         """Action for the window's last step -> (B, act_dim). a_{K-1} itself may be anything.
 
         With ``skip_final_layer`` the last block computes only the one position that is read (the
-        last step's z token, or S token when fused/off): the other positions of the final layer
-        feed nothing. Outputs equal ``forward(...)[:, -1]`` up to float rounding.
+        last step's read token), whose keys/values are the prefix up to it. Outputs equal
+        ``forward(...)[:, -1]`` up to float rounding.
         """
         if not skip_final_layer:
             return self.forward(rtg, states, plans, actions, timesteps, attention_mask)[:, -1]
-        x, allowed = self._embed(rtg, states, plans, actions, timesteps, attention_mask)
-        for block in self.blocks[:-1]:
-            x = block(x, allowed)
-        read = x.shape[1] - self.tokens_per_step + self.action_read_offset
-        x = self.blocks[-1](x, allowed, queries=slice(read, read + 1))  # (B, 1, E)
-        return torch.tanh(self.action_head(self.ln_f(x[:, 0])))
+        read = (states.shape[1] - 1) * self.tokens_per_step + self.action_read_offset
+        return self._actions_at(
+            slice(read, read + 1), rtg, states, plans, actions, timesteps, attention_mask
+        )[:, 0]
 
     # -- training helpers ---------------------------------------------------------------------
 

@@ -13,14 +13,14 @@ tensor here is already normalized/scaled. Plain PyTorch, export-friendly.
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-AttnImpl = Literal["matmul", "sdpa"]
+from training.models.attention import AttnImpl, attend, merge_heads, split_heads
+
 QueryMode = Literal["rtg", "teacher"]
 
 
@@ -88,41 +88,28 @@ class PlanEncoder(nn.Module):
 class Attention(nn.Module):
     """Multi-head attention of queries x_q over keys/values x_kv with an optional bool mask.
 
-    ``attn_impl`` selects written-out matmul attention or ``F.scaled_dot_product_attention``.
+    ``attn_impl`` selects written-out matmul attention or ``F.scaled_dot_product_attention``
+    (``attention.attend``, shared with the policy).
     """
 
     def __init__(self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl):
         super().__init__()
         assert embed_dim % n_heads == 0, "n_heads must divide embed_dim"
-        self.n_heads, self.head_dim = n_heads, embed_dim // n_heads
+        self.n_heads = n_heads
         self.q = nn.Linear(embed_dim, embed_dim)
         self.kv = nn.Linear(embed_dim, 2 * embed_dim)
         self.proj = nn.Linear(embed_dim, embed_dim)
         self.attn_dropout = nn.Dropout(dropout)
         self.resid_dropout = nn.Dropout(dropout)
-        self.dropout = dropout
         self.attn_impl: AttnImpl = attn_impl
-
-    def _heads(self, x: torch.Tensor) -> torch.Tensor:
-        b, n, _ = x.shape
-        return x.view(b, n, self.n_heads, self.head_dim).transpose(1, 2)
 
     def forward(
         self, x_q: torch.Tensor, x_kv: torch.Tensor, allowed: torch.Tensor | None = None
     ) -> torch.Tensor:
-        q = self._heads(self.q(x_q))
-        k, v = (self._heads(t) for t in self.kv(x_kv).split(x_q.size(-1), dim=-1))
-        if self.attn_impl == "sdpa":
-            y = F.scaled_dot_product_attention(
-                q, k, v, attn_mask=allowed, dropout_p=self.dropout if self.training else 0.0
-            )
-        else:
-            att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(self.head_dim))
-            if allowed is not None:
-                att = att.masked_fill(~allowed, float("-inf"))  # diagonal always allowed
-            y = self.attn_dropout(torch.softmax(att, dim=-1)) @ v
-        b, _, n, _ = y.shape
-        return self.resid_dropout(self.proj(y.transpose(1, 2).reshape(b, n, -1)))
+        q = split_heads(self.q(x_q), self.n_heads)
+        k, v = (split_heads(t, self.n_heads) for t in self.kv(x_kv).split(x_q.size(-1), dim=-1))
+        y = attend(q, k, v, allowed, self.attn_impl, self.attn_dropout)
+        return self.resid_dropout(self.proj(merge_heads(y)))
 
 
 class DecoderBlock(nn.Module):
