@@ -16,6 +16,17 @@ stage-1 steps + the one-off encoding + stage-2 steps, over DT's stage-2 steps.
     python benchmarks/bench_policy_throughput.py [--rounds 7] [--iters 5] [--threads 2] [--bf16]
 
 Prints ratios and writes benchmarks/results/policy_throughput.json.
+
+``--preset cpu`` instead measures the CPU-preset policy step (64 wide, 3 layers, matmul attention,
+one torch thread, bf16 autocast: what ``dtpro train --preset cpu`` runs) and accounts for a ledger
+run's step time: the model step in fp32 and bf16, the full trainer step (batch sampling from a
+1M-step dataset, warm-up lr, clip, AdamW, loss read-back), DT-Pro's fused step, what dropout and the
+for-loop AdamW cost (attribution variants, not defaults), each alone and then again while a second
+process runs the same trainer step (two runs side by side, as the studies run):
+
+    python benchmarks/bench_policy_throughput.py --preset cpu [--rounds 5] [--iters 10]
+
+writes benchmarks/results/policy_throughput_cpu.json.
 """
 
 from __future__ import annotations
@@ -173,6 +184,147 @@ def plan_search_seconds() -> float:
     return time.perf_counter() - t
 
 
+# --------------------------------------------------------------- the CPU preset, as runs train
+CPU_SHAPE = {"embed": 64, "layers": 3, "heads": 4, "attn_impl": "matmul", "max_timestep": 300}
+
+
+def synthetic_prepared(n: int = 1_000_000, length: int = 300, seed: int = 0):
+    """A PreparedData of maze2d-umaze shape (episodes of 300 steps) for sampling cost."""
+    from training.sequence_data import PreparedData
+
+    rng = np.random.default_rng(seed)
+    n = n // length * length
+    starts = np.repeat(np.arange(0, n, length), length)
+    return PreparedData(
+        states=rng.normal(size=(n, OBS)).astype(np.float32),
+        rtg=rng.normal(size=n).astype(np.float32),
+        actions=rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
+        timesteps=np.arange(n) - starts,
+        episode_start=starts,
+        episode_end=starts + length,
+        episode_id=starts // length,
+    )
+
+
+def make_cpu_step(variant: str, data=None, plans: np.ndarray | None = None):
+    """One CPU-preset training step. ``variant``: dt-fp32 | dt-bf16 | dt-bf16-nodropout |
+    dt-bf16-fused-adamw | dtpro-fused-bf16 | trainer-dt-bf16 | trainer-dtpro-fused-bf16."""
+    from training.sequence_data import sample_policy_batch
+
+    dtpro = "dtpro" in variant
+    bf16 = "bf16" in variant
+    dropout = 0.0 if "nodropout" in variant else 0.1
+    torch.manual_seed(0)
+    model = DecisionTransformer(
+        OBS, ACT, PLAN if dtpro else None, K, CPU_SHAPE["max_timestep"], CPU_SHAPE["embed"],
+        CPU_SHAPE["layers"], CPU_SHAPE["heads"], dropout,
+        plan_token_mode="fused" if dtpro else "off", attn_impl=CPU_SHAPE["attn_impl"],
+    )
+    opt = model.configure_optimizers(1e-4, 3e-4)
+    if "fused-adamw" in variant:
+        for g in opt.param_groups:
+            g["fused"] = True
+    model.train()
+    fixed = batch()
+    fixed["timesteps"] = fixed["timesteps"] % CPU_SHAPE["max_timestep"]
+    rng = np.random.default_rng(0)
+    trainer = variant.startswith("trainer")
+
+    def step():
+        if trainer:  # as training/trainer.py: sample, convert, warm-up lr, then the model step
+            b = sample_policy_batch(data, plans if dtpro else None, B, K, rng)
+            b = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in b.items()}
+            for g in opt.param_groups:
+                g["lr"] = 3e-4
+        else:
+            b = fixed
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = model.loss(b["rtg"], b["states"], b["plans"] if dtpro else None, b["actions"],
+                              b["timesteps"], b["attention_mask"])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.25)
+        opt.step()
+        if trainer:
+            float(loss.detach())
+
+    return step
+
+
+CPU_VARIANTS = ["dt-fp32", "dt-bf16", "dt-bf16-nodropout", "dt-bf16-fused-adamw", "dtpro-fused-bf16",
+                "trainer-dt-bf16", "trainer-dtpro-fused-bf16"]
+
+
+def cpu_rounds(steps: dict, rounds: int, iters: int, label: str) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = {k: [] for k in steps}
+    for r in range(rounds):
+        for k, s in steps.items():
+            out[k].append(time_it(s, iters))
+        print(f"[{label}] round {r + 1}/{rounds}: " + ", ".join(f"{k} {v[-1] * 1e3:.0f}" for k, v in out.items())
+              + " ms", flush=True)
+    return out
+
+
+def cpu_preset_main(args: argparse.Namespace) -> None:
+    import subprocess
+    import sys
+
+    torch.set_num_threads(args.threads)
+    data = synthetic_prepared()
+    plans = np.random.default_rng(1).normal(size=(data.n_steps, PLAN)).astype(np.float32)
+    steps = {v: make_cpu_step(v, data, plans) for v in CPU_VARIANTS}
+    for s in steps.values():
+        time_it(s, 2)
+    alone = cpu_rounds(steps, args.rounds, args.iters, "alone")
+    burner = subprocess.Popen([sys.executable, __file__, "--burn", "--threads", str(args.threads)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(5.0)  # its model built and stepping
+        side = cpu_rounds(steps, args.rounds, args.iters, "side by side")
+    finally:
+        burner.kill()
+        burner.wait()
+    med_a = {k: statistics.median(v) * 1e3 for k, v in alone.items()}
+    med_s = {k: statistics.median(v) * 1e3 for k, v in side.items()}
+    result = {
+        "benchmark": "policy_throughput_cpu_preset",
+        "command": "python " + " ".join(sys.argv),
+        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"cpus": __import__("os").cpu_count(), "torch_threads": torch.get_num_threads(),
+                    "torch": torch.__version__, "platform": platform.platform()},
+        "config": {"rounds": args.rounds, "iters": args.iters, "B": B, "K": K, **CPU_SHAPE},
+        "median_step_ms_alone": med_a,
+        "median_step_ms_side_by_side": med_s,
+        "side_by_side_over_alone": {k: med_s[k] / med_a[k] for k in med_a},
+        "bf16_over_fp32_alone": med_a["dt-bf16"] / med_a["dt-fp32"],
+        "trainer_over_model_step_alone": med_a["trainer-dt-bf16"] / med_a["dt-bf16"],
+        "dropout_share_alone": 1 - med_a["dt-bf16-nodropout"] / med_a["dt-bf16"],
+        "fused_adamw_over_default_alone": med_a["dt-bf16-fused-adamw"] / med_a["dt-bf16"],
+        "dtpro_fused_over_dt_alone": med_a["dtpro-fused-bf16"] / med_a["dt-bf16"],
+        "rounds_ms_alone": {k: [x * 1e3 for x in v] for k, v in alone.items()},
+        "rounds_ms_side_by_side": {k: [x * 1e3 for x in v] for k, v in side.items()},
+    }
+    print("\nmedian step (ms): alone | side by side (ratio)")
+    for k in med_a:
+        print(f"  {k:26s} {med_a[k]:7.1f} | {med_s[k]:7.1f}  (x{med_s[k] / med_a[k]:.2f})")
+    print(f"bf16 / fp32 {result['bf16_over_fp32_alone']:.2f}; trainer / model step "
+          f"{result['trainer_over_model_step_alone']:.2f}; dropout share {result['dropout_share_alone']:.0%}; "
+          f"fused AdamW / default {result['fused_adamw_over_default_alone']:.2f}")
+    out = args.out or "benchmarks/results/policy_throughput_cpu.json"
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
+def burn(threads: int) -> None:
+    """The second run of a side-by-side measurement: trainer steps until killed."""
+    torch.set_num_threads(threads)
+    data = synthetic_prepared(seed=1)
+    step = make_cpu_step("trainer-dt-bf16", data)
+    while True:
+        step()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rounds", type=int, default=7)
@@ -181,8 +333,18 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="also measure bf16 autocast variants")
     ap.add_argument("--stage1-steps", type=int, default=20_000, help="budget for the overall cost estimate")
     ap.add_argument("--stage2-steps", type=int, default=100_000, help="budget for the overall cost estimate")
-    ap.add_argument("--out", default="benchmarks/results/policy_throughput.json")
+    ap.add_argument("--out", default=None, help="default benchmarks/results/policy_throughput[_cpu].json")
+    ap.add_argument("--preset", choices=("paper", "cpu"), default="paper",
+                    help="cpu: the CPU-preset step, alone and side by side (see the module docstring)")
+    ap.add_argument("--burn", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.burn:
+        return burn(args.threads)
+    if args.preset == "cpu":
+        if "--threads" not in " ".join(__import__("sys").argv):
+            args.threads = 1  # the studies' runs use one torch thread each
+        return cpu_preset_main(args)
+    args.out = args.out or "benchmarks/results/policy_throughput.json"
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
