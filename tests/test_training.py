@@ -301,7 +301,8 @@ def test_plan_drop_zeroes_that_share_of_z_and_keeps_old_hashes(tiny_dataset):
 
     base = build_config(dataset=DATASET, preset="cpu")
     d = base.to_dict()
-    d.pop("plan_drop_prob")
+    for k in ("plan_drop_prob", "subgoal_noise_share", "subgoal_noise_std"):  # switches added later
+        d.pop(k)
     # a config that does not use the switch hashes as configs from before it existed
     import hashlib
 

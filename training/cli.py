@@ -222,6 +222,19 @@ def _cmd_results(args: argparse.Namespace) -> int:
     from training import ledger
 
     rows = ledger.load(Path(args.ledger))
+    if args.ablations:
+        from training.ablations import draw_figures, render_ablations
+
+        text = render_ablations(rows, args.datasets)
+        print(text)
+        if args.doc:
+            Path(args.doc).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.doc).write_text("# Ablations and robustness (generated)\n\n" + text)
+            print(f"wrote {args.doc}", file=sys.stderr)
+        if args.figures:
+            for path in draw_figures(rows, args.datasets, args.figures):
+                print(f"wrote {path}", file=sys.stderr)
+        return 0
     table = ledger.render_table(rows)
     print(table)
     if args.readme:
@@ -288,6 +301,12 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
     rs = sub.add_parser("results", help="rebuild the results table from the ledger", formatter_class=_Formatter)
     rs.add_argument("--ledger", default="benchmarks/ledger.jsonl", help="ledger file")
     rs.add_argument("--readme", default=None, help="also rewrite the table between the markers in this file (e.g. README.md)")
+    rs.add_argument("--ablations", action="store_true",
+                    help="the ablation / robustness tables (one per study) instead of the results table")
+    rs.add_argument("--datasets", nargs="+", default=["maze2d-umaze-dense", "maze2d-medium-dense"],
+                    help="with --ablations: datasets whose studies to render")
+    rs.add_argument("--doc", default=None, help="with --ablations: also write the tables to this Markdown file")
+    rs.add_argument("--figures", default=None, help="with --ablations: write score-vs-setting PNGs to this folder")
     rs.set_defaults(func=_cmd_results)
 
 

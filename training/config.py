@@ -20,7 +20,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 
 # Switches added after rows were recorded: at these values they change nothing, and they are left out
 # of the hash there, so a config that does not use them keeps the hash (the variant) it had before.
-HASH_NEUTRAL: dict[str, Any] = {"plan_drop_prob": 0.0}
+HASH_NEUTRAL: dict[str, Any] = {"plan_drop_prob": 0.0, "subgoal_noise_share": 0.0, "subgoal_noise_std": 1.0}
 
 
 @dataclass
@@ -41,6 +41,8 @@ class TrainConfig:
     subgoal_method: str = "rtg"  # "rtg" (Alg. 1 RTG decay), "random" or "fixed" (ablations §5.3.1)
     n_subgoals: int = 5  # n in Alg. 1; the paper uses 5–10
     fixed_interval: int = 0  # steps between subgoals for "fixed"; 0 = spread over the rest of the episode
+    subgoal_noise_share: float = 0.0  # robustness study (App. D.3): share of subgoal labels given noise
+    subgoal_noise_std: float = 1.0  # that noise's std in dataset state stds (training/subgoal_noise.py)
 
     # ---- sparse rewards (SPEC §3, paper §4.4): which returns-to-go plan search runs on
     rtg_source: str = "dataset"  # "dataset" (the data's own), "critic" (a return-predicting DT relabels
@@ -123,6 +125,10 @@ class TrainConfig:
             raise ValueError("config: embed_dim must be divisible by n_heads (and decoder_embed by decoder_heads)")
         if not 0.0 <= self.plan_drop_prob < 1.0:
             raise ValueError(f"config plan_drop_prob={self.plan_drop_prob}: must be in [0, 1)")
+        if not 0.0 <= self.subgoal_noise_share <= 1.0:
+            raise ValueError(f"config subgoal_noise_share={self.subgoal_noise_share}: must be in [0, 1]")
+        if not self.subgoal_noise_std >= 0.0:
+            raise ValueError(f"config subgoal_noise_std={self.subgoal_noise_std}: must be >= 0")
         if self.rtg_scale <= 0:
             raise ValueError("config rtg_scale must be > 0")
 

@@ -108,9 +108,32 @@ def _mean_or_dash(rows: list[dict[str, Any]], key: str) -> str:
     return _pm(vals) if len(vals) == len(rows) else "—"
 
 
-def render_table(rows: list[dict[str, Any]]) -> str:
-    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
+def latest_per_seed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (dataset, method, variant, seed): the last one from a clean commit, else the last.
+
+    A seed rerun at a clean commit (say, of a row whose tree was dirty) thus replaces the older row
+    in every table without deleting it from the ledger, and no seed is ever counted twice.
+    """
+    best: dict[tuple[Any, ...], dict[str, Any]] = {}
     for r in rows:
+        key = (r.get("dataset"), r.get("method"), r.get("variant", "?"), r.get("seed"))
+        old = best.get(key)
+        if old is None or not str(r.get("git_rev", "")).endswith("-dirty") or str(old.get("git_rev", "")).endswith("-dirty"):
+            best[key] = r
+    return list(best.values())
+
+
+def render_table(rows: list[dict[str, Any]]) -> str:
+    from training.ablations import study_of
+
+    rows = latest_per_seed(rows)
+
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
+    n_ablation = 0
+    for r in rows:
+        if study_of(r):  # a non-default point of an ablation study: docs/ablations.md shows it
+            n_ablation += 1
+            continue
         groups[(r["dataset"], r["method"], r.get("variant", "?"))].append(r)
     lines = [
         "| dataset | method | DT-Pro setup | seeds | normalized score | zeroed z | shuffled z | return "
@@ -136,10 +159,13 @@ def render_table(rows: list[dict[str, Any]]) -> str:
     lines.append(
         "Normalized score: mean ± sample std (n − 1) over seeds of each run's mean over its evaluation "
         "episodes (100·(return − ref_min)/(ref_max − ref_min), SPEC §2). Last checkpoint, not the best. "
+        "One row per seed: a seed trained twice shows its latest run from a clean commit. "
         "Zeroed / shuffled z: the same DT-Pro policy evaluated on the same seeds with z = 0 (the standardized "
         "dataset mean) or z of random dataset steps; a DT-Pro that uses its plan scores above both. "
         "Setup: token layout, z embedding, z standardized or raw, plan-decoder queries (docs/training.md)."
     )
+    if n_ablation:
+        lines.append(f"\n{n_ablation} ablation-study rows are tabulated in docs/ablations.md (`dtpro results --ablations`).")
     return "\n".join(lines)
 
 

@@ -35,6 +35,7 @@ from training.models.decision_transformer import DecisionTransformer
 from training.models.plan_coder import PlanCoder, subgoal_decode_errors
 from training.plan_search import build_subgoal_dataset
 from training.sequence_data import PreparedData, sample_plan_batch, sample_policy_batch
+from training.subgoal_noise import add_subgoal_noise
 
 
 @dataclass
@@ -271,6 +272,15 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         )
         wall["plan_search_s"] = time.perf_counter() - t
         log.line(f"[plan search] {cfg.subgoal_method}, n={cfg.n_subgoals}: {wall['plan_search_s']:.2f} s")
+        clean_subgoals = subgoals  # the decode diagnostics below score against the true subgoals
+        if cfg.subgoal_noise_share > 0:
+            subgoals, noisy = add_subgoal_noise(
+                subgoals, cfg.subgoal_noise_share, cfg.subgoal_noise_std, stats.state_std, cfg.seed
+            )
+            diagnostics["subgoal_noise"] = {"share": cfg.subgoal_noise_share, "std": cfg.subgoal_noise_std,
+                                            "corrupted_share": float(noisy.mean())}
+            log.line(f"[plan search] noise N(0, ({cfg.subgoal_noise_std:g} state std)^2) on "
+                     f"{noisy.mean():.1%} of the subgoal labels")
 
         t = time.perf_counter()
         torch.manual_seed(cfg.seed)
@@ -294,7 +304,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         plan_stats = PlanStandardizer.fit(raw_plans) if cfg.standardize_plans else PlanStandardizer.identity(cfg.plan_dim)
         plans = plan_stats(raw_plans)
         decode = subgoal_decode_errors(
-            coder, _to_torch(sample_plan_batch(data, subgoals, norm, 4096, np.random.default_rng([cfg.seed, 3]))), cfg.seed
+            coder, _to_torch(sample_plan_batch(data, clean_subgoals, norm, 4096, np.random.default_rng([cfg.seed, 3]))), cfg.seed
         )
         diagnostics["plan"] = {"raw_z_std_mean": float(raw_plans.std(axis=0).mean()),
                                "raw_z_norm_mean": float(np.linalg.norm(raw_plans, axis=1).mean()),
