@@ -105,7 +105,7 @@ def test_killed_run_resumes_to_identical_weights(tiny_dataset, tmp_path, monkeyp
 
 def test_run_dir_refuses_a_different_config(tiny_dataset, tmp_path):
     train(smoke_cfg(tiny_dataset, tmp_path / "r"), quiet=True)
-    with pytest.raises(ValueError, match="different config"):
+    with pytest.raises(ValueError, match="another config"):
         train(smoke_cfg(tiny_dataset, tmp_path / "r", n_subgoals=3), quiet=True)
 
 

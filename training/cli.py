@@ -507,14 +507,21 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from training.config import ConfigError, RunNotFoundError
     from training.data.errors import DatasetError
     from training.ledger import DirtyTreeError
 
     try:
         return int(args.func(args) or 0)
-    except (DatasetError, DirtyTreeError) as exc:
-        # a bad file is the user's to fix: say what is wrong, no traceback
+    except (DatasetError, DirtyTreeError, ConfigError, RunNotFoundError) as exc:
+        # a bad file, flag or folder is the user's to fix: say what is wrong, no traceback
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("torch", "gymnasium", "mujoco", "h5py", "matplotlib"):
+            raise
+        print(f"error: `dtpro {args.cmd}` needs {exc.name}, which this install lacks (a serving-only "
+              "install?); install the training extra: pip install -e '.[train]'", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

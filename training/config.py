@@ -9,13 +9,35 @@ defaults < dataset file < preset < ``--config FILE`` < ``--set key=value`` flags
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
+import re
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
+
+from pydantic import TypeAdapter, ValidationError
 
 CONFIG_DIR = Path(__file__).parent / "configs"
+
+# The choice fields, as types: pydantic checks them (and every other field's type) in validate().
+Method = Literal["dtpro", "dt"]
+SubgoalMethod = Literal["rtg", "random", "fixed"]
+RtgSource = Literal["dataset", "critic", "uniform"]
+DecoderQueries = Literal["rtg", "teacher"]
+PlanTokenLayout = Literal["fused", "before_state", "separate"]
+PlanEmbedKind = Literal["mlp", "linear"]
+AttnImplName = Literal["matmul", "sdpa"]
+
+
+class ConfigError(ValueError):
+    """A config the user wrote is wrong (unknown key or preset, bad value, run dir of another run)."""
+
+
+class RunNotFoundError(FileNotFoundError):
+    """A run folder that holds no trained run."""
 
 
 # Switches added after rows were recorded: at these values they change nothing, and they are left out
@@ -28,7 +50,7 @@ class TrainConfig:
     # ---- run
     dataset: str = "maze2d-umaze-dense"  # dataset id (in data_dir) or a path to a .hdf5 / Minari folder
     data_dir: str = "datasets"  # where dataset ids are looked up (env DTPRO_DATA_DIR)
-    method: str = "dtpro"  # "dtpro" (plan token) or "dt" (the same policy with the plan token off)
+    method: Method = "dtpro"  # "dtpro" (plan token) or "dt" (the same policy with the plan token off)
     seed: int = 0  # seeds torch, numpy sampling and evaluation resets
     run_dir: str = ""  # empty: runs/<dataset>/<method>-s<seed>
     num_threads: int = 0  # torch intra-op threads; 0 = torch's default (all cores)
@@ -38,14 +60,14 @@ class TrainConfig:
     max_timestep: int = 1000  # size of the timestep embedding; timesteps are clamped below it
 
     # ---- plan search (stage 0)
-    subgoal_method: str = "rtg"  # "rtg" (Alg. 1 RTG decay), "random" or "fixed" (ablations §5.3.1)
+    subgoal_method: SubgoalMethod = "rtg"  # "rtg" (Alg. 1 RTG decay), "random" or "fixed" (ablations §5.3.1)
     n_subgoals: int = 5  # n in Alg. 1; the paper uses 5–10
     fixed_interval: int = 0  # steps between subgoals for "fixed"; 0 = spread over the rest of the episode
     subgoal_noise_share: float = 0.0  # robustness study (App. D.3): share of subgoal labels given noise
     subgoal_noise_std: float = 1.0  # that noise's std in dataset state stds (training/subgoal_noise.py)
 
     # ---- sparse rewards (SPEC §3, paper §4.4): which returns-to-go plan search runs on
-    rtg_source: str = "dataset"  # "dataset" (the data's own), "critic" (a return-predicting DT relabels
+    rtg_source: RtgSource = "dataset"  # "dataset" (the data's own), "critic" (a return-predicting DT relabels
     #                               them: delayed/sparse rewards) or "uniform" (G spread evenly; ablation)
     critic_steps: int = 2_000  # optimiser steps of the return-decomposition critic
     critic_batch_episodes: int = 16  # whole episodes per critic step
@@ -61,7 +83,7 @@ class TrainConfig:
     decoder_layers: int = 2  # plan-decoder Transformer layers (Table 5)
     decoder_heads: int = 16  # plan-decoder heads (Table 5)
     plan_dropout: float = 0.1  # dropout in encoder and decoder (Table 5)
-    decoder_queries: str = "rtg"  # "rtg": queries from R̂^{g_i} + index, z carries the whole plan;
+    decoder_queries: DecoderQueries = "rtg"  # "rtg": queries from R̂^{g_i} + index, z carries the whole plan;
     #                                "teacher": the true previous subgoal in each query (ablation)
     contrastive_weight: float = 0.1  # η in L_PC = L_Pre + η·L_Reg; 0 turns the regularizer off
     temperature: float = 0.1  # τ of the InfoNCE regularizer (paper: 0.05 / 0.1 / 0.2)
@@ -77,9 +99,9 @@ class TrainConfig:
     n_layers: int = 4  # Table 4
     n_heads: int = 4  # Table 4
     dropout: float = 0.1  # embedding/attention/residual dropout (Table 4)
-    plan_token_mode: str = "fused"  # "fused" (z added to the S token, a read there; 3 tokens/step),
+    plan_token_mode: PlanTokenLayout = "fused"  # "fused" (z added to the S token, a read there; 3 tokens/step),
     #                    "before_state" ((R̂, z, S, a), read at S) or "separate" ((R̂, S, z, a), read at z)
-    plan_embed: str = "mlp"  # how z is embedded: "mlp" (Linear-ReLU-Linear, paper D.1) or "linear"
+    plan_embed: PlanEmbedKind = "mlp"  # how z is embedded: "mlp" (Linear-ReLU-Linear, paper D.1) or "linear"
     standardize_plans: bool = True  # z -> (z - mean)/std over the dataset before the policy sees it
     plan_drop_prob: float = 0.0  # stage 2: each step's z replaced by 0 (the mean) with this probability
     stage2_steps: int = 100_000  # optimizer steps of the policy
@@ -92,7 +114,7 @@ class TrainConfig:
     # 0.64x the fp32 step time with the same loss curve (benchmarks/bench_attention.py);
     # torch.compile measured slower and is not used.
     bf16: bool = True
-    attn_impl: str = "matmul"  # "matmul" (fastest under bf16) or "sdpa" (fastest in fp32)
+    attn_impl: AttnImplName = "matmul"  # "matmul" (fastest under bf16) or "sdpa" (fastest in fp32)
 
     # ---- evaluation
     target_return: float = 0.0  # in reward units; 0 = the dataset's best episode return (SPEC §3)
@@ -106,31 +128,26 @@ class TrainConfig:
 
     # ------------------------------------------------------------------ helpers
     def validate(self) -> None:
-        choices = {
-            "method": ("dtpro", "dt"),
-            "subgoal_method": ("rtg", "random", "fixed"),
-            "plan_token_mode": ("fused", "before_state", "separate"),
-            "plan_embed": ("mlp", "linear"),
-            "decoder_queries": ("rtg", "teacher"),
-            "attn_impl": ("matmul", "sdpa"),
-            "rtg_source": ("dataset", "critic", "uniform"),
-        }
-        for key, allowed in choices.items():
-            if getattr(self, key) not in allowed:
-                raise ValueError(f"config {key}={getattr(self, key)!r}: expected one of {allowed}")
+        """Raise :class:`ConfigError` naming the first wrong field: type (pydantic, strict: no "3" for
+        an int, no true for a number), choice (the Literal fields), then the ranges below."""
+        for f in dataclasses.fields(self):
+            try:
+                _adapter(f.name).validate_python(getattr(self, f.name), strict=True)
+            except ValidationError as exc:
+                raise ConfigError(f"config {f.name}={getattr(self, f.name)!r}: {_first_error(exc)}") from None
         for key in ("n_subgoals", "plan_dim", "context_length", "stage2_steps", "batch_size", "stage1_batch_size"):
             if getattr(self, key) < 1:
-                raise ValueError(f"config {key}={getattr(self, key)}: must be >= 1")
+                raise ConfigError(f"config {key}={getattr(self, key)}: must be >= 1")
         if self.embed_dim % self.n_heads or self.decoder_embed % self.decoder_heads:
-            raise ValueError("config: embed_dim must be divisible by n_heads (and decoder_embed by decoder_heads)")
+            raise ConfigError("config: embed_dim must be divisible by n_heads (and decoder_embed by decoder_heads)")
         if not 0.0 <= self.plan_drop_prob < 1.0:
-            raise ValueError(f"config plan_drop_prob={self.plan_drop_prob}: must be in [0, 1)")
+            raise ConfigError(f"config plan_drop_prob={self.plan_drop_prob}: must be in [0, 1)")
         if not 0.0 <= self.subgoal_noise_share <= 1.0:
-            raise ValueError(f"config subgoal_noise_share={self.subgoal_noise_share}: must be in [0, 1]")
+            raise ConfigError(f"config subgoal_noise_share={self.subgoal_noise_share}: must be in [0, 1]")
         if not self.subgoal_noise_std >= 0.0:
-            raise ValueError(f"config subgoal_noise_std={self.subgoal_noise_std}: must be >= 0")
+            raise ConfigError(f"config subgoal_noise_std={self.subgoal_noise_std}: must be >= 0")
         if self.rtg_scale <= 0:
-            raise ValueError("config rtg_scale must be > 0")
+            raise ConfigError("config rtg_scale must be > 0")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -159,7 +176,7 @@ class TrainConfig:
         known = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(known))
         if unknown:
-            raise ValueError(f"unknown config keys: {unknown}")
+            raise ConfigError(f"unknown config keys: {unknown}")
         return cls(**d)
 
     @classmethod
@@ -213,20 +230,42 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _coerce(template: Any, text: str) -> Any:
-    if isinstance(template, bool):
-        if text.lower() in ("1", "true", "yes", "on"):
-            return True
-        if text.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"expected a boolean, got {text!r}")
-    if isinstance(template, int):
-        return int(float(text)) if "e" in text.lower() else int(text)
-    if isinstance(template, float):
-        return float(text)
-    if isinstance(template, dict):
-        return json.loads(text)
-    return text
+@functools.cache
+def _field_types() -> dict[str, Any]:
+    return typing.get_type_hints(TrainConfig)
+
+
+@functools.cache
+def _adapter(name: str) -> TypeAdapter:
+    return TypeAdapter(_field_types()[name])
+
+
+def _first_error(exc: ValidationError) -> str:
+    errs = exc.errors()
+    more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+    return f"{errs[0]['msg']}{more}"
+
+
+def parse_value(key: str, text: str) -> Any:
+    """A ``--set key=value`` string as the field's type (pydantic's string parsing).
+
+    Ints may be written as 1e5; ``extra`` takes JSON. Raises :class:`ConfigError`.
+    """
+    types = _field_types()
+    if key not in types:
+        raise ConfigError(f"--set {key}: unknown config key (see `dtpro train --help` or training/config.py)")
+    if types[key] is int and re.fullmatch(r"\d+(\.\d*)?e\d+", text.strip().lower()):
+        value = float(text)
+        if value != int(value):
+            raise ConfigError(f"--set {key}={text}: expected an integer")
+        text = str(int(value))
+    try:
+        if key == "extra":
+            return json.loads(text)
+        return _adapter(key).validate_strings(text)
+    except (ValidationError, json.JSONDecodeError) as exc:
+        msg = _first_error(exc) if isinstance(exc, ValidationError) else f"not JSON ({exc})"
+        raise ConfigError(f"--set {key}={text}: {msg}") from None
 
 
 def build_config(
@@ -245,18 +284,16 @@ def build_config(
     d["dataset"] = ds
     if preset:
         if preset not in PRESETS:
-            raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+            raise ConfigError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
         d.update(PRESETS[preset])
     if config_file:
         d.update(json.loads(Path(config_file).read_text()))
     d.update({k: v for k, v in kwargs.items() if v is not None})
     for item in overrides or []:
         if "=" not in item:
-            raise ValueError(f"--set expects key=value, got {item!r}")
+            raise ConfigError(f"--set expects key=value, got {item!r}")
         key, value = item.split("=", 1)
-        if key not in d:
-            raise ValueError(f"--set {key}: unknown config key")
-        d[key] = _coerce(d[key], value)
+        d[key] = parse_value(key, value)
     cfg = TrainConfig.from_dict(d)
     cfg.validate()
     return cfg

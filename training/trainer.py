@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from training.config import TrainConfig
+from training.config import ConfigError, RunNotFoundError, TrainConfig
 from training.data.dataset import OfflineDataset
 from training.data.loading import load_dataset
 from training.features import Normalizer, PlanStandardizer
@@ -229,9 +229,11 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
     if saved.is_file():
         old = TrainConfig.load(saved)
         if old.hash() != cfg.hash():
-            raise ValueError(
-                f"{run_dir} holds a run with a different config (hash {old.hash()} vs {cfg.hash()}); "
-                "use another run_dir or delete it"
+            changed = sorted(k for k, v in cfg.to_dict().items() if old.to_dict().get(k) != v and k != "extra")
+            raise ConfigError(
+                f"{run_dir} holds a run with another config (differs in: {', '.join(changed) or 'hash'}). "
+                "To resume it, repeat its flags (they are in its config.json); to train this config, "
+                "pick a new --run-dir or delete that folder"
             )
     cfg.save(saved)
     log = Logger(run_dir, quiet)
@@ -410,6 +412,9 @@ def relabel_rtg(cfg: TrainConfig, ds: OfflineDataset, data: PreparedData, run_di
 def load_run(run_dir: str | Path) -> RunArtifacts:
     """Rebuild a finished run's models and normaliser from its directory (for eval and export)."""
     run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise RunNotFoundError(f"{run_dir} is not a trained run (no config.json); train one with "
+                               f"`dtpro train --run-dir {run_dir}`")
     cfg = TrainConfig.load(run_dir / "config.json")
     ds = load_dataset(cfg.dataset, cfg.data_dir)
     stats = ds.stats()

@@ -1,0 +1,55 @@
+"""A user's mistake at the `dtpro` command line gets one clear line on stderr and exit status 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from training.cli import main
+
+
+def _err(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["train", "--preset", "smoke", "--set", "n_layer=3"], "--set n_layer: unknown config key"),
+        (["train", "--preset", "smoke", "--set", "plan_token_mode=fuse"], "'fused', 'before_state' or 'separate'"),
+        (["train", "--preset", "smoke", "--set", "n_layers=three"], "--set n_layers=three"),
+        (["train", "--preset", "smoke", "--set", "lr"], "--set expects key=value"),
+        (["train", "--preset", "gpu"], "unknown preset 'gpu'"),
+        (["eval", "no/such/run"], "no/such/run is not a trained run"),
+    ],
+)
+def test_user_errors_exit_2_with_one_line(argv, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = _err(capsys)
+    assert needle in err and err.startswith("error: ") and len(err.splitlines()) == 1
+
+
+def test_a_run_dir_of_another_config_says_how_to_resume(tiny_dataset_dir, tmp_path, capsys):
+    run = tmp_path / "run"
+    base = ["train", "--preset", "smoke", "--data-dir", str(tiny_dataset_dir), "--run-dir", str(run),
+            "--ledger", str(tmp_path / "l.jsonl"), "--set", "eval_episodes=1"]
+    assert main(base + ["--method", "dt"]) == 0
+    capsys.readouterr()
+    assert main(base + ["--method", "dt", "--set", "n_layers=2"]) == 2
+    err = _err(capsys)
+    assert "differs in: n_layers" in err and "repeat its flags" in err and "new --run-dir" in err
+
+
+def test_a_command_that_needs_torch_says_which_extra_to_install(tmp_path):
+    # a serving-only install: torch is not importable
+    code = ("import sys; sys.modules['torch'] = None; from training.cli import main; "
+            f"sys.exit(main(['eval', {str(tmp_path)!r}]))")
+    (tmp_path / "config.json").write_text("{}")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert "needs torch" in out.stderr and ".[train]" in out.stderr and "Traceback" not in out.stderr
