@@ -14,8 +14,10 @@ import contextlib
 import logging
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
 from starlette.routing import WebSocketRoute
 
 from serving.batching import MicroBatcher, batchable
@@ -50,7 +52,8 @@ def _make_store(settings: ServerSettings, metrics: Metrics) -> EpisodeStore:
         metrics.evictions.labels(reason=reason).inc()
 
     if settings.store == "memory":
-        return InProcessEpisodeStore(settings.max_episodes, settings.episode_ttl_s, on_evict=on_evict)
+        return InProcessEpisodeStore(settings.max_episodes, settings.episode_ttl_s, on_evict=on_evict,
+                                     max_per_owner=settings.max_episodes_per_key)
     if settings.store == "redis":
         from serving.redis_store import RedisEpisodeStore  # only a Redis deployment imports redis
 
@@ -58,7 +61,8 @@ def _make_store(settings: ServerSettings, metrics: Metrics) -> EpisodeStore:
             metrics.evictions.labels(reason="expired").inc(n)
 
         return RedisEpisodeStore(settings.redis_url, settings.max_episodes, settings.episode_ttl_s, prefix=settings.redis_prefix,
-                                 lock_ms=settings.redis_lock_ms, timeout_s=settings.redis_timeout_s, on_expired=on_expired)
+                                 lock_ms=settings.redis_lock_ms, timeout_s=settings.redis_timeout_s, on_expired=on_expired,
+                                 max_per_owner=settings.max_episodes_per_key)
     raise ValueError(f"unknown episode store {settings.store!r}")  # pragma: no cover - settings validates it
 
 
@@ -135,6 +139,7 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.runtime = None
+    app.openapi = lambda: _openapi(app, settings)  # type: ignore[method-assign]
     install_error_handlers(app, metrics.count_error)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, on_reject=metrics.count_error)
     app.include_router(api)
@@ -142,6 +147,37 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     # a Starlette route, not in OpenAPI (which has no WebSockets); described in DESCRIPTION, README and docs/decisions.md
     app.router.routes.append(WebSocketRoute("/v1/episodes/{episode_id}/stream", step_stream))
     return app
+
+
+def _openapi(app: FastAPI, settings: ServerSettings) -> dict[str, Any]:
+    """FastAPI's schema, made true of this deployment (issue 17).
+
+    - Security is declared only when API keys are configured: the auth dependency names both schemes
+      always (so the code path is one), but an open server requires none, and a client generated from
+      the schema must not think it needs a key.
+    - When every loaded model has the same obs_dim, the step's ``observation`` has exactly that many
+      items (minItems = maxItems); with models of different obs_dim the schema cannot say which
+      episode has which, and ``GET /v1/models`` gives each model's ``obs_dim``.
+    Cached once the models are loaded (before that, the per-model part is unknown).
+    """
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    if not settings.api_keys:
+        for path in schema.get("paths", {}).values():
+            for op in path.values():
+                if isinstance(op, dict):
+                    op.pop("security", None)
+        schema.get("components", {}).pop("securitySchemes", None)
+    rt = app.state.runtime
+    if rt is not None and rt.ready:
+        dims = {m.manifest.obs_dim for m in rt.registry.models.values()}
+        obs = schema.get("components", {}).get("schemas", {}).get("StepRequest", {}).get("properties", {}).get("observation")
+        if len(dims) == 1 and obs is not None:
+            (dim,) = dims
+            obs["minItems"] = obs["maxItems"] = dim
+        app.openapi_schema = schema
+    return schema
 
 
 def _version() -> str:

@@ -7,6 +7,7 @@ the step path would cost a thread hop per dependency per request.
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import hmac
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -67,37 +68,64 @@ _bearer = HTTPBearer(auto_error=False, description="Authorization: Bearer <key>"
 _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="X-API-Key: <key>")
 
 
-def _matches(candidate: str, keys: list[str]) -> bool:
+def _matches(candidate: str, keys: list[str]) -> str | None:
     given = candidate.encode("utf-8", "surrogateescape")
-    ok = False
+    found = None
     for key in keys:  # compare against every key (no early exit): timing says nothing about which matched
-        ok |= hmac.compare_digest(given, key.encode("utf-8", "surrogateescape"))
-    return ok
+        if hmac.compare_digest(given, key.encode("utf-8", "surrogateescape")):
+            found = key
+    return found
 
 
-def check_api_key(keys: list[str], bearer: str | None, api_key: str | None) -> None:
-    """401 unless no keys are configured or one of the two credentials is a configured key."""
+def key_id(key: str) -> str:
+    """What the store keeps as an episode's owner: a digest, so a key never sits in Redis or a log."""
+    return hashlib.sha256(key.encode("utf-8", "surrogateescape")).hexdigest()[:24]
+
+
+def check_api_key(keys: list[str], bearer: str | None, api_key: str | None) -> str | None:
+    """401 unless no keys are configured or one of the two credentials is a configured key.
+
+    Returns the :func:`key_id` of the key that matched (None on an open server): the per-key cap counts by it.
+    """
     if not keys:
-        return
+        return None
     for candidate in (bearer, api_key):
-        if candidate and _matches(candidate, keys):
-            return
+        if candidate and (key := _matches(candidate, keys)) is not None:
+            return key_id(key)
     raise ApiError(ErrorCode.unauthorized, "missing or invalid API key (send 'Authorization: Bearer <key>' or 'X-API-Key: <key>')",
                    headers={"WWW-Authenticate": "Bearer"})
 
 
-def check_api_key_headers(keys: list[str], headers: Headers) -> None:
+def check_api_key_headers(keys: list[str], headers: Headers) -> str | None:
     """:func:`require_api_key` read straight from the headers, parsed as its two security schemes parse them."""
     if not keys:
-        return
+        return None
     scheme, credentials = get_authorization_scheme_param(headers.get("authorization"))
     bearer = credentials if scheme.lower() == "bearer" and credentials else None
-    check_api_key(keys, bearer, headers.get("x-api-key"))
+    return check_api_key(keys, bearer, headers.get("x-api-key"))
 
 
 async def require_api_key(
     settings: Annotated[ServerSettings, Depends(get_settings)],
     bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)],
     api_key: Annotated[str | None, Security(_api_key)],
-) -> None:
-    check_api_key(settings.api_keys, bearer.credentials if bearer else None, api_key)
+) -> str | None:
+    """The router-wide auth dependency; its value (the caller's key id, cached per request) owns created episodes."""
+    return check_api_key(settings.api_keys, bearer.credentials if bearer else None, api_key)
+
+
+async def require_json(request: Request) -> None:
+    """422 unless the request says its body is JSON (issue 17).
+
+    Why on create, whose body may be empty: a browser sends a cross-origin ``text/plain`` (or form)
+    POST without a CORS preflight, so any web page could fill the episode cap from its visitors'
+    browsers. ``application/json`` forces a preflight, which this server (no CORS) never grants.
+    The same 422 ``validation_error`` as the step route's, naming the content type.
+    """
+    from serving.step_route import is_json_media_type  # no cycle at import time
+
+    ctype = request.headers.get("content-type")
+    if not is_json_media_type(ctype):
+        shown = "none" if not ctype else repr(ctype[:100])
+        raise ApiError(ErrorCode.validation_error,
+                       f"the body must be JSON sent with content-type application/json, even when empty (content-type: {shown})")

@@ -4,7 +4,8 @@ A step, under the episode's lock:
 
 1. idempotency: the index of the last answered step with the same body returns the stored response;
    with a different body it is a ``step_conflict``; any index but the next is ``step_out_of_order``;
-2. validation against the model: obs_dim finite float32 values, a finite reward;
+2. validation against the model: obs_dim finite values within the model's bounds, a finite reward that
+   keeps R̂ within them (serving/bounds.py);
 3. R̂_t = R̂_{t−1} − reward_scale·r_{t−1} (step 0 starts at the target return and ignores its reward);
 4. in the thread pool: z_t = plan(norm(S_t), R̂_t/rtg_scale), the window with the new step, the
    policy, the clip — exactly :func:`training.rollout.run_episodes` at batch 1;
@@ -27,6 +28,7 @@ from concurrent.futures import Executor
 import numpy as np
 
 from serving.batching import BatcherOverloaded, MicroBatcher
+from serving.bounds import MAX_ABS_INPUT, RTG_SCALED_MAX
 from serving.episode_store import Clock, EpisodeNotFound, EpisodeState, EpisodeStore, StoreFull
 from serving.errors import ApiError, ErrorCode
 from serving.metrics import Metrics
@@ -61,6 +63,9 @@ def _check_observation(model: LoadedModel, values: list[float]) -> np.ndarray:
     bad = np.flatnonzero(~np.isfinite(obs64))
     if bad.size:
         raise ApiError(ErrorCode.invalid_observation, f"observation[{int(bad[0])}] is {float(obs64[bad[0]])!r}; every value must be finite")
+    problem = model.bounds.observation_problem(obs64)
+    if problem is not None:
+        raise ApiError(ErrorCode.invalid_observation, f"{problem}; model {model.name!r}")
     with np.errstate(over="ignore"):
         obs32 = obs64.astype(np.float32)
         state = model.bundle.normalize_states(obs32)
@@ -86,20 +91,28 @@ class EpisodeService:
         self.batchers = dict(batchers or {})
 
     # ------------------------------------------------------------------------------- lifecycle
-    async def create(self, req: CreateEpisodeRequest) -> EpisodeCreated:
+    async def create(self, req: CreateEpisodeRequest, owner: str | None = None) -> EpisodeCreated:
+        """A new episode; ``owner`` (an API key's id) is counted against the per-key cap of the store."""
         model = self.registry.get(req.model)
         m = model.manifest
         target = float(m.default_target_return if req.target_return is None else req.target_return)
-        if not np.isfinite(model.bundle.scale_rtg(target)):
-            raise ApiError(ErrorCode.validation_error, f"target_return {target!r} is outside the float32 range the model computes in")
+        if not model.bounds.rtg_ok(target):
+            raise ApiError(ErrorCode.validation_error, f"target_return {target!r} is outside ±{model.bounds.max_abs_rtg:g}, the range "
+                           f"model {model.name!r} accepts ({RTG_SCALED_MAX:g} × its rtg_scale {m.rtg_scale:g}; serving/bounds.py)")
         now = self.clock()
         state = EpisodeState(
             episode_id=secrets.token_urlsafe(16), model=model.name, target_return=target, rtg=target,
-            ring=model.new_ring(), created_at=now, last_seen=now,
+            ring=model.new_ring(), created_at=now, last_seen=now, extra={"owner": owner} if owner is not None else {},
         )
         try:
             await self.store.create(state)
         except StoreFull as exc:
+            if exc.per_owner:
+                raise ApiError(
+                    ErrorCode.episode_quota_exceeded,
+                    f"this API key holds its maximum of {exc.limit} live episodes; end finished episodes with DELETE, or retry later",
+                    headers={"Retry-After": str(exc.retry_after_s)},
+                ) from exc
             raise ApiError(
                 ErrorCode.capacity_exhausted,
                 f"the server holds its maximum of {exc.limit} live episodes; end finished episodes with DELETE, or retry later",
@@ -172,13 +185,17 @@ class EpisodeService:
         state_norm = _check_observation(model, req.observation)
         if not math.isfinite(req.reward):
             raise ApiError(ErrorCode.invalid_reward, f"reward is {req.reward!r}; it must be finite")
+        if abs(req.reward) > MAX_ABS_INPUT:  # the schema's bound, at every step (step 0's reward is ignored, not unchecked)
+            raise ApiError(ErrorCode.invalid_reward, f"reward {req.reward!r} is outside ±{MAX_ABS_INPUT:g}")
         # step 0 carries no reward (nothing has been done yet); later ones the previous action's
         reward = float(req.reward) if req.step > 0 else 0.0
         rtg = st.rtg - reward * model.manifest.reward_scale if req.step > 0 else st.rtg
-        with np.errstate(over="ignore"):
-            rtg_scaled = np.float32(model.bundle.scale_rtg(rtg))
-        if not (math.isfinite(rtg) and np.isfinite(rtg_scaled)):
-            raise ApiError(ErrorCode.invalid_reward, f"reward {req.reward!r} takes the returns-to-go outside the float32 range the model computes in")
+        if not model.bounds.rtg_ok(rtg):
+            # refused before anything changes: one absurd reward must not leave R̂ there for the rest of the episode
+            raise ApiError(ErrorCode.invalid_reward, f"reward {req.reward!r} would take returns_to_go from {st.rtg:g} to {rtg:g}, outside "
+                           f"±{model.bounds.max_abs_rtg:g}, the range model {model.name!r} accepts ({RTG_SCALED_MAX:g} × its rtg_scale "
+                           f"{model.manifest.rtg_scale:g}; serving/bounds.py); nothing was changed")
+        rtg_scaled = np.float32(model.bundle.scale_rtg(rtg))
         t = model.clamp_timestep(req.step)
 
         t_model = time.perf_counter()

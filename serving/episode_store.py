@@ -35,11 +35,20 @@ class EpisodeNotFound(KeyError):
 
 
 class StoreFull(RuntimeError):
-    """The cap on live episodes is reached; ``retry_after_s`` is when a slot may free up."""
+    """The cap on live episodes is reached; ``retry_after_s`` is when a slot may free up.
 
-    def __init__(self, limit: int, retry_after_s: int) -> None:
-        super().__init__(f"{limit} live episodes (the cap)")
-        self.limit, self.retry_after_s = limit, retry_after_s
+    ``per_owner``: the cap reached is the one on a single API key's live episodes, not the server's.
+    """
+
+    def __init__(self, limit: int, retry_after_s: int, per_owner: bool = False) -> None:
+        super().__init__(f"{limit} live episodes (the {'per-key ' if per_owner else ''}cap)")
+        self.limit, self.retry_after_s, self.per_owner = limit, retry_after_s, per_owner
+
+
+def owner_of(state: EpisodeState) -> str | None:
+    """Who created the episode (an API key's id, never the key), kept in ``extra``: no format change."""
+    owner = state.extra.get("owner")
+    return owner if isinstance(owner, str) else None
 
 
 # ------------------------------------------------------------------------------ the context window
@@ -171,7 +180,8 @@ class EpisodeStore(ABC):
 
     @abstractmethod
     async def create(self, state: EpisodeState) -> None:
-        """Add a new episode; :class:`StoreFull` if the live-episode cap is reached."""
+        """Add a new episode; :class:`StoreFull` if the live-episode cap is reached, or the per-owner cap
+        (``max_per_owner`` > 0) for the owner in ``state.extra["owner"]`` (:func:`owner_of`)."""
 
     @abstractmethod
     def acquire(self, episode_id: str) -> AbstractAsyncContextManager[EpisodeState]:
@@ -226,9 +236,10 @@ class InProcessEpisodeStore(EpisodeStore):
         ttl_s: float,
         clock: Clock = time.time,
         on_evict: Callable[[EpisodeState, str], None] | None = None,
+        max_per_owner: int = 0,
     ) -> None:
         self.max_episodes, self.ttl_s, self.clock = max_episodes, ttl_s, clock
-        self.on_evict = on_evict
+        self.on_evict, self.max_per_owner = on_evict, max_per_owner
         self._entries: dict[str, _Entry] = {}
 
     def _expired(self, st: EpisodeState, now: float) -> bool:
@@ -255,6 +266,15 @@ class InProcessEpisodeStore(EpisodeStore):
             now = self.clock()
             soonest = min(e.state.last_seen + self.ttl_s - now for e in self._entries.values())
             raise StoreFull(self.max_episodes, max(1, math.ceil(soonest)))
+        owner = owner_of(state)
+        if owner is not None and self.max_per_owner > 0:
+            # a scan, not an index: creating is rare next to stepping, and the cap bounds the dict
+            await self.sweep()
+            mine = [e for e in self._entries.values() if owner_of(e.state) == owner]
+            if len(mine) >= self.max_per_owner:
+                now = self.clock()
+                soonest = min(e.state.last_seen + self.ttl_s - now for e in mine)
+                raise StoreFull(self.max_per_owner, max(1, math.ceil(soonest)), per_owner=True)
         if state.episode_id in self._entries:  # 128 random bits: only a caller bug gets here
             raise ValueError(f"episode {state.episode_id} exists")
         self._entries[state.episode_id] = _Entry(state)

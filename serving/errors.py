@@ -7,6 +7,7 @@ it in the ``errors`` metric by code, and never lets an exception escape as a bar
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Callable
 from enum import Enum
@@ -16,6 +17,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 log = logging.getLogger("dtpro.serving")
 
@@ -32,6 +34,9 @@ class ErrorCode(str, Enum):
     step_conflict = "step_conflict"  # 409: retry of the last step with a different body
     payload_too_large = "payload_too_large"  # 413
     unsupported_media_type = "unsupported_media_type"  # 415
+    bad_request = "bad_request"  # 400: the HTTP server could not parse the request (bad Content-Length, unknown method, …)
+    headers_too_large = "headers_too_large"  # 431: request line + headers over --max-header-bytes, or over --max-headers of them
+    episode_quota_exceeded = "episode_quota_exceeded"  # 429 + Retry-After: this API key holds its maximum of live episodes
     invalid_observation = "invalid_observation"  # 422: NaN/inf, wrong length, outside float32
     invalid_reward = "invalid_reward"  # 422: NaN/inf reward, or one that overflows the RTG
     validation_error = "validation_error"  # 422: schema (missing/extra fields, wrong types, bad JSON)
@@ -51,6 +56,9 @@ STATUS: dict[ErrorCode, int] = {
     ErrorCode.step_conflict: 409,
     ErrorCode.payload_too_large: 413,
     ErrorCode.unsupported_media_type: 415,
+    ErrorCode.bad_request: 400,
+    ErrorCode.headers_too_large: 431,
+    ErrorCode.episode_quota_exceeded: 429,
     ErrorCode.invalid_observation: 422,
     ErrorCode.invalid_reward: 422,
     ErrorCode.validation_error: 422,
@@ -76,8 +84,10 @@ class ApiError(Exception):
 class StoreUnavailable(RuntimeError):
     """The episode store cannot serve this request now (Redis down, timing out, or a lock lease lost).
 
-    Raised by a store, answered as 503 ``store_unavailable`` with Retry-After: nothing was changed,
-    so the client may resend (a step is idempotent). Here, not in the store, so that this module's
+    Raised by a store, answered as 503 ``store_unavailable`` with Retry-After. Its message says what
+    the client should assume: "nothing was changed" only where that is known; a write whose reply was
+    lost "may have been applied", and the client resends the same body (a step is idempotent, so the
+    resend of an applied step gets the same action). Here, not in the store, so that this module's
     handlers know it without importing redis.
     """
 
@@ -97,13 +107,45 @@ def describe_validation(exc: RequestValidationError) -> str:
             parts.append(f"request body is not valid JSON ({e.get('ctx', {}).get('error', 'decode error')})")
             continue
         loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "body"
-        parts.append(f"{loc}: {e.get('msg', 'invalid')}")
+        parts.append(f"{loc}: {e.get('msg', 'invalid')}{_got(e)}")
     more = len(exc.errors()) - len(parts)
     return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
 
 
+# JSON names of what a strict field refused (issue 17: "24", false, 30.0 for the step are not coerced)
+_JSON_TYPES = {str: "a string", bool: "a boolean", int: "an integer", float: "a number with a fraction or exponent",
+               list: "an array", dict: "an object", type(None): "null"}
+
+
+def _got(e: Any) -> str:
+    """For a type error, what the client sent instead, e.g. `` (got a string: '24')``."""
+    if not str(e.get("type", "")).endswith(("_type", "_parsing", "from_float")) or "input" not in e:
+        return ""
+    value = e["input"]
+    kind = _JSON_TYPES.get(type(value))
+    if kind is None or isinstance(value, list | dict):
+        return f" (got {kind})" if kind else ""
+    shown = json.dumps(value)  # as the client wrote it: false, not False
+    return f" (got {kind}: {shown[:40] + '…' if len(shown) > 40 else shown})"
+
+
 _HTTP_CODES = {401: ErrorCode.unauthorized, 404: ErrorCode.not_found, 405: ErrorCode.method_not_allowed,
                413: ErrorCode.payload_too_large, 415: ErrorCode.unsupported_media_type, 422: ErrorCode.validation_error}
+
+
+def _allowed_methods(request: Request) -> str:
+    """Every method some route of this path answers.
+
+    Starlette's 405 names only the methods of the *first* route whose path matched, and GET and
+    DELETE of ``/v1/episodes/{id}`` are two routes: its ``Allow`` said ``GET`` alone (issue 17).
+    """
+    # each method asked of the router's own matching (FastAPI nests included routers; no internals used)
+    methods = [m for m in _METHODS
+               if any(route.matches({**request.scope, "method": m})[0] is Match.FULL for route in request.app.router.routes)]
+    return ", ".join(methods)
+
+
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 
 def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> None:
@@ -128,7 +170,7 @@ def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> 
         return respond(ErrorCode.validation_error, describe_validation(exc))
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         # routing errors (unknown path, wrong method) and FastAPI's own 400s on unreadable bodies
         code = _HTTP_CODES.get(exc.status_code)
         if code is None:
@@ -138,6 +180,8 @@ def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> 
             status = STATUS[code]
         count_error(code.value)
         headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            headers["Allow"] = _allowed_methods(request)
         return JSONResponse(error_body(code, str(exc.detail)), status_code=status, headers=headers)
 
     @app.exception_handler(Exception)

@@ -9,11 +9,12 @@ pool and the event loop stays free.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from serving.bounds import ModelBounds
 from serving.bundle import MANIFEST, Bundle, BundleError, load_bundle
 from serving.episode_store import ContextRing
 from serving.errors import ApiError, ErrorCode
@@ -37,6 +38,10 @@ class LoadedModel:
     bundle: Bundle
     action_low: np.ndarray  # float32, as the env's action space holds them
     action_high: np.ndarray
+    bounds: ModelBounds = field(init=False)  # what a step or create may send (serving/bounds.py)
+
+    def __post_init__(self) -> None:
+        self.bounds = ModelBounds.of(self.bundle.manifest)
 
     @classmethod
     def load(cls, folder: Path, intra_op_threads: int = 1) -> LoadedModel:
@@ -93,6 +98,8 @@ class LoadedModel:
             max_episode_steps=m.max_episode_steps, max_timestep=m.max_timestep,
             default_target_return=m.default_target_return, reward_scale=m.reward_scale, rtg_scale=m.rtg_scale,
             action_low=list(m.action_low), action_high=list(m.action_high),
+            observation_low=self.bounds.obs_low.tolist(), observation_high=self.bounds.obs_high.tolist(),
+            max_abs_returns_to_go=self.bounds.max_abs_rtg,
             ref_min_score=_float_or_none(ev.get("ref_min_score")), ref_max_score=_float_or_none(ev.get("ref_max_score")),
             normalized_score_mean=_float_or_none(ev.get("normalized_score_mean")), is_default=is_default,
         )

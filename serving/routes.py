@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request, Response
 
-from serving.dependencies import Runtime, get_metrics, get_runtime, get_service, require_api_key
+from serving.dependencies import Runtime, get_metrics, get_runtime, get_service, require_api_key, require_json
 from serving.episode_service import EpisodeService
 from serving.errors import StoreUnavailable
 from serving.metrics import CONTENT_TYPE, Metrics
@@ -37,10 +37,20 @@ probes = APIRouter()
 Service = Annotated[EpisodeService, Depends(get_service)]
 
 
-@api.post("/episodes", response_model=EpisodeCreated, status_code=201, responses=_errors(404), tags=["episodes"],
-          summary="Start an episode (503 + Retry-After when the live-episode cap is reached)")
-async def create_episode(service: Service, body: CreateEpisodeRequest | None = None) -> EpisodeCreated:
-    return await service.create(body or CreateEpisodeRequest())
+# schema-driven clients (schemathesis, generators) follow this link from a created episode to its steps
+_CREATED_LINKS = {"links": {
+    "StepEpisode": {"operationId": "step_episode", "parameters": {"episode_id": "$response.body#/episode_id"}},
+    "GetEpisode": {"operationId": "get_episode", "parameters": {"episode_id": "$response.body#/episode_id"}},
+    "EndEpisode": {"operationId": "end_episode", "parameters": {"episode_id": "$response.body#/episode_id"}},
+}}
+
+
+@api.post("/episodes", response_model=EpisodeCreated, status_code=201, responses={**_errors(404, 429), 201: _CREATED_LINKS},
+          tags=["episodes"], operation_id="create_episode", dependencies=[Depends(require_json)],
+          summary="Start an episode (503 + Retry-After when the live-episode cap is reached, 429 when the key's cap is)")
+async def create_episode(service: Service, owner: Annotated[str | None, Depends(require_api_key)],
+                         body: CreateEpisodeRequest | None = None) -> EpisodeCreated:
+    return await service.create(body or CreateEpisodeRequest(), owner=owner)
 
 
 async def step_episode(episode_id: str, body: StepRequest, service: Service) -> StepResponse:
@@ -48,18 +58,18 @@ async def step_episode(episode_id: str, body: StepRequest, service: Service) -> 
     return await service.step(episode_id, body)  # pragma: no cover - StepRoute does not call it
 
 
-api.add_api_route("/episodes/{episode_id}/step", step_episode, methods=["POST"], route_class_override=StepRoute,
+api.add_api_route("/episodes/{episode_id}/step", step_episode, methods=["POST"], route_class_override=StepRoute, operation_id="step_episode",
                   response_model=StepResponse, responses=_errors(404, 409), tags=["episodes"],
                   summary="Send observation S_t (and the reward for a_{t-1}); get action a_t")
 
 
-@api.get("/episodes/{episode_id}", response_model=EpisodeStatus, responses=_errors(404), tags=["episodes"],
+@api.get("/episodes/{episode_id}", response_model=EpisodeStatus, responses=_errors(404), tags=["episodes"], operation_id="get_episode",
          summary="An episode's progress (does not refresh its idle timer)")
 async def get_episode(episode_id: str, service: Service) -> EpisodeStatus:
     return await service.status(episode_id)
 
 
-@api.delete("/episodes/{episode_id}", response_model=EpisodeSummary, responses=_errors(404), tags=["episodes"],
+@api.delete("/episodes/{episode_id}", response_model=EpisodeSummary, responses=_errors(404), tags=["episodes"], operation_id="end_episode",
             summary="End an episode and get its summary")
 async def end_episode(episode_id: str, service: Service) -> EpisodeSummary:
     return await service.end(episode_id)

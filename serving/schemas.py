@@ -1,19 +1,41 @@
 """Request and response bodies of the HTTP API (SPEC §5), pydantic v2, unknown fields refused.
 
-Shared by the server (validation + OpenAPI) and the Python client (typed results). Numbers in a step
-request may be NaN/inf here on purpose: the service checks them against the model and answers the
-specific ``invalid_observation`` / ``invalid_reward`` codes rather than a generic schema error.
+Shared by the server (validation + OpenAPI) and the Python client (typed results).
+
+Request bodies are *strict* (:class:`_StrictRequest`): a float field takes a JSON number (an integer
+literal is a number too) and nothing else, an integer field a JSON integer literal; ``"24"``,
+``false`` or ``30.0`` for the step, ``"0.5"`` or ``true`` in an observation are 422s, never coerced
+(issue 17). Numbers may still be NaN/inf or huge here on purpose: the service checks them against
+the model (:mod:`serving.bounds`) and answers the specific ``invalid_observation`` /
+``invalid_reward`` codes, naming the value and the bound, rather than a generic schema error. The
+static part of those bounds is declared in the JSON schema (``minimum``/``maximum``), so that a
+schema-driven client generates values the server accepts.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+
+from serving.bounds import MAX_ABS_INPUT, MAX_OBS_LEN
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+class _StrictRequest(BaseModel):
+    # strict: no str -> number, bool -> int or 30.0 -> 30 coercion in what clients send
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+def _bounded(description: str) -> dict:
+    """Schema-only bounds (enforced by the service, which names the value that broke them)."""
+    return {"description": description, "json_schema_extra": {"minimum": -MAX_ABS_INPUT, "maximum": MAX_ABS_INPUT}}
+
+
+ObservationValue = Annotated[float, Field(**_bounded("one observation value: a finite JSON number"))]
 
 
 # ----------------------------------------------------------------------------------------- errors
@@ -27,10 +49,11 @@ class ErrorResponse(_Strict):
 
 
 # --------------------------------------------------------------------------------------- episodes
-class CreateEpisodeRequest(_Strict):
+class CreateEpisodeRequest(_StrictRequest):
     model: str | None = Field(None, max_length=256, description="model name (GET /v1/models); default model if omitted")
-    target_return: float | None = Field(
-        None, allow_inf_nan=False, description="target return in reward units; the model's default_target_return if omitted"
+    target_return: Annotated[float, Field(allow_inf_nan=False, **_bounded("a finite JSON number"))] | None = Field(
+        None, description="target return in reward units; the model's default_target_return if omitted. "
+                          "Per model also |target_return| <= max_abs_returns_to_go of GET /v1/models",
     )
 
 
@@ -46,9 +69,15 @@ class EpisodeCreated(_Strict):
     ttl_s: float = Field(description="the episode expires after this many idle seconds")
 
 
-class StepRequest(_Strict):
-    observation: list[float] = Field(max_length=4096, description="the environment's observation S_t, obs_dim floats")
-    reward: float = Field(0.0, description="reward received for the previous step's action (ignored at step 0)")
+class StepRequest(_StrictRequest):
+    observation: list[ObservationValue] = Field(
+        # minItems in the schema only: an empty list is answered by the service as the wrong length for the model
+        max_length=MAX_OBS_LEN, json_schema_extra={"minItems": 1},
+        description="the environment's observation S_t: exactly obs_dim numbers of the episode's model (GET /v1/models), "
+                    "each within that model's observation_low/observation_high",
+    )
+    reward: float = Field(0.0, **_bounded("reward received for the previous step's action (ignored at step 0); "
+                                          "the returns-to-go it leaves must stay within the model's max_abs_returns_to_go"))
     step: int = Field(ge=0, description="0 for the first observation, then 1, 2, … (retry: resend the same index and body)")
 
 
@@ -86,7 +115,7 @@ class ModelInfo(_Strict):
     method: Literal["dtpro", "dt"]
     env_id: str
     dataset_id: str
-    obs_dim: int
+    obs_dim: int = Field(description="length of the observation of every step of this model's episodes")
     act_dim: int
     plan_dim: int
     context_length: int
@@ -97,6 +126,10 @@ class ModelInfo(_Strict):
     rtg_scale: float
     action_low: list[float]
     action_high: list[float]
+    observation_low: list[float] = Field(description="smallest accepted value of each observation entry (a 422 below it)")
+    observation_high: list[float] = Field(description="largest accepted value of each observation entry (a 422 above it)")
+    max_abs_returns_to_go: float = Field(
+        description="bound on |target_return| at create and on |returns_to_go| after each step's reward (a 422 past it)")
     ref_min_score: float | None = Field(None, description="normalized-score reference minimum (from the bundle's evaluation)")
     ref_max_score: float | None = None
     normalized_score_mean: float | None = Field(None, description="the bundle's measured evaluation score, if recorded")

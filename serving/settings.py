@@ -46,6 +46,13 @@ class ServerSettings(BaseSettings):
         1024, ge=1, description="with batching: steps waiting for the model beyond which a step is answered 503 + Retry-After"
     )
     max_body_bytes: int = Field(65_536, ge=256, description="request bodies larger than this are refused with 413 before parsing")
+    max_header_bytes: int = Field(
+        16_384, ge=1024, description="request line + headers larger than this are refused with 431 (docs/deployment.md, 'Header limits')"
+    )
+    max_headers: int = Field(100, ge=8, description="requests with more header fields than this are refused with 431")
+    max_episodes_per_key: int = Field(
+        0, ge=0, description="with api_keys: cap on the live episodes one key may hold (429 + Retry-After beyond it); 0: no per-key cap"
+    )
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="comma-separated API keys; when set, /v1/* needs 'Authorization: Bearer <key>' or 'X-API-Key: <key>'",

@@ -1,0 +1,73 @@
+"""What magnitudes a client may send: static bounds (in the OpenAPI schema) and per-model ones.
+
+Why bounds at all (issue 17): a finite but absurd number is not an error of float arithmetic, it is
+an error of the client. A reward of 1e38 used to be accepted and left ``returns_to_go`` at −1e38
+for the rest of the episode; an observation value of 1e30 went into the network. Both are now
+refused with a 422 that names the value and the bound, and the episode is left as it was.
+
+The bounds, and why these numbers (docs/deployment.md, "Input bounds", has the table):
+
+- **Static, every model** (:data:`MAX_ABS_INPUT`): every observation value, reward and target
+  return is finite with ``|x| <= 1e9``. The models compute in float32 (largest finite value
+  3.4e38). The first layers sum obs_dim products of inputs and O(1) weights, LayerNorm squares those
+  sums: at 1e9 per input the squares stay near 1e25 even for the 4096-value observations the schema
+  allows, far from overflow. 1e9 is also past any reward or return of the environments these bundles
+  are trained on by eight orders of magnitude. It is in the schema as ``minimum``/``maximum``.
+- **Per model, observations**: the network sees ``(x − state_mean) / state_std``. An entry further
+  than :data:`STATE_Z_MAX` = 1e4 of the dataset's standard deviations from its mean is nothing the
+  environment produces. The half-width never drops below :data:`OBS_MIN_HALF_WIDTH` = 1e3 (raw units):
+  a feature constant in the data has std 1e-6 (the training floor), and 1e4 of those would refuse an
+  environment that moves it by 0.01. The range is listed per model in ``GET /v1/models``
+  (``observation_low`` / ``observation_high``).
+- **Per model, returns-to-go**: the network sees ``R̂ / rtg_scale``, O(1) in the data (a maze return
+  of 100 at rtg_scale 100). ``|R̂| <= RTG_SCALED_MAX · rtg_scale`` (1e4 scaled units, ±1e6 reward
+  units for the maze bundles), for the target return at create and for the R̂ each step's reward
+  leaves (``max_abs_returns_to_go`` in ``GET /v1/models``). One reward can therefore no longer
+  poison an episode: the step that would take R̂ past the bound is refused and changes nothing.
+
+None of these bounds changes an action for an observation the environment can produce: they sit
+thousands of standard deviations outside the data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from serving.manifest import Manifest
+
+MAX_ABS_INPUT = 1e9  # any observation value, reward, target return (schema minimum/maximum)
+MAX_OBS_LEN = 4096  # observation entries the schema allows (the per-model length is obs_dim)
+STATE_Z_MAX = 1e4  # observation entries: at most this many dataset standard deviations from the mean
+OBS_MIN_HALF_WIDTH = 1e3  # ... but never a narrower accepted range than mean ± this (raw units)
+RTG_SCALED_MAX = 1e4  # |returns-to-go / rtg_scale| the policy may be conditioned on
+
+
+@dataclass(frozen=True)
+class ModelBounds:
+    """The accepted ranges of one model's inputs (float64, as the values arrive in JSON)."""
+
+    obs_low: np.ndarray
+    obs_high: np.ndarray
+    max_abs_rtg: float
+
+    @classmethod
+    def of(cls, m: Manifest) -> ModelBounds:
+        mean = np.asarray(m.state_mean, np.float64)
+        half = np.maximum(STATE_Z_MAX * np.asarray(m.state_std, np.float64), OBS_MIN_HALF_WIDTH)
+        low = np.maximum(mean - half, -MAX_ABS_INPUT)
+        high = np.minimum(mean + half, MAX_ABS_INPUT)
+        return cls(low, high, float(min(RTG_SCALED_MAX * m.rtg_scale, MAX_ABS_INPUT)))
+
+    def observation_problem(self, obs: np.ndarray) -> str | None:
+        """None, or what is wrong with the first out-of-range entry (``obs`` finite, float64)."""
+        bad = np.flatnonzero((obs < self.obs_low) | (obs > self.obs_high))
+        if not bad.size:
+            return None
+        i = int(bad[0])
+        return (f"observation[{i}] = {float(obs[i])!r} is outside [{float(self.obs_low[i]):.6g}, {float(self.obs_high[i]):.6g}], "
+                f"the range this model accepts (dataset mean ± {STATE_Z_MAX:g} standard deviations; GET /v1/models lists it)")
+
+    def rtg_ok(self, rtg: float) -> bool:
+        return abs(rtg) <= self.max_abs_rtg
