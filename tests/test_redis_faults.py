@@ -1,0 +1,229 @@
+"""Issue 17, the Redis faults, each against a real ``redis-server`` of the test's own (never the one on 6379).
+
+5. Redis paused (SIGSTOP) while steps are in flight, then resumed: the lock acquisitions the server
+   gave up on still run inside Redis when it comes back; none may lock an episode out afterwards.
+6. A save that Redis applied but whose reply was lost: the 503 says the step may have been applied,
+   and the resend of the same body gets the same action without applying it twice. The reply is
+   lost by a TCP relay between the server and Redis that passes everything until the save script's
+   call, then drops what Redis answers on that connection: the server and Redis are the real ones.
+7. Create, ``/readyz`` and ``/metrics`` on a paused Redis answer within the configured timeout once,
+   not once per retry.
+10. The per-key cap on live episodes with the Redis store.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import signal
+import socket
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from test_replicas import OwnRedis
+
+redis = pytest.importorskip("redis", reason="redis-py is not installed (the serve extra)")
+from serving.redis_store import _SAVE, RedisEpisodeStore  # noqa: E402  (needs redis-py)
+
+OBS = [0.5, -0.25, 0.0, 0.1]
+
+
+def _body(t: int) -> dict:
+    return {"observation": [0.5, -0.25 + 0.01 * t, 0.0, 0.1], "reward": 0.25 if t else 0.0, "step": t}
+
+
+@pytest.fixture
+def own_redis():
+    r = OwnRedis().start()
+    yield r
+    if r.proc is not None and r.proc.poll() is None:
+        r.signal(signal.SIGCONT)
+        r.signal(signal.SIGKILL)
+
+
+def _timed_post(url: str, body: dict) -> tuple[float, httpx.Response]:
+    t0 = time.monotonic()
+    r = httpx.post(url, json=body, timeout=60)
+    return time.monotonic() - t0, r
+
+
+# ------------------------------------------------------------------------------ 5. stall and resume
+def test_after_a_redis_pause_no_episode_is_locked_out_by_a_gone_request(live_server_factory, smoke_bundle_dir: Path, own_redis):
+    lock_ms = 10_000  # a lock-out would show as a ~10 s wait; the steps after resume must not wait for it
+    srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_lock_ms=lock_ms,
+                              redis_timeout_s=0.5, worker_threads=2)
+    n = 4
+    eids = [httpx.post(f"{srv.url}/v1/episodes", json={}).json()["episode_id"] for _ in range(n)]
+    with ThreadPoolExecutor(n) as pool:
+        # all at once, so that the server's Redis pool holds several connections: each stalled
+        # acquire is then already written to Redis when it stops, and runs there when it resumes
+        for _ in range(3):
+            first = list(pool.map(lambda e: _timed_post(f"{srv.url}/v1/episodes/{e}/step", _body(0)), eids))
+            assert all(r.status_code == 200 for _, r in first), [r.text for _, r in first]
+        own_redis.signal(signal.SIGSTOP)
+        try:
+            stalled = list(pool.map(lambda e: _timed_post(f"{srv.url}/v1/episodes/{e}/step", _body(1)), eids))
+            for _, r in stalled:
+                assert r.status_code == 503 and r.json()["error"]["code"] == "store_unavailable", r.text
+            time.sleep(2.0)
+        finally:
+            own_redis.signal(signal.SIGCONT)
+        after = list(pool.map(lambda e: _timed_post(f"{srv.url}/v1/episodes/{e}/step", _body(1)), eids))
+    for elapsed, r in after:
+        assert r.status_code == 200, r.text
+        assert elapsed < lock_ms / 1000 / 3, f"a step after resume waited {elapsed:.1f} s (an abandoned lock held it)"
+    with redis.Redis.from_url(own_redis.url) as rc:  # and no lock is left held by a request that no longer exists
+        assert list(rc.scan_iter(match="dtpro:lock:*")) == []
+    for eid in eids:
+        assert httpx.get(f"{srv.url}/v1/episodes/{eid}").json()["steps"] == 2
+
+
+# ------------------------------------------------------------------------------ 6. write landed, reply lost
+class ReplyDroppingRelay:
+    """A TCP relay to Redis; once armed, the connection that sends the save script's call gets no more replies."""
+
+    def __init__(self, upstream_port: int) -> None:
+        self.upstream_port = upstream_port
+        self.trigger = hashlib.sha1(_SAVE.encode()).hexdigest().encode()  # EVALSHA carries the script's sha1
+        self.armed = threading.Event()
+        self.fired = threading.Event()
+        self._srv = socket.create_server(("127.0.0.1", 0))
+        self.port = self._srv.getsockname()[1]
+        self._stop = False
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while not self._stop:
+            try:
+                client, _ = self._srv.accept()
+            except OSError:
+                return
+            try:
+                upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            except OSError:  # Redis is gone (end of the test): the server's reconnects find nothing
+                client.close()
+                continue
+            state = {"drop": False}
+            threading.Thread(target=self._pump_up, args=(client, upstream, state), daemon=True).start()
+            threading.Thread(target=self._pump_down, args=(upstream, client, state), daemon=True).start()
+
+    def _pump_up(self, src: socket.socket, dst: socket.socket, state: dict) -> None:
+        tail = b""
+        try:
+            while data := src.recv(65536):
+                if self.armed.is_set() and self.trigger in tail + data:
+                    state["drop"] = True  # Redis runs this save; its answer (and all after it) never arrives
+                    self.armed.clear()
+                    self.fired.set()
+                tail = data[-64:]
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                s.close()
+
+    def _pump_down(self, src: socket.socket, dst: socket.socket, state: dict) -> None:
+        try:
+            while data := src.recv(65536):
+                if not state["drop"]:
+                    dst.sendall(data)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        self._stop = True
+        self._srv.close()
+
+
+def test_a_503_after_the_write_landed_says_so_and_the_resend_is_answered_once(live_server_factory, smoke_bundle_dir: Path,
+                                                                               own_redis):
+    relay = ReplyDroppingRelay(own_redis.port)
+    try:
+        srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=f"redis://127.0.0.1:{relay.port}/0",
+                                  redis_timeout_s=0.5)
+        with httpx.Client(base_url=srv.url, timeout=30) as h:
+            faulty, clean = (h.post("/v1/episodes", json={}).json()["episode_id"] for _ in range(2))
+            expected = [h.post(f"/v1/episodes/{clean}/step", json=_body(t)).json() for t in range(3)]
+            for t in range(2):
+                assert h.post(f"/v1/episodes/{faulty}/step", json=_body(t)).json() == expected[t]
+
+            relay.armed.set()
+            lost = h.post(f"/v1/episodes/{faulty}/step", json=_body(2))
+            assert relay.fired.is_set()
+            assert lost.status_code == 503 and lost.json()["error"]["code"] == "store_unavailable", lost.text
+            msg = lost.json()["error"]["message"]
+            assert "may have been applied" in msg and "resend the same body" in msg, msg
+            assert "nothing was changed" not in msg
+            assert h.get(f"/v1/episodes/{faulty}").json()["steps"] == 3  # it was applied in Redis
+
+            resent = h.post(f"/v1/episodes/{faulty}/step", json=_body(2))
+            assert resent.status_code == 200, resent.text
+            assert resent.json() == expected[2]  # the same action a clean episode got
+            assert h.get(f"/v1/episodes/{faulty}").json()["steps"] == 3  # answered from the record, not applied twice
+            assert h.post(f"/v1/episodes/{faulty}/step", json=_body(3)).json() == \
+                h.post(f"/v1/episodes/{clean}/step", json=_body(3)).json()
+    finally:
+        relay.close()
+
+
+# ------------------------------------------------------------------------------ 7. bounded calls
+def test_create_readyz_and_metrics_on_a_paused_redis_answer_within_the_timeout_once(live_server_factory, smoke_bundle_dir: Path,
+                                                                                   own_redis):
+    timeout_s = 0.5
+    srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_timeout_s=timeout_s)
+    with httpx.Client(base_url=srv.url, timeout=60) as h:
+        assert h.get("/readyz").status_code == 200
+        assert h.post("/v1/episodes", json={}).status_code == 201
+        own_redis.signal(signal.SIGSTOP)
+        try:
+            for method, path, status in (("POST", "/v1/episodes", 503), ("GET", "/readyz", 503), ("GET", "/metrics", 200)):
+                t0 = time.monotonic()
+                r = h.request(method, path, json={} if method == "POST" else None)
+                elapsed = time.monotonic() - t0
+                assert r.status_code == status, (path, r.text)
+                # one timeout, with room for a loaded machine; three retries of connect + read took ~9 timeouts
+                assert elapsed < 4 * timeout_s, f"{method} {path} took {elapsed:.2f} s on a paused Redis"
+            assert "may have been created" in h.post("/v1/episodes", json={}).json()["error"]["message"]
+        finally:
+            own_redis.signal(signal.SIGCONT)
+        assert h.get("/readyz").status_code == 200
+
+
+# ------------------------------------------------------------------------------ 10. per-key cap
+def test_the_per_key_cap_holds_in_redis_and_frees_on_delete_and_expiry(own_redis):
+    from serving.episode_store import ContextRing, EpisodeState, StoreFull
+
+    def state(eid: str, owner: str | None) -> EpisodeState:
+        now = time.time()
+        return EpisodeState(episode_id=eid, model="m", target_return=1.0, rtg=1.0, ring=ContextRing(3, 2, 1, 1), created_at=now,
+                            last_seen=now, extra={"owner": owner} if owner else {})
+
+    async def main() -> None:
+        a = RedisEpisodeStore(own_redis.url, 10, 1.0, max_per_owner=2)
+        b = RedisEpisodeStore(own_redis.url, 10, 1.0, max_per_owner=2)  # a second replica
+        try:
+            await a.create(state("e1", "k1"))
+            await b.create(state("e2", "k1"))
+            with pytest.raises(StoreFull) as full:
+                await a.create(state("e3", "k1"))
+            assert full.value.per_owner and full.value.limit == 2 and full.value.retry_after_s >= 1
+            await b.create(state("e4", "k2"))  # another key
+            await a.create(state("e5", None))  # no key: only the server's cap
+            await a.delete("e1")
+            await b.create(state("e3", "k1"))  # freed by the delete
+            with pytest.raises(StoreFull):
+                await a.create(state("e6", "k1"))
+            await asyncio.sleep(1.2)  # both of k1's episodes expire (TTL 1 s)
+            await a.create(state("e6", "k1"))
+            assert np.isfinite(await a.count())
+        finally:
+            await a.close()
+            await b.close()
+
+    asyncio.run(main())
