@@ -6,7 +6,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-# torch is pinned in pyproject (train extra) to the CPU build; see README "Installing".
+# torch is pinned in pyproject (train extra); on a plain PyPI machine set DTPRO_TORCH_INDEX to the
+# CPU wheel index to get the CPU build of that version (README "Installing by hand").
+if [ -n "${DTPRO_TORCH_INDEX:-}" ]; then
+  .venv/bin/pip install --quiet torch==2.13.0 --index-url "$DTPRO_TORCH_INDEX"
+fi
 .venv/bin/pip install --quiet -e '.[dev]'
 .venv/bin/ruff check .
 exec .venv/bin/pytest -q "$@"

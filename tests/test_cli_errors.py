@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from training.cli import main
@@ -53,3 +54,26 @@ def test_a_command_that_needs_torch_says_which_extra_to_install(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2, out.stderr
     assert "needs torch" in out.stderr and ".[train]" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_evaluation_reports_progress_while_it_runs(tiny_dataset_dir, capsys):
+    """A long evaluation is not silent: run_episodes feeds a progress line (every 10 s; here every step)."""
+    from training.evaluate import make_envs, progress_printer
+    from training.features import Normalizer
+    from training.rollout import run_episodes
+
+    class Zero:
+        context_length, max_timestep, plan_dim = 4, 300, 0
+
+        def act(self, **w):
+            return np.zeros((w["states"].shape[0], 2), np.float32)
+
+    envs = make_envs("maze2d-umaze-dense", 2)
+    calls = []
+    printer = progress_printer("eval", envs[0].spec.max_episode_steps, every_s=0.0)
+    run_episodes(Zero(), Normalizer(np.zeros(4), np.ones(4), 100.0), envs, [1, 2], 100.0,
+                 envs[0].action_space.low, envs[0].action_space.high,
+                 progress=lambda t, d, n: (calls.append((t, d, n)), printer(t, d, n)))
+    assert calls[0] == (1, 0, 2) and calls[-1][1:] == (2, 2) and len(calls) == envs[0].spec.max_episode_steps
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == len(calls) and err[-1].startswith(f"[eval] env step {len(calls)}/{len(calls)}: 2/2 episodes done")

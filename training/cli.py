@@ -213,6 +213,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     out, _ = evaluate_actor(
         actor, art.normalizer, env_id_of(art.dataset, art.cfg), args.episodes or art.cfg.eval_episodes,
         args.seed if args.seed is not None else art.cfg.eval_seed, target, reference_scores(art.dataset),
+        progress_label="eval",
     )
     print(json.dumps(out, indent=2))
     return 0

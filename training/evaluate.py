@@ -6,6 +6,9 @@ face the same start cells. All episodes run in one lockstep batch: one model cal
 
 from __future__ import annotations
 
+import sys
+import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -37,6 +40,25 @@ def reference_scores(ds: OfflineDataset) -> tuple[float, float] | None:
     return float(lo), float(hi)
 
 
+def progress_printer(label: str, max_steps: int | None, every_s: float = 10.0) -> Callable[[int, int, int], None]:
+    """A ``run_episodes`` progress callback: one line to stderr every ``every_s`` seconds with the
+    env step, finished episodes, rate and an ETA bounded by the env's step limit."""
+    t0 = last = time.perf_counter()
+
+    def report(t: int, done: int, n: int) -> None:
+        nonlocal last
+        now = time.perf_counter()
+        if now - last < every_s:
+            return
+        last = now
+        rate = t / max(now - t0, 1e-9)
+        eta = f", ETA ≤ {max(0, max_steps - t) / rate:.0f} s" if max_steps else ""
+        print(f"[{label}] env step {t}{f'/{max_steps}' if max_steps else ''}: {done}/{n} episodes done, "
+              f"{rate:.1f} steps/s{eta}", file=sys.stderr, flush=True)
+
+    return report
+
+
 def evaluate_actor(
     actor: Actor,
     norm: Normalizer,
@@ -46,11 +68,17 @@ def evaluate_actor(
     target_return: float,
     refs: tuple[float, float] | None,
     record_actions: bool = False,
+    progress_label: str | None = None,
 ) -> tuple[dict[str, Any], EpisodeResults]:
+    """Score ``actor`` on seeds eval_seed + i. ``progress_label`` prints a progress line every 10 s."""
     envs = make_envs(dataset_id, n_episodes)
     space = envs[0].action_space
     seeds = [eval_seed + i for i in range(n_episodes)]
-    res = run_episodes(actor, norm, envs, seeds, target_return, space.low, space.high, record_actions)
+    progress = None
+    if progress_label is not None:
+        spec = getattr(envs[0], "spec", None)
+        progress = progress_printer(progress_label, getattr(spec, "max_episode_steps", None))
+    res = run_episodes(actor, norm, envs, seeds, target_return, space.low, space.high, record_actions, progress)
     for env in envs:
         env.close()
     out: dict[str, Any] = {
@@ -77,6 +105,7 @@ def evaluate_run(
     plan_stats: PlanStandardizer | None = None,
     plan_source: str = "real",
     plan_pool: np.ndarray | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a torch policy on the run's evaluation seeds. ``plan_source`` "zeroed"/"shuffled"
     replaces z (:class:`training.rollout.ReplacedPlans`; ``plan_pool``: standardized dataset z)."""
@@ -86,6 +115,7 @@ def evaluate_run(
     if plan_source != "real":
         actor = ReplacedPlans(actor, plan_source, plan_pool, seed=cfg.seed)
     out, _ = evaluate_actor(
-        actor, norm, env_id_of(ds, cfg), cfg.eval_episodes, cfg.eval_seed, target, reference_scores(ds)
+        actor, norm, env_id_of(ds, cfg), cfg.eval_episodes, cfg.eval_seed, target, reference_scores(ds),
+        progress_label=f"eval, {plan_source} z" if progress and coder is not None else ("eval" if progress else None),
     )
     return out

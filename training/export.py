@@ -211,7 +211,8 @@ def export_and_evaluate(
     bundle = load_bundle(out)
     norm = Normalizer.from_dict(bundle.manifest.model_dump())
     ev, _ = evaluate_actor(
-        bundle, norm, env_id, eval_episodes, art.cfg.eval_seed, art.target_return, reference_scores(art.dataset)
+        bundle, norm, env_id, eval_episodes, art.cfg.eval_seed, art.target_return, reference_scores(art.dataset),
+        progress_label="export: scoring the bundle (onnxruntime)",
     )
     ev.pop("returns", None)
     ev["seeds"] = f"{ev['seeds'][0]}..{ev['seeds'][-1]}"  # eval_seed + i, i < n_episodes

@@ -38,14 +38,15 @@ def train_and_record(
     t0 = time.perf_counter()
     art = train(cfg, quiet=quiet)
     t = time.perf_counter()
-    ev = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return, art.plan_stats)
+    ev = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return, art.plan_stats,
+                      progress=not quiet)
     art.wall_s["eval_s"] = time.perf_counter() - t
     plan_ablation: dict[str, Any] = {}
     if cfg.method == "dtpro":
         for source in ("zeroed", "shuffled"):
             t = time.perf_counter()
             ab = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return,
-                              art.plan_stats, plan_source=source, plan_pool=art.plans)
+                              art.plan_stats, plan_source=source, plan_pool=art.plans, progress=not quiet)
             art.wall_s[f"eval_{source}_s"] = time.perf_counter() - t
             plan_ablation[source] = {"normalized_score": ab.get("normalized_score_mean"), "return_mean": ab["return_mean"]}
             if not quiet and ab.get("normalized_score_mean") is not None:

@@ -274,7 +274,8 @@ def bundle_score(actor: Any, bundle: Bundle, n_episodes: int, eval_seed: int | N
     refs = (float(ev["ref_min_score"]), float(ev["ref_max_score"])) if "ref_min_score" in ev else None
     seed = int(m.training_config.get("eval_seed", 1000)) if eval_seed is None else eval_seed
     out, _ = evaluate_actor(
-        actor, Normalizer.from_dict(m.model_dump()), m.env_id, n_episodes, seed, m.default_target_return, refs
+        actor, Normalizer.from_dict(m.model_dump()), m.env_id, n_episodes, seed, m.default_target_return, refs,
+        progress_label="scoring the int8 bundle (onnxruntime)",
     )
     out.pop("returns", None)
     return out

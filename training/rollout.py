@@ -15,6 +15,7 @@ Per step t of an episode (SPEC §3, §5):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -140,8 +141,12 @@ def run_episodes(
     action_low: np.ndarray,
     action_high: np.ndarray,
     record_actions: bool = False,
+    progress: Callable[[int, int, int], None] | None = None,
 ) -> EpisodeResults:
-    """Run one episode in each env (in lockstep, one batched model call per step)."""
+    """Run one episode in each env (in lockstep, one batched model call per step).
+
+    ``progress(t, episodes_done, n_episodes)`` is called after every env step t (for a progress line).
+    """
     b = len(envs)
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds)]).astype(np.float32)
     obs_dim = obs.shape[1]
@@ -172,6 +177,8 @@ def run_episodes(
             if term or trunc:
                 alive[i] = False
         t += 1
+        if progress is not None:
+            progress(t, int(b - alive.sum()), b)
     return EpisodeResults(
         returns=returns,
         lengths=lengths,
