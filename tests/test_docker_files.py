@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from services import missing_service
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -112,7 +113,7 @@ def test_nginx_balances_round_robin_over_keep_alive_connections():
 def test_nginx_accepts_the_config(tmp_path: Path):
     nginx = shutil.which("nginx") or shutil.which("nginx", path="/usr/sbin")
     if nginx is None:
-        pytest.skip("nginx is not installed (apt-get install nginx-light) to check the config with nginx -t")
+        missing_service("nginx is not installed (apt-get install nginx-light) to check the config with nginx -t")
     # `server` only resolves inside compose; the syntax check needs a resolvable name
     conf = (DOCKER / "nginx.conf").read_text().replace("server server:8000", "server 127.0.0.1:8000")
     (tmp_path / "nginx.conf").write_text(conf)

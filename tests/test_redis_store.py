@@ -17,6 +17,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from services import missing_service
 
 from serving.episode_store import ContextRing, EpisodeNotFound, EpisodeState, StoreFull
 from serving.errors import StoreUnavailable
@@ -34,7 +35,7 @@ def redis_url() -> str:
         with redis.Redis.from_url(REDIS_URL, socket_connect_timeout=0.5, socket_timeout=0.5) as r:
             r.ping()
     except redis.exceptions.RedisError as exc:
-        pytest.skip(f"no Redis at 127.0.0.1:6379 ({exc}); .ci/run starts one")
+        missing_service(f"no Redis at 127.0.0.1:6379 ({exc}); .ci/run starts one")
     return REDIS_URL
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from services import missing_service
 
 from serving.client import DTProClient
 
@@ -51,7 +52,7 @@ def prefix() -> Iterator[str]:
         with redis.Redis.from_url(REDIS_URL, socket_connect_timeout=0.5, socket_timeout=0.5) as r:
             r.ping()
     except redis.exceptions.RedisError as exc:
-        pytest.skip(f"no Redis at 127.0.0.1:6379 ({exc}); .ci/run starts one")
+        missing_service(f"no Redis at 127.0.0.1:6379 ({exc}); .ci/run starts one")
     p = f"dtpro-test-{uuid.uuid4().hex[:12]}"
     yield p
     with redis.Redis.from_url(REDIS_URL) as r:
@@ -270,7 +271,7 @@ class OwnRedis:
     def __init__(self) -> None:
         exe = shutil.which("redis-server")
         if exe is None:
-            pytest.skip("redis-server is not installed (needed to stop and restart a Redis of our own)")
+            missing_service("redis-server is not installed (needed to stop and restart a Redis of our own)")
         self.exe, self.port = exe, _free_port()
         self.url = f"redis://127.0.0.1:{self.port}/0"
         self.proc: subprocess.Popen | None = None
@@ -355,7 +356,7 @@ def test_docker_nginx_conf_balances_the_replicas_and_fails_over(pair, smoke_bund
     """docker/nginx.conf, its upstream pointed at the two loopback replicas (last: it kills one)."""
     nginx = shutil.which("nginx") or shutil.which("nginx", path="/usr/sbin")
     if nginx is None:
-        pytest.skip("nginx is not installed (apt-get install nginx) to run docker/nginx.conf in front of the replicas")
+        missing_service("nginx is not installed (apt-get install nginx) to run docker/nginx.conf in front of the replicas")
     a, b = pair
     port = _free_port()
     conf = (ROOT / "docker" / "nginx.conf").read_text()

@@ -44,7 +44,12 @@ def test_torch_free_modules_import_without_torch():
     code = BLOCK_TORCH + "\n".join(f"import {m}" for m in modules) + "\nprint('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert "torch" not in subprocess.run(
-        [sys.executable, "-c", BLOCK_TORCH + "import training.cli, sys; training.cli.build_parser(); print(sorted(m for m in sys.modules if m.startswith('torch')))"],
+    assert out.stdout.strip() == "ok"
+    # building the CLI (what `dtpro serve` and `dtpro --help` do first) loads no torch module at all
+    probe = subprocess.run(
+        [sys.executable, "-c", BLOCK_TORCH + "import training.cli, training.config, sys; training.cli.build_parser(); "
+         "print(sorted(m for m in sys.modules if m.startswith('torch')))"],
         capture_output=True, text=True,
-    ).stdout.replace("[]", "")
+    )
+    assert probe.returncode == 0, probe.stderr
+    assert probe.stdout.strip() == "[]"
