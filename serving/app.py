@@ -16,11 +16,13 @@ from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+import numpy as np
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from starlette.routing import WebSocketRoute
 
 from serving.batching import MicroBatcher, batchable
+from serving.bounds import ModelBounds
 from serving.dependencies import Runtime
 from serving.episode_service import EpisodeService
 from serving.episode_store import EpisodeState, EpisodeStore, InProcessEpisodeStore
@@ -155,9 +157,9 @@ def _openapi(app: FastAPI, settings: ServerSettings) -> dict[str, Any]:
     - Security is declared only when API keys are configured: the auth dependency names both schemes
       always (so the code path is one), but an open server requires none, and a client generated from
       the schema must not think it needs a key.
-    - When every loaded model has the same obs_dim, the step's ``observation`` has exactly that many
-      items (minItems = maxItems); with models of different obs_dim the schema cannot say which
-      episode has which, and ``GET /v1/models`` gives each model's ``obs_dim``.
+    - The per-model bounds where one schema can state them (:func:`_deployment_bounds`): with models
+      of different obs_dim or observation ranges the schema cannot say which episode has which, and
+      ``GET /v1/models`` gives each model's ``obs_dim`` and ranges.
     Cached once the models are loaded (before that, the per-model part is unknown).
     """
     if app.openapi_schema:
@@ -171,13 +173,34 @@ def _openapi(app: FastAPI, settings: ServerSettings) -> dict[str, Any]:
         schema.get("components", {}).pop("securitySchemes", None)
     rt = app.state.runtime
     if rt is not None and rt.ready:
-        dims = {m.manifest.obs_dim for m in rt.registry.models.values()}
-        obs = schema.get("components", {}).get("schemas", {}).get("StepRequest", {}).get("properties", {}).get("observation")
-        if len(dims) == 1 and obs is not None:
-            (dim,) = dims
-            obs["minItems"] = obs["maxItems"] = dim
+        _deployment_bounds(schema, [m.bounds for m in rt.registry.models.values()])
         app.openapi_schema = schema
     return schema
+
+
+def _deployment_bounds(schema: dict[str, Any], bounds: list[ModelBounds]) -> None:
+    """Put the models' own bounds (serving/bounds.py) in the schema where one schema can state them.
+
+    The observation's length and per-entry ranges (``prefixItems``) only when every model has the
+    same ones (the usual one-environment deployment); the reward and target-return bounds as the
+    tightest over the models (exact when there is one model, or all share their scales).
+    """
+    props = schema.get("components", {}).get("schemas", {})
+    step = props.get("StepRequest", {}).get("properties", {})
+    obs, reward = step.get("observation"), step.get("reward")
+    first = bounds[0]
+    if obs is not None and all(np.array_equal(b.obs_low, first.obs_low) and np.array_equal(b.obs_high, first.obs_high) for b in bounds):
+        obs["minItems"] = obs["maxItems"] = len(first.obs_low)
+        obs["prefixItems"] = [{**obs["items"], "minimum": lo, "maximum": hi}
+                              for lo, hi in zip(first.obs_low.tolist(), first.obs_high.tolist())]
+    if reward is not None:
+        r = min(b.max_abs_reward for b in bounds)
+        reward["minimum"], reward["maximum"] = -r, r
+    target = props.get("CreateEpisodeRequest", {}).get("properties", {}).get("target_return", {})
+    for branch in target.get("anyOf", []):
+        if branch.get("type") == "number":
+            t = min(b.max_abs_target for b in bounds)
+            branch["minimum"], branch["maximum"] = -t, t
 
 
 def _version() -> str:

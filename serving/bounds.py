@@ -20,10 +20,13 @@ The bounds, and why these numbers (docs/deployment.md, "Input bounds", has the t
   environment that moves it by 0.01. The range is listed per model in ``GET /v1/models``
   (``observation_low`` / ``observation_high``).
 - **Per model, returns-to-go**: the network sees ``R̂ / rtg_scale``, O(1) in the data (a maze return
-  of 100 at rtg_scale 100). ``|R̂| <= RTG_SCALED_MAX · rtg_scale`` (1e4 scaled units, ±1e6 reward
-  units for the maze bundles), for the target return at create and for the R̂ each step's reward
-  leaves (``max_abs_returns_to_go`` in ``GET /v1/models``). One reward can therefore no longer
-  poison an episode: the step that would take R̂ past the bound is refused and changes nothing.
+  of 100 at rtg_scale 100). ``|R̂| <= B = RTG_SCALED_MAX · rtg_scale`` (1e4 scaled units, ±1e6 reward
+  units for the maze bundles) after every step (``max_abs_returns_to_go``). So that a client can
+  stay inside it from the bounds alone, and the schema can state them: ``|target_return| <= B/2``
+  and ``|reward| <= B / (2 · max_episode_steps · reward_scale)`` per step (1,667 for the maze
+  bundles, whose rewards are at most 1 a step). Then no episode of up to max_episode_steps steps of
+  in-bound values can leave ``±B``; only a longer one can, and that step is refused. One reward can
+  therefore no longer poison an episode: a step past any bound is refused and changes nothing.
 
 None of these bounds changes an action for an observation the environment can produce: they sit
 thousands of standard deviations outside the data.
@@ -50,7 +53,9 @@ class ModelBounds:
 
     obs_low: np.ndarray
     obs_high: np.ndarray
-    max_abs_rtg: float
+    max_abs_rtg: float  # B: |R̂| after any step
+    max_abs_target: float  # B / 2
+    max_abs_reward: float  # B / (2 · max_episode_steps · reward_scale)
 
     @classmethod
     def of(cls, m: Manifest) -> ModelBounds:
@@ -58,7 +63,9 @@ class ModelBounds:
         half = np.maximum(STATE_Z_MAX * np.asarray(m.state_std, np.float64), OBS_MIN_HALF_WIDTH)
         low = np.maximum(mean - half, -MAX_ABS_INPUT)
         high = np.minimum(mean + half, MAX_ABS_INPUT)
-        return cls(low, high, float(min(RTG_SCALED_MAX * m.rtg_scale, MAX_ABS_INPUT)))
+        b = float(min(RTG_SCALED_MAX * m.rtg_scale, MAX_ABS_INPUT))
+        reward = b / (2 * m.max_episode_steps * abs(m.reward_scale)) if m.reward_scale else MAX_ABS_INPUT
+        return cls(low, high, b, b / 2, float(min(reward, MAX_ABS_INPUT)))
 
     def observation_problem(self, obs: np.ndarray) -> str | None:
         """None, or what is wrong with the first out-of-range entry (``obs`` finite, float64)."""

@@ -117,7 +117,7 @@ async def require_api_key(
 async def require_json(request: Request) -> None:
     """422 unless the request says its body is JSON (issue 17).
 
-    Why on create, whose body may be empty: a browser sends a cross-origin ``text/plain`` (or form)
+    Why on create, whose fields are all optional (``{}`` is a valid body): a browser sends a cross-origin ``text/plain`` (or form)
     POST without a CORS preflight, so any web page could fill the episode cap from its visitors'
     browsers. ``application/json`` forces a preflight, which this server (no CORS) never grants.
     The same 422 ``validation_error`` as the step route's, naming the content type.
@@ -128,4 +128,4 @@ async def require_json(request: Request) -> None:
     if not is_json_media_type(ctype):
         shown = "none" if not ctype else repr(ctype[:100])
         raise ApiError(ErrorCode.validation_error,
-                       f"the body must be JSON sent with content-type application/json, even when empty (content-type: {shown})")
+                       f"the body must be JSON sent with content-type application/json ({{}} for the defaults; content-type: {shown})")

@@ -28,7 +28,7 @@ from concurrent.futures import Executor
 import numpy as np
 
 from serving.batching import BatcherOverloaded, MicroBatcher
-from serving.bounds import MAX_ABS_INPUT, RTG_SCALED_MAX
+from serving.bounds import RTG_SCALED_MAX
 from serving.episode_store import Clock, EpisodeNotFound, EpisodeState, EpisodeStore, StoreFull
 from serving.errors import ApiError, ErrorCode
 from serving.metrics import Metrics
@@ -96,9 +96,10 @@ class EpisodeService:
         model = self.registry.get(req.model)
         m = model.manifest
         target = float(m.default_target_return if req.target_return is None else req.target_return)
-        if not model.bounds.rtg_ok(target):
-            raise ApiError(ErrorCode.validation_error, f"target_return {target!r} is outside ±{model.bounds.max_abs_rtg:g}, the range "
-                           f"model {model.name!r} accepts ({RTG_SCALED_MAX:g} × its rtg_scale {m.rtg_scale:g}; serving/bounds.py)")
+        if abs(target) > model.bounds.max_abs_target:
+            raise ApiError(ErrorCode.validation_error, f"target_return {target!r} is outside ±{model.bounds.max_abs_target:g}, the range "
+                           f"model {model.name!r} accepts (half of {RTG_SCALED_MAX:g} × its rtg_scale {m.rtg_scale:g}; "
+                           "GET /v1/models, serving/bounds.py)")
         now = self.clock()
         state = EpisodeState(
             episode_id=secrets.token_urlsafe(16), model=model.name, target_return=target, rtg=target,
@@ -185,8 +186,9 @@ class EpisodeService:
         state_norm = _check_observation(model, req.observation)
         if not math.isfinite(req.reward):
             raise ApiError(ErrorCode.invalid_reward, f"reward is {req.reward!r}; it must be finite")
-        if abs(req.reward) > MAX_ABS_INPUT:  # the schema's bound, at every step (step 0's reward is ignored, not unchecked)
-            raise ApiError(ErrorCode.invalid_reward, f"reward {req.reward!r} is outside ±{MAX_ABS_INPUT:g}")
+        if abs(req.reward) > model.bounds.max_abs_reward:  # at every step (step 0's reward is ignored, not unchecked)
+            raise ApiError(ErrorCode.invalid_reward, f"reward {req.reward!r} is outside ±{model.bounds.max_abs_reward:g}, the range "
+                           f"model {model.name!r} accepts per step (GET /v1/models, serving/bounds.py); nothing was changed")
         # step 0 carries no reward (nothing has been done yet); later ones the previous action's
         reward = float(req.reward) if req.step > 0 else 0.0
         rtg = st.rtg - reward * model.manifest.reward_scale if req.step > 0 else st.rtg

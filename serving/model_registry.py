@@ -99,6 +99,7 @@ class LoadedModel:
             default_target_return=m.default_target_return, reward_scale=m.reward_scale, rtg_scale=m.rtg_scale,
             action_low=list(m.action_low), action_high=list(m.action_high),
             observation_low=self.bounds.obs_low.tolist(), observation_high=self.bounds.obs_high.tolist(),
+            max_abs_target_return=self.bounds.max_abs_target, max_abs_reward=self.bounds.max_abs_reward,
             max_abs_returns_to_go=self.bounds.max_abs_rtg,
             ref_min_score=_float_or_none(ev.get("ref_min_score")), ref_max_score=_float_or_none(ev.get("ref_max_score")),
             normalized_score_mean=_float_or_none(ev.get("normalized_score_mean")), is_default=is_default,

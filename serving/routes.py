@@ -49,8 +49,9 @@ _CREATED_LINKS = {"links": {
           tags=["episodes"], operation_id="create_episode", dependencies=[Depends(require_json)],
           summary="Start an episode (503 + Retry-After when the live-episode cap is reached, 429 when the key's cap is)")
 async def create_episode(service: Service, owner: Annotated[str | None, Depends(require_api_key)],
-                         body: CreateEpisodeRequest | None = None) -> EpisodeCreated:
-    return await service.create(body or CreateEpisodeRequest(), owner=owner)
+                         body: CreateEpisodeRequest) -> EpisodeCreated:
+    # the body is required ({} for the defaults): a JSON body, not merely a JSON content type (issue 17)
+    return await service.create(body, owner=owner)
 
 
 async def step_episode(episode_id: str, body: StepRequest, service: Service) -> StepResponse:

@@ -53,7 +53,7 @@ class CreateEpisodeRequest(_StrictRequest):
     model: str | None = Field(None, max_length=256, description="model name (GET /v1/models); default model if omitted")
     target_return: Annotated[float, Field(allow_inf_nan=False, **_bounded("a finite JSON number"))] | None = Field(
         None, description="target return in reward units; the model's default_target_return if omitted. "
-                          "Per model also |target_return| <= max_abs_returns_to_go of GET /v1/models",
+                          "Per model also |target_return| <= max_abs_target_return of GET /v1/models",
     )
 
 
@@ -77,7 +77,7 @@ class StepRequest(_StrictRequest):
                     "each within that model's observation_low/observation_high",
     )
     reward: float = Field(0.0, **_bounded("reward received for the previous step's action (ignored at step 0); "
-                                          "the returns-to-go it leaves must stay within the model's max_abs_returns_to_go"))
+                                          "per model |reward| <= max_abs_reward of GET /v1/models"))
     step: int = Field(ge=0, description="0 for the first observation, then 1, 2, … (retry: resend the same index and body)")
 
 
@@ -128,8 +128,11 @@ class ModelInfo(_Strict):
     action_high: list[float]
     observation_low: list[float] = Field(description="smallest accepted value of each observation entry (a 422 below it)")
     observation_high: list[float] = Field(description="largest accepted value of each observation entry (a 422 above it)")
+    max_abs_target_return: float = Field(description="bound on |target_return| at create (a 422 past it)")
+    max_abs_reward: float = Field(description="bound on |reward| of each step (a 422 past it)")
     max_abs_returns_to_go: float = Field(
-        description="bound on |target_return| at create and on |returns_to_go| after each step's reward (a 422 past it)")
+        description="bound on |returns_to_go| after each step's reward (a 422 past it; only episodes longer than "
+                    "max_episode_steps can reach it with in-bound rewards)")
     ref_min_score: float | None = Field(None, description="normalized-score reference minimum (from the bundle's evaluation)")
     ref_max_score: float | None = None
     normalized_score_mean: float | None = Field(None, description="the bundle's measured evaluation score, if recorded")

@@ -111,9 +111,26 @@ def test_absurd_observations_and_target_returns_are_refused_naming_the_bound(htt
         assert "observation[1]" in msg and "outside" in msg
     at_edge = [m["observation_high"][0], m["observation_low"][1], 0.0, 0.0]  # the bounds themselves are accepted
     assert http.post(f"/v1/episodes/{eid}/step", json={"observation": at_edge, "step": 0}).status_code == 200
-    for target in (1e30, -1e30, m["max_abs_returns_to_go"] * 2):
+    for target in (1e30, -1e30, m["max_abs_target_return"] * 1.01):
         assert "target_return" in assert_error(http.post("/v1/episodes", json={"target_return": target}), 422, "validation_error")
-    assert http.post("/v1/episodes", json={"target_return": m["max_abs_returns_to_go"]}).status_code == 201
+    assert http.post("/v1/episodes", json={"target_return": -m["max_abs_target_return"]}).status_code == 201
+
+
+def test_in_bound_rewards_keep_the_returns_to_go_in_bounds_for_max_episode_steps(http):
+    """Past max_episode_steps, in-bound rewards can reach the R̂ bound: that step is refused, changing nothing."""
+    m = next(m for m in http.get("/v1/models").json()["models"] if m["name"] == "dt-smoke")  # the cheaper model
+    assert m["max_abs_target_return"] == pytest.approx(m["max_abs_returns_to_go"] / 2)
+    assert m["max_abs_reward"] == pytest.approx(m["max_abs_returns_to_go"] / (2 * m["max_episode_steps"] * m["reward_scale"]))
+    eid = http.post("/v1/episodes", json={"model": "dt-smoke", "target_return": m["max_abs_target_return"]}).json()["episode_id"]
+    r = -m["max_abs_reward"]  # each step adds max_abs_reward to R̂
+    for t in range(m["max_episode_steps"] + 1):
+        ok = http.post(f"/v1/episodes/{eid}/step", json={"observation": OBS, "reward": r, "step": t})
+        assert ok.status_code == 200, (t, ok.text)
+    assert ok.json()["returns_to_go"] == pytest.approx(m["max_abs_returns_to_go"])
+    t = m["max_episode_steps"] + 1
+    msg = assert_error(http.post(f"/v1/episodes/{eid}/step", json={"observation": OBS, "reward": r, "step": t}), 422, "invalid_reward")
+    assert "would take returns_to_go" in msg
+    assert _steps(http, eid) == t
 
 
 # ------------------------------------------------------------------------------ 2. request heads
@@ -187,9 +204,11 @@ def test_openapi_declares_security_only_when_keys_are_on_and_bounds_that_can_be_
     obs = schemas["StepRequest"]["properties"]["observation"]
     assert obs["minItems"] == obs["maxItems"] == 4  # both smoke bundles have obs_dim 4
     assert obs["items"]["minimum"] == -1e9 and obs["items"]["maximum"] == 1e9
-    assert schemas["StepRequest"]["properties"]["reward"]["maximum"] == 1e9
+    m = httpx.get(f"{live_server.url}/v1/models").json()["models"][0]
+    assert [p["maximum"] for p in obs["prefixItems"]] == m["observation_high"]  # both bundles: one dataset, one range
+    assert schemas["StepRequest"]["properties"]["reward"]["maximum"] == m["max_abs_reward"]
     target = next(s for s in schemas["CreateEpisodeRequest"]["properties"]["target_return"]["anyOf"] if s.get("type") == "number")
-    assert target["minimum"] == -1e9 and target["maximum"] == 1e9
+    assert target["minimum"] == -m["max_abs_target_return"] and target["maximum"] == m["max_abs_target_return"]
     assert "observation_low" in schemas["ModelInfo"]["properties"]
     links = spec["paths"]["/v1/episodes"]["post"]["responses"]["201"]["links"]
     assert links["StepEpisode"]["parameters"] == {"episode_id": "$response.body#/episode_id"}
@@ -223,7 +242,8 @@ def test_create_needs_a_json_content_type(live_server_factory, models_dir):
                 r = h.post("/v1/episodes", content=body, headers={"content-type": ctype} if ctype else {})
                 assert "content-type application/json" in assert_error(r, 422, "validation_error")
         assert h.get("/readyz").json()["live_episodes"] == 0  # none was created
-        assert h.post("/v1/episodes", content=b"", headers={"content-type": "application/json"}).status_code == 201
+        assert_error(h.post("/v1/episodes", content=b"", headers={"content-type": "application/json"}), 422, "validation_error")
+        assert h.post("/v1/episodes", content=b"{}", headers={"content-type": "application/json"}).status_code == 201
         assert h.post("/v1/episodes", json={}).status_code == 201
 
 
