@@ -17,12 +17,12 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONDONTWRITEBYTECODE=1
 RUN python -m venv /opt/venv
 WORKDIR /src
 # only what the package is built from (no tests, datasets or runs: see .dockerignore as well)
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY serving/ serving/
 COPY training/ training/
 # the `serve` extra only; torch is in `train`, so the check after it fails the build if torch ever
 # creeps in through a dependency
-RUN /opt/venv/bin/pip install --no-cache-dir ".[serve]" \
+RUN /opt/venv/bin/pip install --no-cache-dir -c constraints.txt ".[serve]" \
  && /opt/venv/bin/python -c "import importlib.util, sys; sys.exit('torch is installed' if importlib.util.find_spec('torch') else 0)"
 
 # ------------------------------------------------------------------------------------- runtime

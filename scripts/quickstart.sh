@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-.venv/bin/pip install --quiet -e '.[serve,data]'
+.venv/bin/pip install --quiet -c constraints.txt -e '.[serve,data]'
 PORT=${DTPRO_PORT:-$(.venv/bin/python -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}
 .venv/bin/dtpro serve --host 127.0.0.1 --port "$PORT" --log-level warning &
 SERVER=$!

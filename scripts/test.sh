@@ -11,6 +11,6 @@ PY=${PYTHON:-python3}
 if [ -n "${DTPRO_TORCH_INDEX:-}" ]; then
   .venv/bin/pip install --quiet torch==2.13.0 --index-url "$DTPRO_TORCH_INDEX"
 fi
-.venv/bin/pip install --quiet -e '.[dev]'
+.venv/bin/pip install --quiet -c constraints.txt -e '.[dev]'
 .venv/bin/ruff check .
 exec .venv/bin/pytest -q "$@"

@@ -44,9 +44,10 @@ def _free_port() -> int:
 
 def test_the_serving_install_has_no_torch_and_serves_a_bundle(tmp_path: Path, smoke_bundle_dir: Path):
     text = DOCKERFILE.read_text()
-    assert 'pip install --no-cache-dir ".[serve]"' in text  # what is replayed here
+    assert 'pip install --no-cache-dir -c constraints.txt ".[serve]"' in text  # what is replayed here
     srcs = _build_stage_sources()
-    assert sorted(srcs) == ["README.md", "pyproject.toml", "serving/", "training/"]  # package sources only
+    # package sources only, and the tested dependency set
+    assert sorted(srcs) == ["README.md", "constraints.txt", "pyproject.toml", "serving/", "training/"]
 
     # the build context as the Dockerfile sees it: only what it copies (never the dev venv or caches)
     src = tmp_path / "src"
@@ -62,7 +63,7 @@ def test_the_serving_install_has_no_torch_and_serves_a_bundle(tmp_path: Path, sm
     py, bindir = env_dir / "bin" / "python", env_dir / "bin"
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH", "PYTHONHOME")}
     env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
-    pip = subprocess.run([str(py), "-m", "pip", "install", "--quiet", ".[serve]"], cwd=src, env=env,
+    pip = subprocess.run([str(py), "-m", "pip", "install", "--quiet", "-c", "constraints.txt", ".[serve]"], cwd=src, env=env,
                          capture_output=True, text=True, timeout=600)
     assert pip.returncode == 0, pip.stdout[-3000:] + pip.stderr[-3000:]
 
