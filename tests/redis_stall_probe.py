@@ -82,11 +82,7 @@ def main() -> int:
             time.sleep(0.1)
         h = httpx.Client(base_url=url, timeout=60)
         eids = [h.post("/v1/episodes", json={}).json()["episode_id"] for _ in range(args.episodes)]
-        for eid in eids:
-            assert h.post(f"/v1/episodes/{eid}/step", json={"observation": OBS, "reward": 0.0, "step": 0}).status_code == 200
-        body = {"observation": OBS, "reward": 0.5, "step": 1}
-
-        def step_all(into: dict) -> None:
+        def step_all(into: dict, body: dict) -> None:
             def one(eid: str) -> None:
                 into[eid] = _timed(lambda: httpx.post(f"{url}/v1/episodes/{eid}/step", json=body, timeout=60))
             threads = [threading.Thread(target=one, args=(e,)) for e in eids]
@@ -95,10 +91,18 @@ def main() -> int:
             for t in threads:
                 t.join()
 
+        # the episodes step at once (as concurrent clients do), so the replica's Redis pool holds several
+        # connections, and each stalled call is already written to Redis when it stops
+        for _ in range(3):
+            first: dict = {}
+            step_all(first, {"observation": OBS, "reward": 0.0, "step": 0})
+            assert all(code == 200 for _, code in first.values()), first
+        body = {"observation": OBS, "reward": 0.5, "step": 1}
+
         redis_proc.send_signal(signal.SIGSTOP)
         t_stop = time.monotonic()
         during: dict = {}
-        step_all(during)
+        step_all(during, body)
         out["during_stall_step"] = sorted(during.values())
         out["during_stall_create"] = _timed(lambda: h.post("/v1/episodes", json={}))
         out["during_stall_readyz"] = _timed(lambda: h.get("/readyz"))
@@ -107,7 +111,7 @@ def main() -> int:
         redis_proc.send_signal(signal.SIGCONT)
         out["stalled_for_s"] = round(time.monotonic() - t_stop, 2)
         after: dict = {}
-        step_all(after)
+        step_all(after, body)
         out["after_resume_step"] = sorted(after.values())
         out["after_resume_max_s"] = max(t for t, _ in after.values())
     finally:
