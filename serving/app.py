@@ -39,8 +39,15 @@ log = logging.getLogger("dtpro.serving")
 DESCRIPTION = """\
 Serves DT-Pro / Decision Transformer policy bundles: one context window per episode, one action per step.
 
-Every error is `{"error": {"code": str, "message": str}}`. A retried step (same index, same body)
-returns the same action; any other index than the next is a 409.
+Every error is `{"error": {"code": str, "message": str}}`, including 400 (an unparsable request) and
+431 (request line + headers over the limit). A retried step (same index, same body) returns the same
+action; any other index than the next is a 409.
+
+Fields are strict: a JSON number for a float, a JSON integer for `step` (`"24"`, `false`, `30.0` are
+422s). Magnitudes are bounded per model (`GET /v1/models`: `observation_low`/`observation_high`,
+`max_abs_reward`, `max_abs_target_return`, `max_abs_returns_to_go`); a value past a bound is a 422 that
+changes nothing. Create needs a JSON body (`{}` for the defaults). A 503 `store_unavailable` on a step
+may mean it was applied: resend the same body.
 
 Fast clients can stream an episode's steps over one WebSocket, `/v1/episodes/{episode_id}/stream`
 (not listed below: OpenAPI has no WebSockets): send each StepRequest as a text frame, get each
