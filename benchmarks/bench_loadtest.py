@@ -50,8 +50,8 @@ from pydantic import BaseModel
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from dtpro_core.bundle import read_manifest  # noqa: E402
 from serving import loadtest as lt  # noqa: E402
-from serving.bundle import read_manifest  # noqa: E402
 from serving.routes import Service  # noqa: E402  (module level: FastAPI resolves the string annotations here)
 from serving.schemas import StepRequest, StepResponse  # noqa: E402
 
@@ -108,7 +108,7 @@ def naive_app(bundle_dir: Path, run_dir: Path | None) -> Any:
     # wait for a thread the shared machine descheduled, ~300 ms a step when another process holds a core
     torch.set_num_threads(1)
     policy, encoder, source = _torch_models(bundle_dir, run_dir)
-    from training.features import PlanStandardizer
+    from dtpro_core.features import PlanStandardizer
 
     # the manifest's z statistics, as the bundle applies them (identity for a bundle without them)
     stats = PlanStandardizer.from_dict(m.model_dump()) if m.plan_mean is not None else None

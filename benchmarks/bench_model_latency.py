@@ -2,7 +2,7 @@
 
 One *step* is what acting costs per environment step without any server: the plan encoder on
 (B, obs) + (B, 1) and the policy on a (B, K) window — ``actor.plan`` then ``actor.act``, the same calls
-:mod:`training.rollout` and the server make. Every variant is timed in the same rounds, the order
+:mod:`dtpro_core.rollout` and the server make. Every variant is timed in the same rounds, the order
 rotating each round, so the (shared, noisy) machine's slow spells hit all alike; the record has the
 median and p99 per call of wall time and of the calling thread's CPU time (``time.thread_time``,
 which ignores time spent waiting for a core: with one intra-op thread, all the work runs on the
@@ -44,7 +44,7 @@ sys.path.insert(0, str(ROOT))
 import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
 
-from serving.bundle import Bundle, load_bundle  # noqa: E402
+from dtpro_core.bundle import Bundle, load_bundle  # noqa: E402
 from training.quantize import (  # noqa: E402
     ShadowActor,
     action_error,
@@ -123,9 +123,9 @@ def session(path: Path, level: str = "all", threads: int = 1) -> ort.InferenceSe
 
 def paper_size_artifacts(tmp: Path) -> Any:
     """A DT-Pro of the paper's size (Table 4: embed 128, 4 layers, 4 heads, K=20), random weights."""
+    from dtpro_core.features import Normalizer
     from training.config import build_config
     from training.data.loading import load_dataset
-    from training.features import Normalizer
     from training.trainer import RunArtifacts, build_plan_coder, build_policy
 
     torch.manual_seed(0)
@@ -139,7 +139,7 @@ def paper_size_artifacts(tmp: Path) -> Any:
 
 
 def export_artifacts(art: Any, out: Path, **kwargs: Any) -> Path:
-    from training.envs.maze2d import get_spec, make_eval_env
+    from dtpro_core.envs.maze2d import get_spec, make_eval_env
     from training.evaluate import env_id_of, reference_scores
     from training.export import export_bundle
 

@@ -46,10 +46,10 @@ def make_bundle(out_root: Path) -> Path:
     """A DT-Pro bundle of the paper's policy size, trained a few steps on a tiny generated dataset."""
     import tempfile
 
+    from dtpro_core.envs.maze2d import make_eval_env
     from training.config import build_config
     from training.data.d4rl_io import write_d4rl_hdf5
     from training.datagen.maze2d import compute_reference_scores, generate_maze2d
-    from training.envs.maze2d import make_eval_env
     from training.export import export_bundle
     from training.trainer import train
 

@@ -113,8 +113,8 @@ def main() -> int:
 
     import torch
 
+    from dtpro_core.rollout import ReplacedPlans
     from training.evaluate import env_id_of, evaluate_actor, reference_scores
-    from training.rollout import ReplacedPlans
     from training.torch_actor import TorchActor
     from training.trainer import load_run
 

@@ -18,6 +18,7 @@ RUN python -m venv /opt/venv
 WORKDIR /src
 # only what the package is built from (no tests, datasets or runs: see .dockerignore as well)
 COPY pyproject.toml README.md constraints.txt ./
+COPY dtpro_core/ dtpro_core/
 COPY serving/ serving/
 COPY training/ training/
 # the `serve` extra only; torch is in `train`, so the check after it fails the build if torch ever

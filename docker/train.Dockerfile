@@ -21,6 +21,7 @@ RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu 
 
 WORKDIR /opt/dtpro/src
 COPY pyproject.toml README.md ./
+COPY dtpro_core/ dtpro_core/
 COPY serving/ serving/
 COPY training/ training/
 # train (torch, onnx, data and env) + serve (the HTTP clients that `dtpro drive` uses) + behaviour

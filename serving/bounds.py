@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from serving.manifest import Manifest
+from dtpro_core.manifest import Manifest
 
 MAX_ABS_INPUT = 1e9  # any observation value, reward, target return (schema minimum/maximum)
 MAX_OBS_LEN = 4096  # observation entries the schema allows (the per-model length is obs_dim)

@@ -1,8 +1,8 @@
 """The gymnasium driver: run evaluation episodes against a policy server (``dtpro drive``).
 
 The env is the model's evaluation env (``env_id`` from GET /v1/models, built by
-:func:`training.envs.maze2d.make_eval_env`), episode ``i`` is reset with ``seed + i`` as
-:func:`training.rollout.run_episodes` does, and each step sends the observation with the reward of the
+:func:`dtpro_core.envs.maze2d.make_eval_env`), episode ``i`` is reset with ``seed + i`` as
+:func:`dtpro_core.rollout.run_episodes` does, and each step sends the observation with the reward of the
 previous action. Returns and, when the model's bundle records reference scores, normalized scores.
 Torch-free, like the rest of serving.
 """
@@ -58,7 +58,7 @@ class DriveReport:
 
 def make_env(env_id: str) -> Any:
     """The evaluation env of a model's ``env_id``: ours by dataset id (maze2d, locomotion), else ``gymnasium.make``."""
-    from training.envs.registry import is_known, make_eval_env
+    from dtpro_core.envs.registry import is_known, make_eval_env
 
     if is_known(env_id):
         return make_eval_env(env_id)
@@ -93,7 +93,7 @@ def run_episode(client: DTProClient, env: Any, info: ModelInfo, seed: int, targe
                 break
     score = None
     if info.ref_min_score is not None and info.ref_max_score is not None and info.ref_max_score > info.ref_min_score:
-        from training.scoring import normalized_score
+        from dtpro_core.scoring import normalized_score
 
         score = float(normalized_score(total, info.ref_min_score, info.ref_max_score))
     return EpisodeReport(seed, ep.id, total, length, score, actions)

@@ -8,7 +8,7 @@ A step, under the episode's lock:
    keeps R̂ within them (serving/bounds.py);
 3. R̂_t = R̂_{t−1} − reward_scale·r_{t−1} (step 0 starts at the target return and ignores its reward);
 4. in the thread pool: z_t = plan(norm(S_t), R̂_t/rtg_scale), the window with the new step, the
-   policy, the clip — exactly :func:`training.rollout.run_episodes` at batch 1;
+   policy, the clip — exactly :func:`dtpro_core.rollout.run_episodes` at batch 1;
 5. commit: the ring, the RTG, the counters and the idempotency record change only now, after the
    model answered, so a failed or cancelled step leaves the episode as it was (and a retry recomputes
    the very same action: inference is deterministic).

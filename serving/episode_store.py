@@ -56,7 +56,7 @@ class ContextRing:
     """The last K steps of one episode in preallocated ring buffers (slot ``head`` is written next).
 
     :meth:`window_with` materializes the left-padded window the policy reads, oldest step first,
-    exactly as :class:`training.rollout.ContextWindow` would hold it after pushing the new step, but
+    exactly as :class:`dtpro_core.rollout.ContextWindow` would hold it after pushing the new step, but
     without changing the ring: the step is committed (:meth:`push` + :meth:`set_last_action`) only
     once the model has produced a valid action, so a failed step leaves the episode untouched.
     """

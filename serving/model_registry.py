@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from dtpro_core.bundle import MANIFEST, Bundle, BundleError, load_bundle
+from dtpro_core.manifest import Manifest
 from serving.bounds import ModelBounds
-from serving.bundle import MANIFEST, Bundle, BundleError, load_bundle
 from serving.episode_store import ContextRing
 from serving.errors import ApiError, ErrorCode
-from serving.manifest import Manifest
 from serving.schemas import ModelInfo
 
 
@@ -66,7 +66,7 @@ class LoadedModel:
         return min(t, self.manifest.max_timestep - 1)
 
     def infer(self, ring: ContextRing, state_norm: np.ndarray, rtg_scaled: np.float32, timestep: int) -> tuple[np.ndarray, np.ndarray]:
-        """One step as :func:`training.rollout.run_episodes` takes it, at batch 1, without changing ``ring``.
+        """One step as :func:`dtpro_core.rollout.run_episodes` takes it, at batch 1, without changing ``ring``.
 
         Returns ``(z_t, a_t)``: the fresh latent plan (zeros for plain DT) and the clipped action.
         """

@@ -43,8 +43,8 @@ def tiny_dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _smoke_bundle(data_dir: Path, out: Path, method: str) -> Path:
     import json
 
+    from dtpro_core.envs.maze2d import make_eval_env
     from training.config import build_config
-    from training.envs.maze2d import make_eval_env
     from training.export import export_bundle
     from training.trainer import train
 

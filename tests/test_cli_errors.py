@@ -58,9 +58,9 @@ def test_a_command_that_needs_torch_says_which_extra_to_install(tmp_path):
 
 def test_evaluation_reports_progress_while_it_runs(tiny_dataset_dir, capsys):
     """A long evaluation is not silent: run_episodes feeds a progress line (every 10 s; here every step)."""
+    from dtpro_core.features import Normalizer
+    from dtpro_core.rollout import run_episodes
     from training.evaluate import make_envs, progress_printer
-    from training.features import Normalizer
-    from training.rollout import run_episodes
 
     class Zero:
         context_length, max_timestep, plan_dim = 4, 300, 0

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from serving.bundle import BundleError, load_bundle
-from training.envs.maze2d import make_eval_env
-from training.features import Normalizer
-from training.rollout import run_episodes
+from dtpro_core.bundle import BundleError, load_bundle
+from dtpro_core.envs.maze2d import make_eval_env
+from dtpro_core.features import Normalizer
+from dtpro_core.rollout import run_episodes
 from training.torch_actor import TorchActor
 from training.trainer import load_run
 
@@ -167,7 +167,7 @@ def test_importing_the_loader_does_not_import_torch():
     import subprocess
     import sys
 
-    code = "import sys, serving.bundle; print('torch' in sys.modules)"
+    code = "import sys, dtpro_core.bundle; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
+from dtpro_core.envs.maze2d import make_eval_env
 from serving import loadtest as lt
-from training.envs.maze2d import make_eval_env
 
 
 def _env() -> object:

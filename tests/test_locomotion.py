@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dtpro_core.envs.locomotion import DelayedReward, delay_rewards, get_spec, make_eval_env
+from dtpro_core.envs.registry import make_eval_env as registry_env
+from dtpro_core.envs.registry import max_episode_steps
 from training.data.loading import load_dataset
 from training.datagen import locomotion as gen
 from training.datagen.sac_actor import SacActor
-from training.envs.locomotion import DelayedReward, delay_rewards, get_spec, make_eval_env
-from training.envs.registry import make_eval_env as registry_env
-from training.envs.registry import max_episode_steps
 
 
 def _random_actor(obs_dim: int, act_dim: int, seed: int = 0, hidden: int = 32) -> SacActor:
@@ -219,9 +219,9 @@ def test_a_delayed_hopper_bundle_is_served_and_driven_over_http(tmp_path, behavi
     assert all(0 < e.length <= 1000 and e.normalized_score is not None for e in report.episodes)
 
     # over HTTP, step by step, the same episodes as the bundle run in process on the same seeds
-    from serving.bundle import load_bundle
+    from dtpro_core.bundle import load_bundle
+    from dtpro_core.features import Normalizer
     from training.evaluate import evaluate_actor
-    from training.features import Normalizer
 
     bundle = load_bundle(models / "hopper-smoke")
     norm = Normalizer.from_dict(bundle.manifest.model_dump())

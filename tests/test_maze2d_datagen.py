@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import training.datagen.maze2d as gen
+from dtpro_core.envs.maze2d import goal_xy, maze2d_reward
 from training.data.d4rl_io import read_d4rl_hdf5, sidecar_path
-from training.envs.maze2d import goal_xy, maze2d_reward
 
 UMAZE = "maze2d-umaze-dense"
 

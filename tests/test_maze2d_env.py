@@ -9,7 +9,7 @@ import gymnasium_robotics.envs.maze.maps as gym_maps
 import numpy as np
 import pytest
 
-from training.envs.maze2d import (
+from dtpro_core.envs.maze2d import (
     GOAL_RADIUS,
     MAZE2D_DATASETS,
     MAZE_LAYOUTS,
@@ -23,7 +23,7 @@ from training.envs.maze2d import (
     make_maze,
     maze2d_reward,
 )
-from training.scoring import normalized_score
+from dtpro_core.scoring import normalized_score
 
 UMAZE = "maze2d-umaze-dense"
 
@@ -176,7 +176,7 @@ def test_normalized_score() -> None:
 def test_env_module_does_not_import_torch() -> None:
     """The serving driver imports this module in a serving-only install (no torch)."""
     code = (
-        "import sys, training.envs.maze2d, training.scoring; "
+        "import sys, dtpro_core.envs.maze2d, dtpro_core.scoring; "
         "sys.exit(1 if 'torch' in sys.modules else 0)"
     )
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0

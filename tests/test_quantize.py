@@ -17,7 +17,7 @@ import numpy as np
 import onnx
 import pytest
 
-from serving.bundle import Bundle, BundleError, load_bundle
+from dtpro_core.bundle import Bundle, BundleError, load_bundle
 from training.quantize import action_error, bundle_windows, quantize_bundle, weight_matmuls
 
 MAX_ABS = 0.08  # worst case over random windows: measured 0.051-0.055, plus margin

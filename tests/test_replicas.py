@@ -137,10 +137,10 @@ class Trace:
 @cache
 def reference(bundle_dir: Path, seed: int) -> Trace:
     """``run_episodes`` with the bundle (onnxruntime), then the env replayed with its actions."""
-    from serving.bundle import load_bundle
-    from training.envs.maze2d import make_eval_env
-    from training.features import Normalizer
-    from training.rollout import run_episodes
+    from dtpro_core.bundle import load_bundle
+    from dtpro_core.envs.maze2d import make_eval_env
+    from dtpro_core.features import Normalizer
+    from dtpro_core.rollout import run_episodes
 
     b = load_bundle(bundle_dir)
     env = make_eval_env(b.manifest.env_id)

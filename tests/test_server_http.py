@@ -18,13 +18,13 @@ import httpx
 import numpy as np
 import pytest
 
-from serving.bundle import load_bundle
+from dtpro_core.bundle import load_bundle
+from dtpro_core.envs.maze2d import make_eval_env
+from dtpro_core.features import Normalizer
+from dtpro_core.rollout import run_episodes
+from dtpro_core.scoring import normalized_score
 from serving.client import AsyncDTProClient, DTProClient
 from serving.driver import make_env, run_episode
-from training.envs.maze2d import make_eval_env
-from training.features import Normalizer
-from training.rollout import run_episodes
-from training.scoring import normalized_score
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from dtpro_core.rollout import ContextWindow
 from serving.episode_store import (
     ContextRing,
     EpisodeNotFound,
@@ -15,7 +16,6 @@ from serving.episode_store import (
     InProcessEpisodeStore,
     StoreFull,
 )
-from training.rollout import ContextWindow
 
 K, OBS, ACT = 5, 3, 2
 

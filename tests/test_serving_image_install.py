@@ -47,7 +47,7 @@ def test_the_serving_install_has_no_torch_and_serves_a_bundle(tmp_path: Path, sm
     assert 'pip install --no-cache-dir -c constraints.txt ".[serve]"' in text  # what is replayed here
     srcs = _build_stage_sources()
     # package sources only, and the tested dependency set
-    assert sorted(srcs) == ["README.md", "constraints.txt", "pyproject.toml", "serving/", "training/"]
+    assert sorted(srcs) == ["README.md", "constraints.txt", "dtpro_core/", "pyproject.toml", "serving/", "training/"]
 
     # the build context as the Dockerfile sees it: only what it copies (never the dev venv or caches)
     src = tmp_path / "src"

@@ -17,8 +17,8 @@ sys.meta_path.insert(0, _NoTorch())
 
 def test_torch_free_modules_import_without_torch():
     modules = [
-        "serving.bundle",
-        "serving.manifest",
+        "dtpro_core.bundle",
+        "dtpro_core.manifest",
         "serving.app",
         "serving.client",
         "serving.dependencies",
@@ -35,10 +35,10 @@ def test_torch_free_modules_import_without_torch():
         "serving.server",
         "serving.settings",
         "training.cli",
-        "training.rollout",
-        "training.features",
-        "training.scoring",
-        "training.envs.maze2d",
+        "dtpro_core.rollout",
+        "dtpro_core.features",
+        "dtpro_core.scoring",
+        "dtpro_core.envs.maze2d",
         "training.data.loading",
     ]
     code = BLOCK_TORCH + "\n".join(f"import {m}" for m in modules) + "\nprint('ok')"

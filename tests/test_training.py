@@ -110,8 +110,8 @@ def test_run_dir_refuses_a_different_config(tiny_dataset, tmp_path):
 
 
 def test_policy_windows_are_left_padded_within_one_episode(tiny_dataset):
+    from dtpro_core.features import Normalizer
     from training.data.loading import load_dataset
-    from training.features import Normalizer
 
     ds = load_dataset(DATASET, tiny_dataset)
     st = ds.stats()
@@ -177,7 +177,7 @@ def test_results_command_regenerates_the_readme_table(tmp_path, capsys):
 
 def test_policy_trains_on_standardized_plans(tiny_dataset, tmp_path):
     """Stage 2 sees z standardized with the dataset's z mean/std; the raw encoder output is tiny."""
-    from training.features import PlanStandardizer
+    from dtpro_core.features import PlanStandardizer
 
     art = train(smoke_cfg(tiny_dataset, tmp_path / "s"), quiet=True)
     raw = np.load(tmp_path / "s" / "plans.npy")
@@ -194,7 +194,7 @@ def test_policy_trains_on_standardized_plans(tiny_dataset, tmp_path):
 
 
 def test_replaced_plans_zero_or_shuffle_z_and_nothing_else():
-    from training.rollout import ReplacedPlans
+    from dtpro_core.rollout import ReplacedPlans
 
     class Fixed:
         context_length, max_timestep, plan_dim = 4, 10, 3
@@ -296,8 +296,8 @@ def test_skip_if_recorded_does_not_train_a_config_twice(tiny_dataset, tmp_path, 
 
 
 def test_plan_drop_zeroes_that_share_of_z_and_keeps_old_hashes(tiny_dataset):
+    from dtpro_core.features import Normalizer
     from training.data.loading import load_dataset
-    from training.features import Normalizer
 
     base = build_config(dataset=DATASET, preset="cpu")
     d = base.to_dict()

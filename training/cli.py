@@ -22,8 +22,8 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescription
 
 # --------------------------------------------------------------------------------------- data
 def _cmd_data_make(args: argparse.Namespace) -> int:
-    from training.envs.locomotion import LOCOMOTION_DATASETS
-    from training.envs.maze2d import MAZE2D_DATASETS
+    from dtpro_core.envs.locomotion import LOCOMOTION_DATASETS
+    from dtpro_core.envs.maze2d import MAZE2D_DATASETS
 
     if args.dataset_id in LOCOMOTION_DATASETS:
         from training.datagen.locomotion import make_dataset as make_locomotion
@@ -54,7 +54,7 @@ def _cmd_data_make(args: argparse.Namespace) -> int:
 
 
 def _cmd_data_behaviour(args: argparse.Namespace) -> int:
-    from training.envs.locomotion import LOCOMOTION_ENVS
+    from dtpro_core.envs.locomotion import LOCOMOTION_ENVS
 
     if args.env not in LOCOMOTION_ENVS:
         print(f"error: unknown env {args.env!r}; known: {', '.join(LOCOMOTION_ENVS)}", file=sys.stderr)

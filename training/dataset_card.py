@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from dtpro_core.scoring import normalized_score
 from training.data.loading import load_dataset
-from training.scoring import normalized_score
 
 
 def card_summary(dataset_id: str, data_dir: str | Path, behaviour_dir: str | Path = "behaviour_policies") -> dict[str, Any]:

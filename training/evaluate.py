@@ -13,11 +13,11 @@ from typing import Any
 
 import numpy as np
 
+from dtpro_core.features import Normalizer, PlanStandardizer
+from dtpro_core.rollout import Actor, EpisodeResults, ReplacedPlans, run_episodes
+from dtpro_core.scoring import normalized_score
 from training.config import TrainConfig
 from training.data.dataset import OfflineDataset
-from training.features import Normalizer, PlanStandardizer
-from training.rollout import Actor, EpisodeResults, ReplacedPlans, run_episodes
-from training.scoring import normalized_score
 
 
 def env_id_of(ds: OfflineDataset, cfg: TrainConfig | None = None) -> str:
@@ -28,7 +28,7 @@ def env_id_of(ds: OfflineDataset, cfg: TrainConfig | None = None) -> str:
 
 
 def make_envs(dataset_id: str, n: int) -> list[Any]:
-    from training.envs.registry import make_eval_env
+    from dtpro_core.envs.registry import make_eval_env
 
     return [make_eval_env(dataset_id) for _ in range(n)]
 
@@ -108,7 +108,7 @@ def evaluate_run(
     progress: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a torch policy on the run's evaluation seeds. ``plan_source`` "zeroed"/"shuffled"
-    replaces z (:class:`training.rollout.ReplacedPlans`; ``plan_pool``: standardized dataset z)."""
+    replaces z (:class:`dtpro_core.rollout.ReplacedPlans`; ``plan_pool``: standardized dataset z)."""
     from training.torch_actor import TorchActor
 
     actor: Actor = TorchActor(policy, coder.encoder if coder is not None else None, plan_stats=plan_stats)

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from serving.bundle import load_bundle, sha256_file
-from serving.manifest import FORMAT_VERSION, Manifest
+from dtpro_core.bundle import load_bundle, sha256_file
+from dtpro_core.manifest import FORMAT_VERSION, Manifest
 from training.ledger import git_rev
 from training.models.decision_transformer import LastActionPolicy
 from training.trainer import RunArtifacts
@@ -195,9 +195,9 @@ def export_and_evaluate(
     command: str = "",
 ) -> dict[str, Any]:
     """Export a run, then score the *bundle* (onnxruntime) and record that in its manifest."""
-    from training.envs.registry import make_eval_env, max_episode_steps
+    from dtpro_core.envs.registry import make_eval_env, max_episode_steps
+    from dtpro_core.features import Normalizer
     from training.evaluate import env_id_of, evaluate_actor, reference_scores
-    from training.features import Normalizer
     from training.trainer import load_run
 
     art = load_run(run_dir)

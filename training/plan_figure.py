@@ -69,7 +69,7 @@ def draw_plans(run_dir: str | Path, out: str | Path | None = None, n_starts: int
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from training.envs.maze2d import MAZE2D_DATASETS, goal_xy, make_maze
+    from dtpro_core.envs.maze2d import MAZE2D_DATASETS, goal_xy, make_maze
     from training.evaluate import env_id_of
     from training.plan_search import build_subgoal_dataset
     from training.trainer import load_run

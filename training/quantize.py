@@ -41,8 +41,8 @@ from typing import Any
 
 import numpy as np
 
-from serving.bundle import MANIFEST, Bundle, load_bundle, sha256_file
-from serving.manifest import Manifest
+from dtpro_core.bundle import MANIFEST, Bundle, load_bundle, sha256_file
+from dtpro_core.manifest import Manifest
 
 QUANT_OP_TYPES: tuple[str, ...] = ("MatMul",)
 MIN_WEIGHT_DIM = 32  # thinner weights (token embeddings, action head) stay fp32: error, no speed
@@ -266,8 +266,8 @@ def bundle_score(actor: Any, bundle: Bundle, n_episodes: int, eval_seed: int | N
     Reference scores come from the bundle's (or its fp32 source's) recorded evaluation, so no
     dataset is needed; the seeds default to the training config's ``eval_seed`` (as ``dtpro export``).
     """
+    from dtpro_core.features import Normalizer
     from training.evaluate import evaluate_actor
-    from training.features import Normalizer
 
     m = bundle.manifest
     ev = m.evaluation.get("quantized_from", {}).get("evaluation", m.evaluation)

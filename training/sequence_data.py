@@ -2,7 +2,7 @@
 
 Everything a network sees is prepared once per run in :class:`PreparedData`: normalised states,
 scaled returns-to-go, in-episode timesteps and (for DT-Pro) the frozen encoder's plans. Inference
-applies the very same transforms (:mod:`training.features`), so training and serving cannot drift.
+applies the very same transforms (:mod:`dtpro_core.features`), so training and serving cannot drift.
 
 Policy windows are **left-padded**: a window ends at a uniformly drawn step e and holds the
 ``K`` steps ``e-K+1 .. e`` of e's episode, positions before the episode start being padding with
@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dtpro_core.features import Normalizer
 from training.data.dataset import OfflineDataset
-from training.features import Normalizer
 from training.plan_search import SubgoalDataset
 
 

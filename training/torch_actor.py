@@ -1,4 +1,4 @@
-"""The torch implementation of :class:`training.rollout.Actor` (eval mode, no grad).
+"""The torch implementation of :class:`dtpro_core.rollout.Actor` (eval mode, no grad).
 
 ``plan`` returns the z the policy consumes: the encoder's output, standardized with the run's
 dataset z statistics when it has them.
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from training.features import PlanStandardizer
+from dtpro_core.features import PlanStandardizer
 from training.models.decision_transformer import DecisionTransformer
 from training.models.plan_coder import PlanEncoder
 

@@ -27,10 +27,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from dtpro_core.features import Normalizer, PlanStandardizer
 from training.config import ConfigError, RunNotFoundError, TrainConfig
 from training.data.dataset import OfflineDataset
 from training.data.loading import load_dataset
-from training.features import Normalizer, PlanStandardizer
 from training.models.decision_transformer import DecisionTransformer
 from training.models.plan_coder import PlanCoder, subgoal_decode_errors
 from training.plan_search import build_subgoal_dataset

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from dtpro_core.envs.locomotion import LOCOMOTION_ENVS, MEDIUM_LEVEL_RETURN
 from training.datagen.sac_actor import SacActor, sac_episode_returns
-from training.envs.locomotion import LOCOMOTION_ENVS, MEDIUM_LEVEL_RETURN
 
 LEARNING_STARTS = 10_000
 

@@ -7,7 +7,7 @@
 - ``<env>-medium-replay``: the SAC replay buffer up to the stop (``replay.npz`` beside the policy),
   random warm-up steps included, as D4RL's.
 - ``*-delayed``: the same data with DT's delayed-return relabelling
-  (:func:`training.envs.locomotion.delay_rewards`); evaluated on the :class:`DelayedReward` env.
+  (:func:`dtpro_core.envs.locomotion.delay_rewards`); evaluated on the :class:`DelayedReward` env.
 
 Determinism and resuming (as for maze2d): rollouts are made in chunks of whole episodes, about 100k
 steps each; chunk k runs ``N_ENVS`` lockstep envs whose resets and action noise all derive from
@@ -30,11 +30,11 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
+from dtpro_core.envs.locomotion import D4RL_REF_MIN, LocomotionSpec, delay_rewards, get_spec
 from training.data.d4rl_io import write_d4rl_hdf5
 from training.data.dataset import OfflineDataset
 from training.datagen.chunks import save_chunk
 from training.datagen.sac_actor import SacActor
-from training.envs.locomotion import D4RL_REF_MIN, LocomotionSpec, delay_rewards, get_spec
 
 GENERATOR = "dtpro.locomotion D4RL recipe"
 GENERATOR_VERSION = 1  # bump when a chunk's content would change: stale checkpoints regenerate

@@ -12,8 +12,8 @@ D4RL's ``scripts/generation/generate_maze2d_datasets.py``, re-done on today's en
 - the stream is cut into episodes of ``max_episode_steps`` (``timeouts`` true at each cut and at the
   very end, where the last episode may be shorter; ``terminals`` all false);
 - rewards are relabelled against the FIXED evaluation goal with
-  :func:`training.envs.maze2d.maze2d_reward`, evaluated at the position *after* the step — exactly
-  the reward :func:`training.envs.maze2d.make_eval_env` pays for the same transition. (D4RL's
+  :func:`dtpro_core.envs.maze2d.maze2d_reward`, evaluated at the position *after* the step — exactly
+  the reward :func:`dtpro_core.envs.maze2d.make_eval_env` pays for the same transition. (D4RL's
   relabelling used the position before the step; we prefer dataset and evaluation returns to
   measure the same thing.) The ``s = ns`` skip of D4RL's script on goal changes, which repeats a
   state, is not reproduced: ``observations[t+1]`` always follows from ``actions[t]``.
@@ -39,10 +39,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from training.data.d4rl_io import write_d4rl_hdf5
-from training.data.dataset import OfflineDataset
-from training.datagen.chunks import save_chunk
-from training.envs.maze2d import (
+from dtpro_core.envs.maze2d import (
     GOAL_RADIUS,
     Maze2dSpec,
     WaypointController,
@@ -53,6 +50,9 @@ from training.envs.maze2d import (
     make_eval_env,
     maze2d_reward,
 )
+from training.data.d4rl_io import write_d4rl_hdf5
+from training.data.dataset import OfflineDataset
+from training.datagen.chunks import save_chunk
 
 GENERATOR = "dtpro.maze2d D4RL recipe"
 # Bump whenever the recipe changes what a chunk contains: stale checkpoints are then regenerated.
@@ -304,7 +304,7 @@ def compute_reference_scores(
         "ref_max_score": ctrl["mean"],
         "random": rand,
         "controller": ctrl,
-        "env": "training.envs.maze2d.make_eval_env",
+        "env": "dtpro_core.envs.maze2d.make_eval_env",
         "protocol": "episode i: reset(seed=seed+i), full horizon; ref_min uniform-random policy, "
         "ref_max noise-free WaypointController to the fixed goal",
     }

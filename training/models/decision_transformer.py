@@ -15,7 +15,7 @@ Token layout (``plan_token_mode``), per environment step t, in this order:
 
 z_t is embedded by ``plan_embed``: ``"mlp"`` (Linear-ReLU-Linear, paper D.1's "additional MLP to
 encode the plan") or ``"linear"``. z is expected *standardized* (dataset mean 0, std 1 per
-dimension, training.features.PlanStandardizer): the raw encoder output is ~0.01 in scale.
+dimension, dtpro_core.features.PlanStandardizer): the raw encoder output is ~0.01 in scale.
 
 "off" is literally this module without ``embed_plan``: every other parameter, the blocks, the heads
 and the masking are shared code, so the DT baseline cannot differ by accident. With the same seed

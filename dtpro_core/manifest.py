@@ -41,7 +41,7 @@ class Manifest(BaseModel):
     name: str
     version: str
     method: Literal["dtpro", "dt"]
-    env_id: str  # the evaluation env (a dataset id of training.envs, e.g. maze2d-umaze-dense)
+    env_id: str  # the evaluation env (a dataset id of dtpro_core.envs, e.g. maze2d-umaze-dense)
     dataset_id: str
     obs_dim: int = Field(gt=0)
     act_dim: int = Field(gt=0)

@@ -10,28 +10,28 @@ import gymnasium as gym
 
 
 def is_known(dataset_id: str) -> bool:
-    from training.envs.locomotion import LOCOMOTION_DATASETS
-    from training.envs.maze2d import MAZE2D_DATASETS
+    from dtpro_core.envs.locomotion import LOCOMOTION_DATASETS
+    from dtpro_core.envs.maze2d import MAZE2D_DATASETS
 
     return dataset_id in MAZE2D_DATASETS or dataset_id in LOCOMOTION_DATASETS
 
 
 def known_ids() -> list[str]:
-    from training.envs.locomotion import LOCOMOTION_DATASETS
-    from training.envs.maze2d import MAZE2D_DATASETS
+    from dtpro_core.envs.locomotion import LOCOMOTION_DATASETS
+    from dtpro_core.envs.maze2d import MAZE2D_DATASETS
 
     return sorted(MAZE2D_DATASETS) + sorted(LOCOMOTION_DATASETS)
 
 
 def make_eval_env(dataset_id: str) -> gym.Env:
-    from training.envs.locomotion import LOCOMOTION_DATASETS
+    from dtpro_core.envs.locomotion import LOCOMOTION_DATASETS
 
     if dataset_id in LOCOMOTION_DATASETS:
-        from training.envs.locomotion import make_eval_env as make_locomotion
+        from dtpro_core.envs.locomotion import make_eval_env as make_locomotion
 
         return make_locomotion(dataset_id)
-    from training.envs.maze2d import MAZE2D_DATASETS
-    from training.envs.maze2d import make_eval_env as make_maze
+    from dtpro_core.envs.maze2d import MAZE2D_DATASETS
+    from dtpro_core.envs.maze2d import make_eval_env as make_maze
 
     if dataset_id in MAZE2D_DATASETS:
         return make_maze(dataset_id)
@@ -39,10 +39,10 @@ def make_eval_env(dataset_id: str) -> gym.Env:
 
 
 def max_episode_steps(dataset_id: str) -> int:
-    from training.envs.locomotion import LOCOMOTION_DATASETS
+    from dtpro_core.envs.locomotion import LOCOMOTION_DATASETS
 
     if dataset_id in LOCOMOTION_DATASETS:
         return LOCOMOTION_DATASETS[dataset_id].max_episode_steps
-    from training.envs.maze2d import get_spec
+    from dtpro_core.envs.maze2d import get_spec
 
     return get_spec(dataset_id).max_episode_steps

@@ -17,12 +17,15 @@ import numpy as np
 import onnxruntime as ort
 from pydantic import ValidationError
 
-from serving.manifest import Manifest, OnnxFile
+from dtpro_core.errors import UserError
+from dtpro_core.manifest import Manifest, OnnxFile
 
 MANIFEST = "manifest.json"
 
 
-class BundleError(RuntimeError):
+class BundleError(UserError, RuntimeError):
+    """A bundle that cannot be served as it is (missing, edited, inconsistent): the message says which file."""
+
     def __init__(self, bundle: str | Path, problem: str) -> None:
         self.bundle, self.problem = str(bundle), problem
         super().__init__(f"bundle {bundle}: {problem}")
@@ -92,7 +95,7 @@ def _open(root: Path, spec: OnnxFile, so: ort.SessionOptions) -> ort.InferenceSe
 
 @dataclass
 class Bundle:
-    """A loaded, verified bundle; ``plan``/``act`` make it an Actor for :mod:`training.rollout`."""
+    """A loaded, verified bundle; ``plan``/``act`` make it an Actor for :mod:`dtpro_core.rollout`."""
 
     path: Path
     manifest: Manifest

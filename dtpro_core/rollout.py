@@ -21,7 +21,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from training.features import Normalizer
+from dtpro_core.features import Normalizer
 
 
 class Actor(Protocol):

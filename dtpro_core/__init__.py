@@ -1,0 +1,14 @@
+"""What training and serving share, depending on neither: the policy's contract with the world.
+
+- :mod:`dtpro_core.manifest` and :mod:`dtpro_core.bundle`: the exported bundle's format (the
+  manifest schema) and its torch-free onnxruntime loader; training writes bundles, serving loads them.
+- :mod:`dtpro_core.envs`: dataset id -> evaluation env (Maze2d, Gym-MuJoCo locomotion).
+- :mod:`dtpro_core.scoring`: the normalized score.
+- :mod:`dtpro_core.features` and :mod:`dtpro_core.rollout`: network units and the acting loop
+  (context window, one-step replanning), shared by evaluation and the server's reference behaviour.
+- :mod:`dtpro_core.errors`: :class:`~dtpro_core.errors.UserError`, what the CLI prints as one line.
+
+Never imports ``training``, ``serving``, ``clients`` or ``dtpro_cli`` (tests/test_import_layers.py),
+and never torch. Heavy optional dependencies (gymnasium, onnxruntime) are imported only by the
+modules that need them, so ``import dtpro_core`` itself costs nothing.
+"""
