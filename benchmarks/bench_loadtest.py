@@ -1,6 +1,6 @@
 """Load test, side by side in one run: a naive baseline server, ours unbatched, ours micro-batched.
 
-Every server runs in its own subprocess on loopback; the load generator (:mod:`serving.loadtest`)
+Every server runs in its own subprocess on loopback; the load generator (:mod:`clients.loadtest`)
 runs in this process on the same machine.
 
 1. **model-only floor** — in this process, the bundle's plan encoder + policy through onnxruntime
@@ -50,8 +50,8 @@ from pydantic import BaseModel
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from clients import loadtest as lt  # noqa: E402
 from dtpro_core.bundle import read_manifest  # noqa: E402
-from serving import loadtest as lt  # noqa: E402
 from serving.routes import Service  # noqa: E402  (module level: FastAPI resolves the string annotations here)
 from serving.schemas import StepRequest, StepResponse  # noqa: E402
 
@@ -187,11 +187,11 @@ def naive_main(args: argparse.Namespace) -> int:
 # ============================================================================ model-only floor
 def _windows(model: Any, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
     """B realistic full windows (every slot filled, as mid-episode)."""
-    from serving.batching import _Buffers, fill_row
+    from serving.batching import BatchBuffers, fill_row
 
     m = model.manifest
     rng = np.random.default_rng(seed)
-    bufs = _Buffers(batch, m.context_length, m.obs_dim, m.act_dim, model.plan_width)
+    bufs = BatchBuffers(batch, m.context_length, m.obs_dim, m.act_dim, model.plan_width)
     for r in range(batch):
         ring = model.new_ring()
         for t in range(m.context_length + 3):
@@ -268,7 +268,7 @@ def profile_stages(bundle_dir: Path, reps: int = 2000) -> dict[str, float]:
     """Mean µs of each piece of one step, in process (no network), as the server runs them."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from serving.episode_service import _check_observation, request_hash
+    from serving.episode_service import check_observation, request_hash
     from serving.episode_store import EpisodeState, InProcessEpisodeStore
     from serving.metrics import Metrics
     from serving.model_registry import LoadedModel
@@ -299,7 +299,7 @@ def profile_stages(bundle_dir: Path, reps: int = 2000) -> dict[str, float]:
     out: dict[str, float] = {}
     out["json+pydantic: parse and validate the body"] = timed(lambda: StepRequest.model_validate_json(body))
     out["request_hash (idempotency digest)"] = timed(lambda: request_hash(req))
-    out["validate observation + normalise"] = timed(lambda: _check_observation(model, req.observation))
+    out["validate observation + normalise"] = timed(lambda: check_observation(model, req.observation))
     store = InProcessEpisodeStore(16, 600.0)
     st = EpisodeState("e", model.name, 1.0, 1.0, ring, time.time(), time.time())
     asyncio.run(store.create(st))
@@ -536,7 +536,7 @@ def pyspy_profile(pid: int, seconds: float, out_raw: Path) -> dict[str, Any] | N
 
 # ============================================================================ the side-by-side run
 def _env_pool(env_id: str, n: int) -> list[Any]:
-    from serving.driver import make_env
+    from clients.driver import make_env
 
     return [make_env(env_id) for _ in range(n)]
 
@@ -675,7 +675,7 @@ def main() -> int:
             print(f"  {v:9.1f} µs  {k}", flush=True)
 
     env_pool = _env_pool(manifest.env_id, max(concurrencies))
-    from serving.driver import make_env
+    from clients.driver import make_env
 
     trajs = lt.record_trajectories(lambda: make_env(manifest.env_id), 8, manifest.max_episode_steps)
     common = {"DTPRO_MODELS_DIR": str(models_dir.resolve()), "DTPRO_DEFAULT_MODEL": bundle.name}
@@ -754,7 +754,7 @@ def main() -> int:
                     "loadavg_1m_start": load_start, "loadavg_1m_end": os.getloadavg()[0]},
         "model": {"name": bundle.name, "method": manifest.method, "context_length": manifest.context_length,
                   "embed_dim": tc.get("embed_dim"), "n_layers": tc.get("n_layers"), "plan_dim": manifest.plan_dim},
-        "setup": {"client": "serving.loadtest lean HTTP/1.1 client, one keep-alive connection per episode, uvloop, this process",
+        "setup": {"client": "clients.loadtest lean HTTP/1.1 client, one keep-alive connection per episode, uvloop, this process",
                   "servers": "each in its own subprocess, uvicorn (httptools, uvloop), loopback, access log off",
                   "duration_s": args.duration, "warmup_s": args.warmup, "open_loop_slots": args.slots,
                   "batched_settings": batched_env, "ab_src": args.ab_src, "ab_rev": base_rev,

@@ -154,13 +154,13 @@ def export_artifacts(art: Any, out: Path, **kwargs: Any) -> Path:
 
 def export_policy(policy: torch.nn.Module, path: Path, k: int, obs: int, plan: int, act: int, skip_final_layer: bool) -> Path:
     """policy.onnx alone, exported exactly as ``training.export`` does (same helper, same settings)."""
-    from training.export import POLICY_INPUTS, _export
+    from training.export import POLICY_INPUTS, export_onnx
     from training.models.decision_transformer import LastActionPolicy
 
     b = 2
     window = (torch.zeros(b, k, 1), torch.zeros(b, k, obs), torch.zeros(b, k, plan), torch.zeros(b, k, act),
               torch.zeros(b, k, dtype=torch.int64), torch.ones(b, k))
-    _export(LastActionPolicy(policy.eval(), skip_final_layer), window, POLICY_INPUTS, ["action"], path)
+    export_onnx(LastActionPolicy(policy.eval(), skip_final_layer), window, POLICY_INPUTS, ["action"], path)
     return path
 
 

@@ -45,10 +45,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from training.data.dataset import OfflineDataset  # noqa: E402
 from training.plan_search import (  # noqa: E402
-    _episode_shapes,
-    _rtg_search,
     build_subgoal_dataset,
     decay_factors,
+    episode_shapes,
+    rtg_search,
     subgoal_indices,
     subgoal_indices_naive,
 )
@@ -184,7 +184,7 @@ def bench_variant(name: str, ds: OfflineDataset, args: argparse.Namespace) -> di
     n = args.n_subgoals
     starts, ends = ds.episode_bounds()
     rtg = ds.returns_to_go()
-    shapes = np.bincount(_episode_shapes(rtg, starts, ends), minlength=3)
+    shapes = np.bincount(episode_shapes(rtg, starts, ends), minlength=3)
     print(
         f"\n== {name}: {ds.n_steps} steps, {starts.size} episodes, n={n}; episode RTG shapes: "
         + ", ".join(f"{s} {c}" for s, c in zip(SHAPE_NAMES, shapes.tolist())),
@@ -197,7 +197,7 @@ def bench_variant(name: str, ds: OfflineDataset, args: argparse.Namespace) -> di
             out[s:e] = subgoal_indices(rtg[s:e], n) + s
         return out
 
-    fast = Timings(lambda: _rtg_search(rtg, starts, ends, n))
+    fast = Timings(lambda: rtg_search(rtg, starts, ends, n))
     per_ep = Timings(per_episode)
     build = Timings(lambda: build_subgoal_dataset(ds, n).subgoal_index)
     first_half = (args.repeats + 1) // 2

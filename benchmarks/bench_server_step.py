@@ -37,8 +37,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from clients.driver import make_env  # noqa: E402
 from serving.client import DTProClient  # noqa: E402
-from serving.driver import make_env  # noqa: E402
 from serving.model_registry import LoadedModel  # noqa: E402
 
 

@@ -16,11 +16,13 @@ FROM ${PYTHON_IMAGE} AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONDONTWRITEBYTECODE=1
 RUN python -m venv /opt/venv
 WORKDIR /src
-# only what the package is built from (no tests, datasets or runs: see .dockerignore as well)
+# only what the server is built from: the server runtime, the contract it shares with training
+# (bundle format) and the `dtpro` command; no training/ or clients/ code (the import-layer test,
+# tests/test_import_layers.py, keeps serving/ from needing them), no tests, datasets or runs
 COPY pyproject.toml README.md constraints.txt ./
 COPY dtpro_core/ dtpro_core/
 COPY serving/ serving/
-COPY training/ training/
+COPY dtpro_cli/ dtpro_cli/
 # the `serve` extra only; torch is in `train`, so the check after it fails the build if torch ever
 # creeps in through a dependency
 RUN /opt/venv/bin/pip install --no-cache-dir -c constraints.txt ".[serve]" \

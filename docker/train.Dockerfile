@@ -21,8 +21,10 @@ RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu 
 
 WORKDIR /opt/dtpro/src
 COPY pyproject.toml README.md ./
+COPY dtpro_cli/ dtpro_cli/
 COPY dtpro_core/ dtpro_core/
 COPY serving/ serving/
+COPY clients/ clients/
 COPY training/ training/
 # train (torch, onnx, data and env) + serve (the HTTP clients that `dtpro drive` uses) + behaviour
 # (stable-baselines3, for `dtpro data behaviour`). DL3013: this

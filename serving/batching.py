@@ -70,7 +70,7 @@ class BatcherOverloaded(RuntimeError):
         self.limit = limit
 
 
-class _Buffers:
+class BatchBuffers:
     """Preallocated (max_size, …) inputs of one batch; reused once the batch has been answered."""
 
     __slots__ = ("rtg", "states", "plans", "actions", "timesteps", "mask", "s_now", "r_now")
@@ -86,7 +86,7 @@ class _Buffers:
         self.r_now = np.zeros((size, 1), np.float32)
 
 
-def fill_row(bufs: _Buffers, r: int, ring: ContextRing, rtg_scaled: float, state_norm: np.ndarray, timestep: int) -> None:
+def fill_row(bufs: BatchBuffers, r: int, ring: ContextRing, rtg_scaled: float, state_norm: np.ndarray, timestep: int) -> None:
     """Write row ``r``: the window :meth:`ContextRing.window_with` would build, plan slot left 0.
 
     The ring's newest ``n`` steps are at most two contiguous slices of the ring arrays (it wraps),
@@ -115,7 +115,7 @@ def fill_row(bufs: _Buffers, r: int, ring: ContextRing, rtg_scaled: float, state
 
 @dataclass
 class _Batch:
-    bufs: _Buffers
+    bufs: BatchBuffers
     t_first: float  # loop time of the first row (window_s counts from it)
     futures: list[asyncio.Future] = field(default_factory=list)
 
@@ -152,7 +152,7 @@ class MicroBatcher:
         self.max_size, self.window_s, self.max_inflight, self.max_queued = max_size, window_s, max_inflight, max_queued
         m = model.manifest
         self._shape = (max_size, m.context_length, m.obs_dim, m.act_dim, model.plan_width)
-        self._free: list[_Buffers] = []
+        self._free: list[BatchBuffers] = []
         self._filling: _Batch | None = None
         self._ready: deque[_Batch] = deque()  # full batches waiting for an executor slot
         self._inflight = 0
@@ -178,7 +178,7 @@ class MicroBatcher:
         loop = asyncio.get_running_loop()
         batch = self._filling
         if batch is None:
-            batch = self._filling = _Batch(self._free.pop() if self._free else _Buffers(*self._shape), loop.time())
+            batch = self._filling = _Batch(self._free.pop() if self._free else BatchBuffers(*self._shape), loop.time())
         fill_row(batch.bufs, batch.n, ring, float(rtg_scaled), state_norm, timestep)
         fut: asyncio.Future[tuple[np.ndarray, np.ndarray]] = loop.create_future()
         batch.futures.append(fut)
@@ -221,7 +221,7 @@ class MicroBatcher:
         fut = loop.run_in_executor(self.executor, self._compute, batch.bufs, batch.n)
         fut.add_done_callback(lambda f: self._done(loop, batch, f))
 
-    def _compute(self, bufs: _Buffers, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def _compute(self, bufs: BatchBuffers, n: int) -> tuple[np.ndarray, np.ndarray]:
         """In a worker thread: one plan-encoder run and one policy run for ``n`` rows, then the clip."""
         model = self.model
         b = model.bundle

@@ -54,7 +54,7 @@ def _not_found(episode_id: str) -> ApiError:
     return ApiError(ErrorCode.episode_not_found, f"no live episode {shown!r} (never created, ended, or expired)")
 
 
-def _check_observation(model: LoadedModel, values: list[float]) -> np.ndarray:
+def check_observation(model: LoadedModel, values: list[float]) -> np.ndarray:
     """The observation as float32 normalized state, or a 422 saying what is wrong with it."""
     m = model.manifest
     if len(values) != m.obs_dim:
@@ -183,7 +183,7 @@ class EpisodeService:
             raise ApiError(ErrorCode.step_out_of_order, f"expected step {st.next_step}, got {req.step}")
 
         model = self.registry.get(st.model)
-        state_norm = _check_observation(model, req.observation)
+        state_norm = check_observation(model, req.observation)
         if not math.isfinite(req.reward):
             raise ApiError(ErrorCode.invalid_reward, f"reward is {req.reward!r}; it must be finite")
         if abs(req.reward) > model.bounds.max_abs_reward:  # at every step (step 0's reward is ignored, not unchecked)

@@ -39,7 +39,7 @@ def main() -> int:
     root = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).resolve().parents[1]
     port = _free_port()
     env = {**os.environ, "DTPRO_LOG_LEVEL": "error", "DTPRO_WARMUP_RUNS": "1", "DTPRO_WORKER_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "training.cli", "serve", "--port", str(port)], cwd=root, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "dtpro_cli", "serve", "--port", str(port)], cwd=root, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120

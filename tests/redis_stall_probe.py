@@ -65,7 +65,7 @@ def main() -> int:
            "DTPRO_WARMUP_RUNS": "1", "DTPRO_LOG_LEVEL": "warning", "DTPRO_REDIS_LOCK_MS": str(args.lock_ms),
            "DTPRO_REDIS_TIMEOUT_S": str(args.timeout_s)}
     log = (tmp / "serve.log").open("wb")
-    server = subprocess.Popen([sys.executable, "-m", "training.cli", "serve", "--port", str(sport)], cwd=ROOT, env=env,
+    server = subprocess.Popen([sys.executable, "-m", "dtpro_cli", "serve", "--port", str(sport)], cwd=ROOT, env=env,
                               stdout=log, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{sport}"
     out: dict = {"episodes": args.episodes, "pause_s": args.pause_s, "lock_ms": args.lock_ms, "timeout_s": args.timeout_s}

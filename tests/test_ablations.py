@@ -83,7 +83,7 @@ def _row(method: str, seed: int, score: float, **changes) -> dict:
 
 
 def test_ablation_tables_and_figures_render_from_a_fixture_ledger(tmp_path, capsys):
-    from training.cli import main as cli_main
+    from dtpro_cli.main import main as cli_main
 
     led = tmp_path / "ledger.jsonl"
     rows = [_row("dt", 0, 30.0), _row("dt", 1, 32.0), _row("dtpro", 0, 40.0), _row("dtpro", 1, 44.0),

@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from serving.batching import BatcherOverloaded, MicroBatcher, _Buffers, batchable, fill_row
+from serving.batching import BatchBuffers, BatcherOverloaded, MicroBatcher, batchable, fill_row
 from serving.client import AsyncDTProClient
 from serving.episode_store import ContextRing
 from serving.model_registry import LoadedModel
@@ -67,7 +67,7 @@ def test_a_batch_row_is_exactly_the_window_the_unbatched_path_builds(which, dtpr
     model = dtpro_model if which == "dtpro" else dt_model
     m = model.manifest
     cases = _cases(model, 16)
-    bufs = _Buffers(16, m.context_length, m.obs_dim, m.act_dim, model.plan_width)
+    bufs = BatchBuffers(16, m.context_length, m.obs_dim, m.act_dim, model.plan_width)
     # dirty buffers first: rows are reused, so every padded slot must be rewritten
     for arr in (bufs.rtg, bufs.states, bufs.plans, bufs.actions, bufs.mask):
         arr.fill(7.0)

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from training.cli import main
+from dtpro_cli.main import main
 
 
 def _err(capsys) -> str:
@@ -48,7 +48,7 @@ def test_a_run_dir_of_another_config_says_how_to_resume(tiny_dataset_dir, tmp_pa
 
 def test_a_command_that_needs_torch_says_which_extra_to_install(tmp_path):
     # a serving-only install: torch is not importable
-    code = ("import sys; sys.modules['torch'] = None; from training.cli import main; "
+    code = ("import sys; sys.modules['torch'] = None; from dtpro_cli.main import main; "
             f"sys.exit(main(['eval', {str(tmp_path)!r}]))")
     (tmp_path / "config.json").write_text("{}")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

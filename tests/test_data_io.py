@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from training.cli import main as cli_main
+from dtpro_cli.main import main as cli_main
 from training.data.d4rl_io import read_d4rl_hdf5, sidecar_path, write_d4rl_hdf5
 from training.data.dataset import OfflineDataset
 from training.data.errors import DatasetError

@@ -1,4 +1,4 @@
-"""The load generator (serving/loadtest.py) counts what happened, and the server degrades with 503s.
+"""The load generator (clients/loadtest.py) counts what happened, and the server degrades with 503s.
 
 Tiny runs against real servers on loopback; no assertion on how fast anything is. The open-loop
 checks use a stub server that takes at least 50 ms per step, which makes a late schedule certain.
@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
+from clients import loadtest as lt
 from dtpro_core.envs.maze2d import make_eval_env
-from serving import loadtest as lt
 
 
 def _env() -> object:
@@ -240,13 +240,13 @@ def test_a_reset_idempotent_request_is_resent_and_a_closed_idle_connection_reope
 
 # ------------------------------------------------------------------------------ CLI and plot
 def test_loadtest_help_lists_its_flags():
-    out = subprocess.run([sys.executable, "-m", "training.cli", "loadtest", "--help"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-m", "dtpro_cli", "loadtest", "--help"], capture_output=True, text=True, check=True).stdout
     for flag in ("--mode", "--url", "--spawn-server", "--concurrency", "--rate", "--duration", "--warmup", "--json-out", "--plot"):
         assert flag in out
 
 
 def test_dtpro_loadtest_against_a_url_writes_json_and_a_plot(live_server, tmp_path: Path, capsys):
-    from training.cli import main
+    from dtpro_cli.main import main
 
     js, png = tmp_path / "lt.json", tmp_path / "lt.png"
     assert main(["loadtest", "--url", live_server.url, "--concurrency", "1,2", "--duration", "0.5", "--warmup", "0.1",

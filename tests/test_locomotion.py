@@ -110,7 +110,7 @@ def test_medium_generation_is_deterministic_and_resumes_bit_identically(tmp_path
 
 
 def test_data_make_writes_medium_and_delayed_with_reference_scores(tmp_path, behaviour_dir, capsys):
-    from training.cli import main
+    from dtpro_cli.main import main
 
     out = tmp_path / "data"
     for did in ("hopper-medium", "hopper-medium-delayed"):
@@ -131,7 +131,7 @@ def test_data_make_writes_medium_and_delayed_with_reference_scores(tmp_path, beh
 
 
 def test_data_make_without_a_behaviour_policy_says_what_to_run(tmp_path, capsys):
-    from training.cli import main
+    from dtpro_cli.main import main
 
     rc = main(["data", "make", "walker2d-medium", "--out-dir", str(tmp_path), "--behaviour-dir", str(tmp_path)])
     assert rc == 2
@@ -142,7 +142,7 @@ def test_data_make_without_a_behaviour_policy_says_what_to_run(tmp_path, capsys)
 
 
 def test_delayed_dtpro_run_relabels_rtg_with_the_critic_and_records_it(tmp_path, behaviour_dir):
-    from training.cli import main
+    from dtpro_cli.main import main
     from training.config import build_config
     from training.pipeline import train_and_record
 
@@ -164,7 +164,7 @@ def test_delayed_dtpro_run_relabels_rtg_with_the_critic_and_records_it(tmp_path,
 
 
 def test_dataset_card_is_generated_from_the_data(tmp_path, behaviour_dir):
-    from training.cli import main
+    from dtpro_cli.main import main
 
     out = tmp_path / "data"
     assert main(["data", "make", "hopper-medium", "--steps", "600", "--out-dir", str(out), "--behaviour-dir",
@@ -195,8 +195,8 @@ def test_committed_behaviour_policies_are_medium_level(env_name, gym_id, bound):
 
 def test_a_delayed_hopper_bundle_is_served_and_driven_over_http(tmp_path, behaviour_dir, live_server_factory):
     """Locomotion end to end: train (smoke) → ONNX bundle → real uvicorn → `dtpro drive` on the delayed env."""
-    from serving.driver import drive
-    from training.cli import main
+    from clients.driver import drive
+    from dtpro_cli.main import main
     from training.config import build_config
     from training.export import export_bundle
     from training.trainer import train

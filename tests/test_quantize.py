@@ -111,7 +111,7 @@ def test_matmul_attention_export_keeps_parity(smoke_bundle_dir: Path, tmp_path: 
     import onnxruntime as ort
     import torch
 
-    from training.export import POLICY_INPUTS, _export
+    from training.export import POLICY_INPUTS, export_onnx
     from training.models.decision_transformer import LastActionPolicy
     from training.torch_actor import TorchActor
     from training.trainer import load_run
@@ -123,7 +123,7 @@ def test_matmul_attention_export_keeps_parity(smoke_bundle_dir: Path, tmp_path: 
               torch.zeros(2, k, dtype=torch.int64), torch.ones(2, k))
     policy.set_attn_impl("matmul")
     try:
-        _export(LastActionPolicy(policy, True), window, POLICY_INPUTS, ["action"], tmp_path / "policy.onnx")
+        export_onnx(LastActionPolicy(policy, True), window, POLICY_INPUTS, ["action"], tmp_path / "policy.onnx")
     finally:
         policy.set_attn_impl("sdpa")
     sess = ort.InferenceSession(str(tmp_path / "policy.onnx"), providers=["CPUExecutionProvider"])

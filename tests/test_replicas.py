@@ -74,7 +74,7 @@ class Replica:
                "DTPRO_REDIS_LOCK_MS": "1000"}
         env.update({f"DTPRO_{k.upper()}": str(v) for k, v in settings.items()})
         with self.log.open("wb") as out:
-            self.proc = subprocess.Popen([sys.executable, "-m", "training.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port)],
+            self.proc = subprocess.Popen([sys.executable, "-m", "dtpro_cli", "serve", "--host", "127.0.0.1", "--port", str(self.port)],
                                          cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
 
     def wait_ready(self, timeout: float = 120.0) -> Replica:

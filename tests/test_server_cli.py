@@ -11,7 +11,7 @@ from serving.settings import REPO_MODELS_DIR, ServerSettings
 
 
 def test_serve_help_lists_every_setting_with_its_default_and_env_var():
-    out = subprocess.run([sys.executable, "-m", "training.cli", "serve", "--help"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-m", "dtpro_cli", "serve", "--help"], capture_output=True, text=True, check=True).stdout
     flat = " ".join(out.split())
     for name in ServerSettings.model_fields:
         assert f"--{name.replace('_', '-')}" in out, name
@@ -20,7 +20,7 @@ def test_serve_help_lists_every_setting_with_its_default_and_env_var():
 
 
 def test_drive_help():
-    out = subprocess.run([sys.executable, "-m", "training.cli", "drive", "--help"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-m", "dtpro_cli", "drive", "--help"], capture_output=True, text=True, check=True).stdout
     for flag in ("--url", "--episodes", "--seed", "--model", "--target-return"):
         assert flag in out
 
@@ -33,7 +33,7 @@ def test_settings_from_env_and_flags_override_env(monkeypatch, tmp_path):
     assert s.port == 9100 and s.api_keys == ["alpha", "beta"] and s.resolved_models_dir() == tmp_path
 
     import serving.server
-    from training.cli import main
+    from dtpro_cli.main import main
 
     seen = {}
     monkeypatch.setattr(serving.server, "serve", lambda settings: seen.setdefault("s", settings) and 0)
@@ -44,7 +44,7 @@ def test_settings_from_env_and_flags_override_env(monkeypatch, tmp_path):
 
 
 def test_invalid_flags_are_refused_with_a_message(capsys):
-    from training.cli import main
+    from dtpro_cli.main import main
 
     assert main(["serve", "--max-episodes", "0"]) == 2
     assert "max_episodes" in capsys.readouterr().err

@@ -18,13 +18,13 @@ import httpx
 import numpy as np
 import pytest
 
+from clients.driver import make_env, run_episode
 from dtpro_core.bundle import load_bundle
 from dtpro_core.envs.maze2d import make_eval_env
 from dtpro_core.features import Normalizer
 from dtpro_core.rollout import run_episodes
 from dtpro_core.scoring import normalized_score
 from serving.client import AsyncDTProClient, DTProClient
-from serving.driver import make_env, run_episode
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ def test_a_full_episode_over_http_equals_run_episodes(live_server, models_dir, m
 
 
 def test_dtpro_drive_reports_return_and_normalized_score(live_server, models_dir, capsys):
-    from training.cli import main
+    from dtpro_cli.main import main
 
     assert main(["drive", "--url", live_server.url, "--episodes", "1", "--seed", "3"]) == 0
     out = json.loads(capsys.readouterr().out)

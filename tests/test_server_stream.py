@@ -15,9 +15,9 @@ from test_server_http import reference
 from websockets.asyncio.client import connect
 from websockets.exceptions import InvalidStatus
 
-from serving import loadtest as lt
+from clients import loadtest as lt
+from clients.driver import drive, make_env
 from serving.client import AsyncDTProClient, DTProClient, DTProError
-from serving.driver import drive, make_env
 
 OBS = [0.5, -0.25, 0.0, 0.1]
 

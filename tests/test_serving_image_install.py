@@ -46,8 +46,9 @@ def test_the_serving_install_has_no_torch_and_serves_a_bundle(tmp_path: Path, sm
     text = DOCKERFILE.read_text()
     assert 'pip install --no-cache-dir -c constraints.txt ".[serve]"' in text  # what is replayed here
     srcs = _build_stage_sources()
-    # package sources only, and the tested dependency set
-    assert sorted(srcs) == ["README.md", "constraints.txt", "dtpro_core/", "pyproject.toml", "serving/", "training/"]
+    # package sources only (the server, the shared contract, the CLI: no training/ or clients/), and the
+    # tested dependency set
+    assert sorted(srcs) == ["README.md", "constraints.txt", "dtpro_cli/", "dtpro_core/", "pyproject.toml", "serving/"]
 
     # the build context as the Dockerfile sees it: only what it copies (never the dev venv or caches)
     src = tmp_path / "src"
@@ -76,6 +77,10 @@ def test_the_serving_install_has_no_torch_and_serves_a_bundle(tmp_path: Path, sm
     no_torch, where = probe.stdout.split()
     assert no_torch == "True", "torch is importable in the serving install"
     assert Path(where).is_relative_to(env_dir), f"serving imported from {where}, not from the fresh install"
+    # a training command in this install says what is missing in one line (no training/ package here)
+    train = subprocess.run([str(bindir / "dtpro"), "eval", "no-run"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert train.returncode == 2 and "needs the training/ package" in train.stderr, train.stderr
+    assert "Traceback" not in train.stderr
 
     port = _free_port()
     url = f"http://127.0.0.1:{port}"

@@ -22,7 +22,7 @@ def test_torch_free_modules_import_without_torch():
         "serving.app",
         "serving.client",
         "serving.dependencies",
-        "serving.driver",
+        "clients.driver",
         "serving.episode_service",
         "serving.episode_store",
         "serving.errors",
@@ -34,7 +34,7 @@ def test_torch_free_modules_import_without_torch():
         "serving.schemas",
         "serving.server",
         "serving.settings",
-        "training.cli",
+        "dtpro_cli.main",
         "dtpro_core.rollout",
         "dtpro_core.features",
         "dtpro_core.scoring",
@@ -47,7 +47,7 @@ def test_torch_free_modules_import_without_torch():
     assert out.stdout.strip() == "ok"
     # building the CLI (what `dtpro serve` and `dtpro --help` do first) loads no torch module at all
     probe = subprocess.run(
-        [sys.executable, "-c", BLOCK_TORCH + "import training.cli, training.config, sys; training.cli.build_parser(); "
+        [sys.executable, "-c", BLOCK_TORCH + "import dtpro_cli.main, training.config, sys; dtpro_cli.main.build_parser(); "
          "print(sorted(m for m in sys.modules if m.startswith('torch')))"],
         capture_output=True, text=True,
     )

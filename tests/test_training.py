@@ -157,7 +157,7 @@ def test_results_table_shows_setup_plan_ablation_and_commit(tmp_path):
 
 
 def test_results_command_regenerates_the_readme_table(tmp_path, capsys):
-    from training.cli import main as cli_main
+    from dtpro_cli.main import main as cli_main
 
     led = tmp_path / "ledger.jsonl"
     base = {"dataset": "d", "train_steps": {"stage1": 1, "stage2": 2}, "config": {}, "return_mean": 1.0}
@@ -237,7 +237,7 @@ def _git_repo(path):
 def test_committed_ledger_refuses_a_dirty_tree_and_names_the_commit(tiny_dataset, tmp_path, monkeypatch, capsys):
     from pathlib import Path
 
-    from training.cli import main as cli_main
+    from dtpro_cli.main import main as cli_main
 
     repo = _git_repo(tmp_path / "repo")
     monkeypatch.chdir(repo)
@@ -267,7 +267,7 @@ def test_committed_ledger_refuses_a_dirty_tree_and_names_the_commit(tiny_dataset
 
 
 def test_plans_command_draws_a_tiny_run(tiny_dataset, tmp_path, capsys):
-    from training.cli import main as cli_main
+    from dtpro_cli.main import main as cli_main
 
     train(smoke_cfg(tiny_dataset, tmp_path / "p"), quiet=True)
     out = tmp_path / "plans.png"
@@ -280,7 +280,7 @@ def test_plans_command_draws_a_tiny_run(tiny_dataset, tmp_path, capsys):
 
 
 def test_skip_if_recorded_does_not_train_a_config_twice(tiny_dataset, tmp_path, capsys):
-    from training.cli import main as cli_main
+    from dtpro_cli.main import main as cli_main
 
     led = tmp_path / "ledger.jsonl"
     args = ["train", "--dataset", DATASET, "--data-dir", str(tiny_dataset), "--preset", "smoke", "--ledger", str(led),

@@ -20,6 +20,8 @@ from typing import Any, Literal
 
 from pydantic import TypeAdapter, ValidationError
 
+from dtpro_core.errors import UserError
+
 CONFIG_DIR = Path(__file__).parent / "configs"
 
 # The choice fields, as types: pydantic checks them (and every other field's type) in validate().
@@ -32,11 +34,11 @@ PlanEmbedKind = Literal["mlp", "linear"]
 AttnImplName = Literal["matmul", "sdpa"]
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A config the user wrote is wrong (unknown key or preset, bad value, run dir of another run)."""
 
 
-class RunNotFoundError(FileNotFoundError):
+class RunNotFoundError(UserError, FileNotFoundError):
     """A run folder that holds no trained run."""
 
 

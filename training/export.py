@@ -28,7 +28,7 @@ OPSET = 18
 POLICY_INPUTS = ["rtg", "states", "plans", "actions", "timesteps", "attention_mask"]
 
 
-def _export(module: torch.nn.Module, args: tuple[torch.Tensor, ...], names: list[str], out_names: list[str], path: Path) -> None:
+def export_onnx(module: torch.nn.Module, args: tuple[torch.Tensor, ...], names: list[str], out_names: list[str], path: Path) -> None:
     batch = torch.export.Dim("batch", min=1, max=4096)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -103,7 +103,7 @@ def export_bundle(
     attn_impl = policy.blocks[0].attn.attn_impl
     policy.set_attn_impl("matmul")
     try:
-        _export(LastActionPolicy(policy, skip_final_layer), window, POLICY_INPUTS, ["action"], tmp / "policy.onnx")
+        export_onnx(LastActionPolicy(policy, skip_final_layer), window, POLICY_INPUTS, ["action"], tmp / "policy.onnx")
     finally:
         policy.set_attn_impl(attn_impl)  # the caller's model is left as it was given
     files: dict[str, Any] = {
@@ -122,7 +122,7 @@ def export_bundle(
     }
     if art.coder is not None:
         enc = _Encoder(art.coder.encoder.eval())
-        _export(enc, (torch.zeros(b, obs_dim), torch.zeros(b, 1)), ["states", "rtg"], ["plan"], tmp / "plan_encoder.onnx")
+        export_onnx(enc, (torch.zeros(b, obs_dim), torch.zeros(b, 1)), ["states", "rtg"], ["plan"], tmp / "plan_encoder.onnx")
         files["plan_encoder"] = {
             "file": "plan_encoder.onnx",
             "inputs": [_spec("states", ["batch", obs_dim], "float32"), _spec("rtg", ["batch", 1], "float32")],
@@ -131,7 +131,7 @@ def export_bundle(
         if include_decoder:
             n = cfg.n_subgoals
             dec = _Decoder(art.coder.decoder.eval())
-            _export(dec, (torch.zeros(b, plan_dim), torch.zeros(b, n)), ["z", "subgoal_rtg"], ["subgoal_states"], tmp / "plan_decoder.onnx")
+            export_onnx(dec, (torch.zeros(b, plan_dim), torch.zeros(b, n)), ["z", "subgoal_rtg"], ["subgoal_states"], tmp / "plan_decoder.onnx")
             files["plan_decoder"] = {
                 "file": "plan_decoder.onnx",
                 "inputs": [_spec("z", ["batch", plan_dim], "float32"), _spec("subgoal_rtg", ["batch", n], "float32")],

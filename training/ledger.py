@@ -19,11 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from dtpro_core.errors import UserError
+
 LEDGER = Path("benchmarks/ledger.jsonl")  # the committed ledger: rows from clean commits only
 SCRATCH_LEDGER = Path("runs/ledger.jsonl")  # where `dtpro train` writes unless told --record
 
 
-class DirtyTreeError(RuntimeError):
+class DirtyTreeError(UserError, RuntimeError):
     """A row for the committed ledger from a working tree with uncommitted changes."""
 
 

@@ -141,14 +141,14 @@ def subgoal_indices(rtg: np.ndarray, n_subgoals: int) -> np.ndarray:
     """
     a = _check_rtg(rtg)
     n = _check_n(n_subgoals)
-    return _rtg_search(a, np.array([0], np.int64), np.array([a.size], np.int64), n)
+    return rtg_search(a, np.array([0], np.int64), np.array([a.size], np.int64), n)
 
 
 # Episode shapes, each with its own search (see the module docstring).
 _NON_INCREASING, _NON_DECREASING, _GENERAL = 0, 1, 2
 
 
-def _episode_shapes(values: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+def episode_shapes(values: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Per episode: _NON_INCREASING, _NON_DECREASING (checked second) or _GENERAL."""
     inside = np.ones(max(values.size - 1, 0), dtype=bool)
     inside[ends[:-1] - 1] = False  # the step across a boundary belongs to no episode
@@ -161,7 +161,7 @@ def _episode_shapes(values: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
     return np.where(n_up == 0, _NON_INCREASING, np.where(n_down == 0, _NON_DECREASING, _GENERAL))
 
 
-def _rtg_search(values: np.ndarray, starts: np.ndarray, ends: np.ndarray, n: int) -> np.ndarray:
+def rtg_search(values: np.ndarray, starts: np.ndarray, ends: np.ndarray, n: int) -> np.ndarray:
     """Plan search over the episodes ``[starts[k], ends[k])`` of a flat float64 array.
 
     Returns GLOBAL indices (N, n) into ``values``. Episodes of one shape are grouped into chunks of
@@ -172,7 +172,7 @@ def _rtg_search(values: np.ndarray, starts: np.ndarray, ends: np.ndarray, n: int
     out = np.empty((values.size, n), dtype=np.int64)
     if values.size == 0:
         return out
-    shapes = _episode_shapes(values, starts, ends)
+    shapes = episode_shapes(values, starts, ends)
     per_chunk = max(1, _CHUNK_QUERIES // n)
     # Distances between values near ±1.8e308 overflow to inf, exactly as in the oracle; the
     # collision check then hands those queries to the naive scan, so the warning is just noise.
@@ -580,7 +580,7 @@ def build_subgoal_dataset(
 
     if method == "rtg":
         # One batched pass over all episodes (the same code subgoal_indices runs on one episode).
-        index = _rtg_search(values, starts, ends, n)
+        index = rtg_search(values, starts, ends, n)
     else:
         index = np.empty((dataset.n_steps, n), dtype=np.int64)
         rng = np.random.default_rng(seed)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from dtpro_core.errors import UserError
 
-class DatasetError(ValueError):
+
+class DatasetError(UserError, ValueError):
     """A dataset file (or in-memory dataset) is malformed.
 
     The message always has the form ``<source>: <key>: <problem>`` so a user can find the culprit

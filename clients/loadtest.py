@@ -903,10 +903,10 @@ def plot_sweep(records: Sequence[dict[str, Any]], out: str | Path, title: str = 
 
 # ------------------------------------------------------------------------------ dtpro loadtest
 def run_cli(args: Any) -> int:
-    """``dtpro loadtest`` (flags in :func:`training.cli._add_loadtest`); exit 1 when any request failed."""
+    """``dtpro loadtest`` (flags in :func:`dtpro_cli.main._add_loadtest`); exit 1 when any request failed."""
     import httpx
 
-    from serving.driver import make_env
+    from clients.driver import make_env
 
     if not args.spawn_server and not args.url:
         print("error: give --url of a running server, or --spawn-server", file=sys.stderr)

@@ -1,0 +1,226 @@
+"""``dtpro train``, ``eval``, ``plans``, ``results`` and ``export`` (dispatch to :mod:`training`, which needs torch)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from dtpro_cli.common import DEFAULT_DATA_DIR, Formatter
+
+
+# ------------------------------------------------------------------------------------- training
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", default="maze2d-umaze-dense", help="dataset id in --data-dir, or a path")
+    p.add_argument("--data-dir", default=DEFAULT_DATA_DIR, help="where dataset ids are looked up")
+    p.add_argument("--method", choices=("dtpro", "dt"), default="dtpro", help="DT-Pro or the plain-DT baseline")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default=None, help="budget preset: cpu, paper, smoke (training/config.py)")
+    p.add_argument("--config", default=None, help="a JSON file of config overrides")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any TrainConfig field, e.g. --set n_subgoals=8 (repeatable)")
+    p.add_argument("--run-dir", default="", help="run folder (default runs/<dataset>/<method>-s<seed>)")
+
+
+def _resolve_config(args: argparse.Namespace):
+    from training.config import build_config
+
+    return build_config(
+        dataset=args.dataset,
+        preset=args.preset,
+        config_file=args.config,
+        overrides=args.overrides,
+        data_dir=args.data_dir,
+        method=args.method,
+        seed=args.seed,
+        run_dir=args.run_dir or None,
+    )
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from training.ledger import LEDGER, SCRATCH_LEDGER
+
+    cfg = _resolve_config(args)
+    if args.print_config:
+        print(json.dumps(cfg.to_dict(), indent=2))
+        return 0
+    from training.pipeline import train_and_record
+
+    if sys.argv[1:2] == ["train"]:
+        cfg.extra.setdefault("command", " ".join(["dtpro", *sys.argv[1:]]))
+    ledger_path = Path(args.ledger) if args.ledger else (LEDGER if args.record else SCRATCH_LEDGER)
+    if args.skip_if_recorded:
+        from training.ledger import load
+
+        same = [r for r in load(ledger_path) if r.get("config_hash") == cfg.hash()]
+        if same:
+            print(f"already recorded in {ledger_path} ({same[-1].get('git_rev')}, {same[-1].get('date')}): "
+                  f"{cfg.dataset} {cfg.method} seed {cfg.seed}, config {cfg.hash()}; skipped")
+            return 0
+    result = train_and_record(cfg, write_ledger=not args.no_ledger, ledger_path=ledger_path, allow_dirty=args.allow_dirty)
+    if not args.no_ledger and result.get("normalized_score") is not None:
+        print(f"[ledger] appended to {ledger_path}", file=sys.stderr)
+    print(json.dumps({k: result[k] for k in ("dataset", "method", "seed", "normalized_score", "return_mean", "wall_s", "run_dir")}))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from training.evaluate import env_id_of, evaluate_actor, reference_scores
+    from training.torch_actor import TorchActor
+    from training.trainer import load_run
+
+    art = load_run(args.run_dir)
+    actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None, plan_stats=art.plan_stats)
+    target = args.target_return if args.target_return is not None else art.target_return
+    out, _ = evaluate_actor(
+        actor, art.normalizer, env_id_of(art.dataset, art.cfg), args.episodes or art.cfg.eval_episodes,
+        args.seed if args.seed is not None else art.cfg.eval_seed, target, reference_scores(art.dataset),
+        progress_label="eval",
+    )
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _cmd_results(args: argparse.Namespace) -> int:
+    from training import ledger
+
+    rows = ledger.load(Path(args.ledger))
+    if args.ablations:
+        from training.ablations import draw_figures, render_ablations
+
+        text = render_ablations(rows, args.datasets)
+        print(text)
+        if args.doc:
+            Path(args.doc).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.doc).write_text("# Ablations and robustness (generated)\n\n" + text)
+            print(f"wrote {args.doc}", file=sys.stderr)
+        if args.figures:
+            for path in draw_figures(rows, args.datasets, args.figures):
+                print(f"wrote {path}", file=sys.stderr)
+        return 0
+    table = ledger.render_table(rows)
+    print(table)
+    if args.readme:
+        changed = ledger.update_readme(Path(args.readme), table)
+        print(f"{args.readme}: {'updated' if changed else 'already up to date'}", file=sys.stderr)
+    return 0
+
+
+def _cmd_plans(args: argparse.Namespace) -> int:
+    from training.plan_figure import PlanFigureError, draw_plans
+
+    if not (Path(args.run_dir) / "config.json").is_file():
+        print(f"error: {args.run_dir} is not a run folder (no config.json); train one with dtpro train", file=sys.stderr)
+        return 2
+    try:
+        out = draw_plans(args.run_dir, args.out, n_starts=args.starts, seed=args.seed)
+    except PlanFigureError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
+
+
+def _add_training(sub: argparse._SubParsersAction) -> None:
+    tr = sub.add_parser(
+        "train",
+        help="train DT-Pro (plan search, plan coding, policy) or plain DT; evaluate; append to the ledger",
+        formatter_class=Formatter,
+        description="Resolves a TrainConfig (defaults < training/configs/<dataset>.json < --preset < --config < --set),\n"
+        "trains with resumable checkpoints in --run-dir, evaluates the last checkpoint on the shared\n"
+        "evaluation env (DT-Pro also with zeroed and shuffled z) and appends the result to a ledger:\n"
+        "runs/ledger.jsonl (scratch) by default, the committed benchmarks/ledger.jsonl with --record\n"
+        "(refused from a tree with uncommitted changes unless --allow-dirty).",
+    )
+    _add_config_args(tr)
+    tr.add_argument("--record", action="store_true",
+                    help="append to the committed ledger benchmarks/ledger.jsonl (needs a clean tree)")
+    tr.add_argument("--ledger", default=None, help="append to this ledger file instead (default: runs/ledger.jsonl)")
+    tr.add_argument("--allow-dirty", action="store_true",
+                    help="allow a committed-ledger row from a tree with uncommitted changes (git_rev ends in -dirty)")
+    tr.add_argument("--no-ledger", action="store_true", help="do not append the result to any ledger")
+    tr.add_argument("--skip-if-recorded", action="store_true",
+                    help="do nothing if the ledger already has a row with this exact config (seed included)")
+    tr.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("eval", help="evaluate a trained run directory on the evaluation env", formatter_class=Formatter)
+    ev.add_argument("run_dir", help="a run folder written by dtpro train")
+    ev.add_argument("--episodes", type=int, default=None, help="episodes (default: the run's eval_episodes)")
+    ev.add_argument("--seed", type=int, default=None, help="first evaluation seed (default: the run's eval_seed)")
+    ev.add_argument("--target-return", type=float, default=None, help="target return in reward units (default: the run's)")
+    ev.set_defaults(func=_cmd_eval)
+
+    pl = sub.add_parser("plans", help="draw decoded plans vs plan-search subgoals on the maze (PNG)",
+                        formatter_class=Formatter,
+                        description="For a few start states of a DT-Pro Maze2d run: the subgoals plan search found in\n"
+                        "the data next to the subgoals the plan decoder produces from z alone (paper D.4).")
+    pl.add_argument("run_dir", help="a DT-Pro run folder on a maze2d dataset")
+    pl.add_argument("--out", default=None, help="PNG path (default docs/plans/<dataset>.png)")
+    pl.add_argument("--starts", type=int, default=4, help="number of start states (distinct cells)")
+    pl.add_argument("--seed", type=int, default=0, help="which start states are picked")
+    pl.set_defaults(func=_cmd_plans)
+
+    rs = sub.add_parser("results", help="rebuild the results table from the ledger", formatter_class=Formatter)
+    rs.add_argument("--ledger", default="benchmarks/ledger.jsonl", help="ledger file")
+    rs.add_argument("--readme", default=None, help="also rewrite the table between the markers in this file (e.g. README.md)")
+    rs.add_argument("--ablations", action="store_true",
+                    help="the ablation / robustness tables (one per study) instead of the results table")
+    rs.add_argument("--datasets", nargs="+", default=["maze2d-umaze-dense", "maze2d-medium-dense"],
+                    help="with --ablations: datasets whose studies to render")
+    rs.add_argument("--doc", default=None, help="with --ablations: also write the tables to this Markdown file")
+    rs.add_argument("--figures", default=None, help="with --ablations: write score-vs-setting PNGs to this folder")
+    rs.set_defaults(func=_cmd_results)
+
+
+# --------------------------------------------------------------------------------------- export
+def _cmd_export(args: argparse.Namespace) -> int:
+    import shlex
+
+    from training.export import export_and_evaluate
+
+    command = "dtpro export " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["export"] else ""
+    out = Path(args.out) if args.out else Path("exported_models") / args.name
+    manifest = export_and_evaluate(
+        args.run_dir, out, args.name, eval_episodes=args.episodes, include_decoder=args.decoder,
+        command=command or f"dtpro export {args.run_dir} --name {args.name}",
+    )
+    ev = manifest["evaluation"]
+    print(f"wrote {out}: normalized score (onnxruntime) {ev.get('normalized_score_mean', float('nan')):.1f} "
+          f"± {ev.get('normalized_score_std', float('nan')):.1f} over {ev['n_episodes']} episodes")
+    if args.int8:
+        from training.quantize import quantize_bundle, record_bundle_score
+
+        q = quantize_bundle(out, out.with_name(out.name + "-int8"))
+        qev = record_bundle_score(q, args.episodes, command=command)
+        print(f"wrote {q}: normalized score (int8) {qev.get('normalized_score_mean', float('nan')):.1f} "
+              f"± {qev.get('normalized_score_std', float('nan')):.1f}")
+    return 0
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    ex = sub.add_parser(
+        "export",
+        help="export a trained run to an ONNX policy bundle (evaluated with onnxruntime)",
+        formatter_class=Formatter,
+        description="Writes plan_encoder.onnx, policy.onnx (optionally plan_decoder.onnx) and manifest.json,\n"
+        "verifies the bundle loads, evaluates it with onnxruntime on the evaluation env and stores that\n"
+        "score and the command in the manifest.",
+    )
+    ex.add_argument("run_dir", help="a run folder written by dtpro train")
+    ex.add_argument("--name", required=True, help="bundle name (folder under exported_models/)")
+    ex.add_argument("--out", default=None, help="output folder (default exported_models/<name>)")
+    ex.add_argument("--episodes", type=int, default=100, help="evaluation episodes for the manifest's score")
+    ex.add_argument("--decoder", action="store_true", help="also export the plan decoder (plan visualisation)")
+    ex.add_argument("--int8", action="store_true",
+                    help="also write <out>-int8: dynamic int8 quantization of the policy, scored the same way")
+    ex.set_defaults(func=_cmd_export)
+
+
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """``dtpro train|eval|plans|results|export``."""
+    _add_training(sub)
+    _add_export(sub)

@@ -1,0 +1,110 @@
+"""The layers run one way (issue 15): a wrong-way import anywhere in the tree fails here, so in CI.
+
+- ``dtpro_core`` (bundle format, envs, scoring, units, acting loop) imports no other package of ours;
+- ``serving`` (the server runtime, what the serving image ships) imports only ``dtpro_core``: never
+  ``training`` (torch), ``clients`` (gymnasium, plots) or the CLI;
+- ``training`` imports only ``dtpro_core`` (it writes bundles with the format it shares with serving);
+- ``clients`` (driver, load generator) import ``serving`` (its Python client and schemas) and ``dtpro_core``;
+- ``dtpro_cli`` may import everything, but at module level only ``dtpro_core`` and ``serving.settings``:
+  each subcommand imports its half inside its handler, so ``dtpro serve`` needs no ``training``.
+
+Every import counts, those inside functions too (a lazy import is still a dependency). The graph is
+read with :mod:`ast` from the sources, so nothing is imported to check it. Separately, no module in
+the packages, ``benchmarks/`` or ``scripts/`` imports a private (``_``-prefixed) name from another of
+our packages (the tests may: they are white-box on purpose).
+"""
+
+from __future__ import annotations
+
+import ast
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+ALLOWED: dict[str, set[str]] = {
+    "dtpro_core": set(),
+    "serving": {"dtpro_core"},
+    "training": {"dtpro_core"},
+    "clients": {"dtpro_core", "serving"},
+    "dtpro_cli": {"dtpro_core", "serving", "training", "clients"},
+}
+PACKAGES = tuple(ALLOWED)
+# what the CLI may import when its parser is built (module level): nothing of training or clients
+CLI_MODULE_LEVEL = ("dtpro_cli", "dtpro_core", "serving.settings")
+
+
+def _modules(folder: Path) -> Iterator[tuple[str, Path]]:
+    for path in sorted(folder.rglob("*.py")):
+        rel = path.relative_to(ROOT).with_suffix("")
+        parts = list(rel.parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        yield ".".join(parts), path
+
+
+def _imports(module: str, path: Path) -> Iterator[tuple[str, list[str], int, bool]]:
+    """(imported module, names taken from it, line, at module level) for every import statement."""
+    tree = ast.parse(path.read_text(), str(path))
+    top_level = {id(n) for n in tree.body}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name, [], node.lineno, id(node) in top_level
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: resolve against this module's package
+                pkg = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
+                pkg = pkg[: len(pkg) - node.level + 1]
+                base = ".".join([*pkg, base] if base else pkg)
+            yield base, [a.name for a in node.names], node.lineno, id(node) in top_level
+
+
+def _graph() -> list[tuple[str, str, str, int, bool, list[str]]]:
+    """(importing package, module, imported module, line, module level, names) over all our packages."""
+    edges = []
+    for pkg in PACKAGES:
+        for module, path in _modules(ROOT / pkg):
+            for target, names, line, top in _imports(module, path):
+                edges.append((pkg, module, target, line, top, names))
+    return edges
+
+
+def test_the_walker_sees_lazy_and_module_level_imports():
+    # not vacuous: known edges of both kinds are found
+    seen = {(m, t, top) for _, m, t, _, top, _ in _graph()}
+    assert ("serving.model_registry", "dtpro_core.bundle", True) in seen
+    assert ("dtpro_cli.train", "training.evaluate", False) in seen
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_a_package_imports_only_the_layers_below_it(package: str):
+    wrong = [
+        f"{module}:{line} imports {target}"
+        for pkg, module, target, line, _, _ in _graph()
+        if pkg == package and (top := target.split(".")[0]) in PACKAGES and top != package and top not in ALLOWED[package]
+    ]
+    assert not wrong, f"{package} may import only {sorted(ALLOWED[package]) or 'none of our packages'}:\n" + "\n".join(wrong)
+
+
+def test_the_cli_dispatches_lazily():
+    eager = [
+        f"{module}:{line} imports {target} at module level"
+        for pkg, module, target, line, top, _ in _graph()
+        if pkg == "dtpro_cli" and top and target.split(".")[0] in PACKAGES
+        and not any(target == ok or target.startswith(ok + ".") for ok in CLI_MODULE_LEVEL)
+    ]
+    assert not eager, "import the half a subcommand needs inside its handler:\n" + "\n".join(eager)
+
+
+def test_no_private_names_cross_a_package_boundary():
+    wrong = []
+    for folder in (*PACKAGES, "benchmarks", "scripts"):
+        for module, path in _modules(ROOT / folder):
+            for target, names, line, _ in _imports(module, path):
+                top = target.split(".")[0]
+                if top in PACKAGES and top != module.split(".")[0]:
+                    wrong += [f"{module}:{line} imports {n} from {target}" for n in names if n.startswith("_")]
+    assert not wrong, "make the name public where it is defined, or keep the caller inside its package:\n" + "\n".join(wrong)
