@@ -1,4 +1,4 @@
-"""The load generator (clients/loadtest.py) counts what happened, and the server degrades with 503s.
+"""The load generator (clients/loadtest/) counts what happened, and the server degrades with 503s.
 
 Tiny runs against real servers on loopback; no assertion on how fast anything is. The open-loop
 checks use a stub server that takes at least 50 ms per step, which makes a late schedule certain.
@@ -236,6 +236,21 @@ def test_a_reset_idempotent_request_is_resent_and_a_closed_idle_connection_reope
     assert counters.resets_retried == 1
     assert counters.stale_reconnects >= 1  # the second request found its connection closed and reopened
     assert refused
+
+
+def test_the_lean_client_refuses_https_instead_of_sending_plaintext_to_port_80():
+    for url in ("https://example.org", "https://127.0.0.1:8443", "ftp://example.org"):
+        with pytest.raises(lt.PlainHttpOnly, match="plain HTTP only.*--client httpx"):
+            lt.LeanHttp(url)
+    lt.LeanHttp("http://127.0.0.1:1")  # plain http is fine (nothing is sent before a request)
+
+
+def test_dtpro_loadtest_refuses_https_with_the_lean_client_in_one_line(capsys):
+    from dtpro_cli.main import main
+
+    assert main(["loadtest", "--url", "https://127.0.0.1:1", "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: https://127.0.0.1:1: ") and "--client httpx" in err and len(err.splitlines()) == 1
 
 
 # ------------------------------------------------------------------------------ CLI and plot
