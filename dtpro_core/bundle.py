@@ -67,13 +67,32 @@ def session_options(intra_op_threads: int = 1, inter_op_threads: int = 1) -> ort
     return so
 
 
-def _open(root: Path, spec: OnnxFile, so: ort.SessionOptions) -> ort.InferenceSession:
+def _check_file(root: Path, spec: OnnxFile) -> Path:
     path = root / spec.file
     if not path.is_file():
         raise BundleError(root, f"{spec.file} is listed in the manifest but missing")
     digest = sha256_file(path)
     if digest != spec.sha256:
         raise BundleError(root, f"{spec.file} sha256 {digest[:12]}… does not match the manifest's {spec.sha256[:12]}… (edited or corrupt)")
+    return path
+
+
+def verify_bundle(folder: str | Path, include_decoder: bool = False) -> Manifest:
+    """The manifest parses and each file :func:`load_bundle` would open is there with its sha256.
+
+    Cheap (hashes, no onnxruntime session): ``dtpro serve`` runs it before starting the server, so a
+    tampered bundle is one line and exit 2 instead of a failed startup logged from inside uvicorn.
+    """
+    root = Path(folder)
+    m = read_manifest(root)
+    for spec in (m.policy, m.plan_encoder, m.plan_decoder if include_decoder else None):
+        if spec is not None:
+            _check_file(root, spec)
+    return m
+
+
+def _open(root: Path, spec: OnnxFile, so: ort.SessionOptions) -> ort.InferenceSession:
+    path = _check_file(root, spec)
     try:
         sess = ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises several private exception types

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dtpro_core.bundle import MANIFEST, Bundle, BundleError, load_bundle
+from dtpro_core.bundle import MANIFEST, Bundle, BundleError, load_bundle, verify_bundle
 from dtpro_core.manifest import Manifest
 from serving.bounds import ModelBounds
 from serving.episode_store import ContextRing
@@ -128,6 +128,16 @@ class ModelRegistry:
         if default is not None and default not in names:
             raise RegistryError(f"default model {default!r} is not among the bundles in {root}: {names}")
         return folders, default if default is not None else names[0]
+
+    @classmethod
+    def verify_dir(cls, models_dir: Path, default: str | None = None) -> None:
+        """:meth:`discover`, then every bundle's manifest and file hashes (no ONNX loaded); :class:`RegistryError`."""
+        folders, _ = cls.discover(models_dir, default)
+        for folder in folders:
+            try:
+                verify_bundle(folder)
+            except BundleError as exc:
+                raise RegistryError(str(exc)) from exc
 
     @classmethod
     def load_dir(cls, models_dir: Path, default: str | None = None, intra_op_threads: int = 1) -> ModelRegistry:

@@ -44,10 +44,11 @@ def uvicorn_config(settings: ServerSettings, **overrides: object) -> uvicorn.Con
 
 
 def serve(settings: ServerSettings) -> int:
-    # fail fast with one line for the common mistakes (no folder, no bundles, unknown default);
-    # a corrupt bundle is still refused at startup, by the lifespan, naming the file
+    # fail fast with one line for the common mistakes (no folder, no bundles, unknown default, an
+    # edited or corrupt bundle: hashes checked here); what only onnxruntime can find wrong in a
+    # consistent bundle is still refused at startup, by the lifespan, naming the file (exit 3)
     try:
-        ModelRegistry.discover(settings.resolved_models_dir(), settings.default_model)
+        ModelRegistry.verify_dir(settings.resolved_models_dir(), settings.default_model)
     except RegistryError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -77,3 +77,26 @@ def test_evaluation_reports_progress_while_it_runs(tiny_dataset_dir, capsys):
     assert calls[0] == (1, 0, 2) and calls[-1][1:] == (2, 2) and len(calls) == envs[0].spec.max_episode_steps
     err = capsys.readouterr().err.splitlines()
     assert len(err) == len(calls) and err[-1].startswith(f"[eval] env step {len(calls)}/{len(calls)}: 2/2 episodes done")
+
+
+@pytest.mark.parametrize(
+    ("tamper", "needle"),
+    [
+        (lambda b: (b / "policy.onnx").write_bytes((b / "policy.onnx").read_bytes() + b"\0"), "policy.onnx sha256"),
+        (lambda b: (b / "plan_encoder.onnx").unlink(), "plan_encoder.onnx is listed in the manifest but missing"),
+        (lambda b: (b / "manifest.json").write_text((b / "manifest.json").read_text()[:-20]), "manifest.json is not valid JSON"),
+        (lambda b: (b / "manifest.json").write_text((b / "manifest.json").read_text().replace('"obs_dim": ', '"obs_dim": -')),
+         "manifest.json is invalid: obs_dim"),
+    ],
+    ids=["onnx-edited", "onnx-missing", "manifest-truncated", "manifest-edited"],
+)
+def test_a_tampered_bundle_at_serve_is_one_line_and_exit_2(tamper, needle, smoke_bundle_dir, tmp_path, capsys):
+    import shutil
+
+    bundle = tmp_path / "models" / smoke_bundle_dir.name
+    shutil.copytree(smoke_bundle_dir, bundle)
+    tamper(bundle)
+    # before any server starts (the port is never bound, so no uvicorn log and no traceback)
+    assert main(["serve", "--models-dir", str(bundle.parent), "--port", "1"]) == 2
+    err = _err(capsys)
+    assert err.startswith(f"error: bundle {bundle}: ") and needle in err and len(err.splitlines()) == 1, err
