@@ -6,6 +6,8 @@ No timing assertions: a batch window is only used to make steps meet in one batc
 from __future__ import annotations
 
 import asyncio
+import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -171,8 +173,32 @@ def test_only_fp32_models_are_batched(dtpro_model):
 # ------------------------------------------------------------------------- through the server
 @pytest.fixture(scope="module")
 def batched_server(live_server_factory, models_dir):
-    # a 20 ms window makes concurrent steps of different episodes meet in batches
-    return live_server_factory(models_dir=models_dir, default_model="dtpro-smoke", batch_max_size=16, batch_window_ms=20.0)
+    # a 20 ms window makes concurrent steps of different episodes meet in batches; one worker thread
+    # (one batch in flight) lets a test hold the model so that steps queue behind it (_hold_first_call)
+    return live_server_factory(models_dir=models_dir, default_model="dtpro-smoke", batch_max_size=16, batch_window_ms=20.0,
+                               worker_threads=1)
+
+
+def _hold_first_call(batcher: MicroBatcher, until_queued: int, guard_s: float = 30.0) -> tuple[object, object]:
+    """Make the model's first call wait until ``until_queued`` steps are queued behind it (or ``guard_s``).
+
+    With one batch in flight, the steps that arrive meanwhile go out together in the next batch, so
+    batching is certain whatever the OS scheduler and the machine's load do. Returns (bundle, act) to
+    restore.
+    """
+    bundle, act = batcher.model.bundle, batcher.model.bundle.act
+    first = threading.Event()
+
+    def held_act(*args, **kwargs):
+        if not first.is_set():
+            first.set()
+            deadline = time.monotonic() + guard_s  # a hang guard only: the wait ends on the queue count
+            while batcher.queued < until_queued and time.monotonic() < deadline:
+                time.sleep(0.002)
+        return act(*args, **kwargs)
+
+    bundle.act = held_act
+    return bundle, act
 
 
 def _expected_actions(model: LoadedModel, observations: np.ndarray, rewards: np.ndarray, target: float) -> np.ndarray:
@@ -213,13 +239,18 @@ def test_concurrent_episodes_through_the_batcher_each_keep_their_own_order(batch
         async with AsyncDTProClient(batched_server.url, timeout=60) as c:
             return await asyncio.gather(*(drive(c, i) for i in range(n_eps)))
 
-    results = asyncio.run(main())
+    dtpro_batcher = batched_server.app.state.runtime.service.batchers["dtpro-smoke"]
+    bundle, act = _hold_first_call(dtpro_batcher, until_queued=names.count("dtpro-smoke"))
+    try:
+        results = asyncio.run(main())
+    finally:
+        bundle.act = act
     for i, (got, target) in enumerate(results):
         model = dtpro_model if names[i] == "dtpro-smoke" else dt_model
         np.testing.assert_allclose(got, _expected_actions(model, obs[i], rew[i], target), rtol=0, atol=ATOL,
                                    err_msg=f"episode {i} ({names[i]})")
     stats = {name: b.stats for name, b in batched_server.app.state.runtime.service.batchers.items()}
-    assert stats["dtpro-smoke"].max_batch > 1, stats  # steps of different episodes did share calls
+    assert stats["dtpro-smoke"].max_batch > 1, stats  # steps of different episodes did share calls (held first call)
     assert stats["dtpro-smoke"].rows >= 4 * n_steps
 
 
@@ -227,18 +258,37 @@ def test_past_the_queue_bound_the_server_answers_503_and_the_step_can_be_resent(
     srv = live_server_factory(models_dir=models_dir, default_model="dtpro-smoke", batch_max_size=8,
                               batch_window_ms=100.0, batch_max_queued=2)
     body = {"observation": [0.5, -0.25, 0.0, 0.1], "reward": 0.0, "step": 0}
+    bundle = srv.app.state.runtime.registry.get(None).bundle
+    release, act = threading.Event(), bundle.act
+
+    def held_act(*args, **kwargs):  # the two accepted steps wait until every other one was refused
+        release.wait(30)
+        return act(*args, **kwargs)
 
     async def main() -> tuple[list[httpx.Response], list[str]]:
         async with httpx.AsyncClient(base_url=srv.url, timeout=60) as h:
             eids = [(await h.post("/v1/episodes", json={})).json()["episode_id"] for _ in range(6)]
-            answers = await asyncio.gather(*(h.post(f"/v1/episodes/{e}/step", json=body) for e in eids))
+            tasks = [asyncio.create_task(h.post(f"/v1/episodes/{e}/step", json=body)) for e in eids]
+            try:
+                # while the model is held the queue stays at its bound of 2: the other 4 must be answered 503
+                for _ in range(3000):
+                    if sum(t.done() for t in tasks) >= 4:
+                        break
+                    await asyncio.sleep(0.01)
+            finally:
+                release.set()
+            answers = [await t for t in tasks]
             # every refused step left its episode untouched: resending the same step 0 works
             for e, r in zip(eids, answers):
                 if r.status_code == 503:
                     assert (await h.post(f"/v1/episodes/{e}/step", json=body)).status_code == 200
             return list(answers), eids
 
-    answers, _ = asyncio.run(main())
+    bundle.act = held_act
+    try:
+        answers, _ = asyncio.run(main())
+    finally:
+        bundle.act = act
     codes = sorted(r.status_code for r in answers)
     assert codes.count(200) >= 2 and codes.count(503) >= 1 and set(codes) <= {200, 503}, codes
     for r in answers:

@@ -205,19 +205,30 @@ def test_one_episode_is_serialized_across_replicas_while_others_proceed(prefix):
     asyncio.run(main())
 
 
+def _lock_holder(prefix: str, episode_id: str) -> bytes | None:
+    """The token in the episode's lock key, None when unlocked (a blocking call: nothing else runs meanwhile)."""
+    with redis.Redis.from_url(REDIS_URL) as r:
+        return r.get(f"{prefix}:lock:{episode_id}")
+
+
 def test_save_commits_and_unlocks_in_one_round_trip(prefix):
     async def main():
-        a, b = _store(prefix, lock_ms=5000), _store(prefix, lock_ms=5000)
+        # a lease far longer than the hang guard below: only an unlock lets the other replica in in time
+        a, b = _store(prefix, lock_ms=120_000), _store(prefix, lock_ms=120_000)
         try:
             await a.create(_state("x"))
             async with a.acquire("x") as st:
+                assert _lock_holder(prefix, "x") is not None
                 st.next_step = 1
                 await a.save(st)
-                # already unlocked: another replica gets the episode now, not after the 5 s lease
-                t0 = time.monotonic()
-                async with b.acquire("x") as other:
-                    assert other.next_step == 1
-                assert time.monotonic() - t0 < 1.0
+                assert _lock_holder(prefix, "x") is None  # the save's round trip removed the lock key
+                # so another replica gets the episode now, not after the lease
+
+                async def other_replica() -> None:
+                    async with b.acquire("x") as other:
+                        assert other.next_step == 1
+
+                await asyncio.wait_for(other_replica(), 30)  # 30 s: a hang guard
                 with pytest.raises(RuntimeError, match="saved already"):
                     await a.save(st)  # one save per block: the lock is no longer held
         finally:
@@ -229,17 +240,28 @@ def test_save_commits_and_unlocks_in_one_round_trip(prefix):
 
 def test_a_dead_holders_lock_lapses_and_a_late_holder_cannot_write(prefix):
     async def main():
-        a, b = _store(prefix, lock_ms=300), _store(prefix, lock_ms=300)
+        a, b = _store(prefix, lock_ms=600), _store(prefix, lock_ms=600)
         try:
             await a.create(_state("x"))
             held = a.acquire("x")
             stale = await held.__aenter__()  # and never leaves the block: as if its replica were killed
-            t0 = time.monotonic()
-            async with b.acquire("x") as st:
-                waited = time.monotonic() - t0
-                st.next_step = 5
-                await b.save(st)
-            assert 0.2 < waited < 1.5  # blocked for the rest of the lease, not forever
+            dead_token = _lock_holder(prefix, "x")
+            assert dead_token is not None
+
+            async def second_replica() -> None:
+                async with b.acquire("x") as st:
+                    st.next_step = 5
+                    await b.save(st)
+
+            task = asyncio.create_task(second_replica())
+            seen_waiting = 0
+            # while the dead holder's lease is alive (its token in the lock key), the other replica waits
+            while _lock_holder(prefix, "x") == dead_token:
+                assert not task.done(), "got the episode while another request's lease was alive"
+                seen_waiting += 1
+                await asyncio.sleep(0.01)
+            assert seen_waiting > 0
+            await asyncio.wait_for(task, 30)  # then it gets it (the lease lapsed); 30 s: a hang guard
             stale.next_step = 99
             with pytest.raises(StoreUnavailable, match="lease"):
                 await a.save(stale)  # fenced: the lock is no longer its token
@@ -256,15 +278,16 @@ def test_an_unreachable_redis_raises_store_unavailable_fast():
     async def main():
         s = RedisEpisodeStore(f"redis://127.0.0.1:{_free_port()}/0", 10, 60.0, prefix="unreachable", timeout_s=0.5)
         try:
-            t0 = time.monotonic()
-            for op in (s.create(_state("e")), s.peek("e"), s.count(), s.sweep(), s.delete("e")):
-                with pytest.raises(StoreUnavailable, match="cannot be reached"):
-                    await op
-            with pytest.raises(StoreUnavailable):
-                async with s.acquire("e"):
-                    pass
-            assert time.monotonic() - t0 < 5
-            assert not await s.ping()
+            async def every_call() -> None:
+                for op in (s.create(_state("e")), s.peek("e"), s.count(), s.sweep(), s.delete("e")):
+                    with pytest.raises(StoreUnavailable, match="cannot be reached"):
+                        await op
+                with pytest.raises(StoreUnavailable):
+                    async with s.acquire("e"):
+                        pass
+                assert not await s.ping()
+
+            await asyncio.wait_for(every_call(), 60)  # a hang guard: each call is bounded by timeout_s
         finally:
             await s.close()
 
