@@ -7,11 +7,15 @@ import json
 import sys
 from pathlib import Path
 
-from dtpro_cli.common import DEFAULT_DATA_DIR, Formatter
+from dtpro_cli.common import DEFAULT_DATA_DIR, Formatter, add_command
 
 
 # --------------------------------------------------------------------------------------- data
 def _cmd_data_make(args: argparse.Namespace) -> int:
+    """Generate a dataset deterministically from a seed and compute its reference scores.
+    Writes <out-dir>/<dataset-id>.hdf5 (D4RL layout) and a .json sidecar. Interrupted runs resume
+    from the finished chunks in <out-dir>/.chunks/ (shared by the dense and sparse variants).
+    """
     from dtpro_core.envs.locomotion import LOCOMOTION_DATASETS
     from dtpro_core.envs.maze2d import MAZE2D_DATASETS
 
@@ -44,6 +48,10 @@ def _cmd_data_make(args: argparse.Namespace) -> int:
 
 
 def _cmd_data_behaviour(args: argparse.Namespace) -> int:
+    """stable-baselines3 SAC on <env>-v5, evaluated every --eval-every steps (stochastic), stopped
+    when the mean evaluation return reaches the D4RL medium level. Writes <behaviour-dir>/<env>/policy.npz
+    (the actor, numpy), policy.json and replay.npz (medium-replay); checkpoints let a killed run resume.
+    """
     from dtpro_core.envs.locomotion import LOCOMOTION_ENVS
 
     if args.env not in LOCOMOTION_ENVS:
@@ -86,14 +94,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("data", help="generate, inspect and validate offline datasets", formatter_class=Formatter)
     dsub = p.add_subparsers(dest="data_cmd", required=True, metavar="{make,behaviour,card,info}")
 
-    mk = dsub.add_parser(
-        "make",
-        help="generate a local dataset by its D4RL recipe (e.g. maze2d-umaze-dense)",
-        formatter_class=Formatter,
-        description="Generate a dataset deterministically from a seed and compute its reference scores.\n"
-        "Writes <out-dir>/<dataset-id>.hdf5 (D4RL layout) and a .json sidecar. Interrupted runs resume\n"
-        "from the finished chunks in <out-dir>/.chunks/ (shared by the dense and sparse variants).",
-    )
+    mk = add_command(dsub, "make", _cmd_data_make, "generate a local dataset by its D4RL recipe (e.g. maze2d-umaze-dense)")
     mk.add_argument("dataset_id", help="dataset id, e.g. maze2d-umaze-dense, hopper-medium, hopper-medium-delayed")
     mk.add_argument("--steps", type=int, default=None, help="number of transitions (default: the dataset's own, 1M for umaze)")
     mk.add_argument("--seed", type=int, default=0, help="generation seed")
@@ -101,16 +102,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     mk.add_argument("--no-progress", action="store_true", help="no progress bar")
     mk.add_argument("--behaviour-dir", default="behaviour_policies",
                     help="where locomotion behaviour policies live (<dir>/<env>/policy.npz, replay.npz)")
-    mk.set_defaults(func=_cmd_data_make)
 
-    bh = dsub.add_parser(
-        "behaviour",
-        help="train the SAC behaviour policy of a locomotion env up to the D4RL medium level",
-        formatter_class=Formatter,
-        description="stable-baselines3 SAC on <env>-v5, evaluated every --eval-every steps (stochastic), stopped\n"
-        "when the mean evaluation return reaches the D4RL medium level. Writes <behaviour-dir>/<env>/policy.npz\n"
-        "(the actor, numpy), policy.json and replay.npz (medium-replay); checkpoints let a killed run resume.",
-    )
+    bh = add_command(dsub, "behaviour", _cmd_data_behaviour, "train the SAC behaviour policy of a locomotion env up to the D4RL medium level")
     bh.add_argument("env", help="hopper, walker2d or halfcheetah")
     bh.add_argument("--seed", type=int, default=0, help="SAC seed")
     bh.add_argument("--target-return", type=float, default=None, help="stop return (default: the D4RL medium level)")
@@ -118,21 +111,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     bh.add_argument("--eval-every", type=int, default=5_000, help="env steps between evaluations")
     bh.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
     bh.add_argument("--behaviour-dir", default="behaviour_policies", help="output root")
-    bh.set_defaults(func=_cmd_data_behaviour)
 
-    cd = dsub.add_parser("card", help="write the dataset card (Markdown + return/length plot) of generated datasets",
-                         formatter_class=Formatter)
+    cd = add_command(dsub, "card", _cmd_data_card, "write the dataset card (Markdown + return/length plot) of generated datasets")
     cd.add_argument("dataset_ids", nargs="+", help="dataset ids in --data-dir")
     cd.add_argument("--data-dir", default=DEFAULT_DATA_DIR, help="where dataset ids are looked up")
     cd.add_argument("--out-dir", default="docs/datasets", help="where cards and the index go")
     cd.add_argument("--behaviour-dir", default="behaviour_policies", help="behaviour policies (for locomotion cards)")
-    cd.set_defaults(func=_cmd_data_card)
 
-    info = dsub.add_parser(
-        "info",
-        help="validate a dataset file or folder and print its statistics",
-        formatter_class=Formatter,
-    )
+    info = add_command(dsub, "info", _cmd_data_info, "validate a dataset file or folder and print its statistics")
     info.add_argument("path", help="D4RL .hdf5 file, Minari dataset folder, or a dataset id in --data-dir")
     info.add_argument("--data-dir", default=DEFAULT_DATA_DIR, help="where dataset ids are looked up")
-    info.set_defaults(func=_cmd_data_info)

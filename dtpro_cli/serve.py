@@ -8,11 +8,14 @@ import os
 import sys
 from pathlib import Path
 
-from dtpro_cli.common import Formatter
+from dtpro_cli.common import add_command
 
 
 # -------------------------------------------------------------------------------------- serving
 def _cmd_serve(args: argparse.Namespace) -> int:
+    """Loads every bundle in --models-dir, warms it, and serves the episode API (SPEC §5).
+    Each flag overrides its DTPRO_* environment variable. OpenAPI docs at /docs.
+    """
     from pydantic import ValidationError
 
     from serving.settings import ServerSettings
@@ -29,9 +32,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_drive(args: argparse.Namespace) -> int:
+    """Gets the model's env_id from GET /v1/models, runs episodes seed, seed+1, … on its
+    evaluation env, one step request per env step.
+    """
     import httpx
-    from clients.driver import drive
 
+    from clients.driver import drive
     from serving.client import DTProError
 
     try:
@@ -55,13 +61,7 @@ def _add_serving(sub: argparse._SubParsersAction) -> None:
     # model so that every setting is a flag, with its default and env var in --help
     from serving.settings import ServerSettings
 
-    sv = sub.add_parser(
-        "serve",
-        help="serve policy bundles over HTTP (FastAPI + uvicorn, onnxruntime only)",
-        formatter_class=Formatter,
-        description="Loads every bundle in --models-dir, warms it, and serves the episode API (SPEC §5).\n"
-        "Each flag overrides its DTPRO_* environment variable. OpenAPI docs at /docs.",
-    )
+    sv = add_command(sub, "serve", _cmd_serve, "serve policy bundles over HTTP (FastAPI + uvicorn, onnxruntime only)")
     for name, f in ServerSettings.model_fields.items():
         default = f.get_default(call_default_factory=True)
         shown = ",".join(default) if isinstance(default, list) else default
@@ -72,15 +72,8 @@ def _add_serving(sub: argparse._SubParsersAction) -> None:
             metavar=None if choices else name.upper(),
             help=f"{f.description} (default: {shown}; env DTPRO_{name.upper()})",
         )
-    sv.set_defaults(func=_cmd_serve)
 
-    dr = sub.add_parser(
-        "drive",
-        help="run gymnasium evaluation episodes against a running server; print return and normalized score",
-        formatter_class=Formatter,
-        description="Gets the model's env_id from GET /v1/models, runs episodes seed, seed+1, … on its\n"
-        "evaluation env, one step request per env step.",
-    )
+    dr = add_command(sub, "drive", _cmd_drive, "run gymnasium evaluation episodes against a running server; print return and normalized score")
     dr.add_argument("--url", default="http://127.0.0.1:8000", help="server base URL")
     dr.add_argument("--episodes", type=int, default=1, help="number of episodes")
     dr.add_argument("--seed", type=int, default=0, help="seed of the first episode's reset")
@@ -90,7 +83,6 @@ def _add_serving(sub: argparse._SubParsersAction) -> None:
     dr.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in seconds")
     dr.add_argument("--stream", action="store_true", help="step each episode over one WebSocket (/v1/episodes/{id}/stream)")
     dr.add_argument("--json-out", default=None, help="also write the full report (every episode) to this JSON file")
-    dr.set_defaults(func=_cmd_drive)
 
 
 # ------------------------------------------------------------------------------------- loadtest
@@ -108,19 +100,16 @@ def _add_loadtest(sub: argparse._SubParsersAction) -> None:
         return parse
 
     def run(args: argparse.Namespace) -> int:
+        """closed: N concurrent episodes, each a real gymnasium env stepping through the HTTP API.
+        open: a constant arrival rate of step requests over --slots episodes, latency measured from each
+        request's intended send time (no coordinated omission). Warm-up excluded; p50/p90/p99/p99.9/max,
+        achieved vs offered rate, errors, and the CPU the load generator itself used. Exit 1 on any error.
+        """
         from clients.loadtest import run_cli  # httpx, numpy, gymnasium only when the command runs
 
         return run_cli(args)
 
-    lt = sub.add_parser(
-        "loadtest",
-        help="load-test a policy server: closed loop (N env episodes) or open loop (constant request rate)",
-        formatter_class=Formatter,
-        description="closed: N concurrent episodes, each a real gymnasium env stepping through the HTTP API.\n"
-        "open: a constant arrival rate of step requests over --slots episodes, latency measured from each\n"
-        "request's intended send time (no coordinated omission). Warm-up excluded; p50/p90/p99/p99.9/max,\n"
-        "achieved vs offered rate, errors, and the CPU the load generator itself used. Exit 1 on any error.",
-    )
+    lt = add_command(sub, "loadtest", run, "load-test a policy server: closed loop (N env episodes) or open loop (constant request rate)")
     lt.add_argument("--mode", choices=("closed", "open"), default="closed", help="closed loop or open loop")
     lt.add_argument("--url", default=None, help="base URL of a running server")
     lt.add_argument("--spawn-server", action="store_true", help="start our server in a subprocess on a free loopback port")
@@ -141,7 +130,6 @@ def _add_loadtest(sub: argparse._SubParsersAction) -> None:
     lt.add_argument("--label", default="server", help="name of this server in the JSON and the plot")
     lt.add_argument("--json-out", default=None, help="write every run's record to this JSON file")
     lt.add_argument("--plot", default=None, help="draw latency percentiles and throughput against load to this PNG")
-    lt.set_defaults(func=run)
 
 
 

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from dtpro_cli.common import DEFAULT_DATA_DIR, Formatter
+from dtpro_cli.common import DEFAULT_DATA_DIR, add_command
 
 
 # ------------------------------------------------------------------------------------- training
@@ -39,6 +39,12 @@ def _resolve_config(args: argparse.Namespace):
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    """Resolves a TrainConfig (defaults < training/configs/<dataset>.json < --preset < --config < --set),
+    trains with resumable checkpoints in --run-dir, evaluates the last checkpoint on the shared
+    evaluation env (DT-Pro also with zeroed and shuffled z) and appends the result to a ledger:
+    runs/ledger.jsonl (scratch) by default, the committed benchmarks/ledger.jsonl with --record
+    (refused from a tree with uncommitted changes unless --allow-dirty).
+    """
     from training.ledger import LEDGER, SCRATCH_LEDGER
 
     cfg = _resolve_config(args)
@@ -108,6 +114,9 @@ def _cmd_results(args: argparse.Namespace) -> int:
 
 
 def _cmd_plans(args: argparse.Namespace) -> int:
+    """For a few start states of a DT-Pro Maze2d run: the subgoals plan search found in
+    the data next to the subgoals the plan decoder produces from z alone (paper D.4).
+    """
     from training.plan_figure import PlanFigureError, draw_plans
 
     if not (Path(args.run_dir) / "config.json").is_file():
@@ -123,16 +132,7 @@ def _cmd_plans(args: argparse.Namespace) -> int:
 
 
 def _add_training(sub: argparse._SubParsersAction) -> None:
-    tr = sub.add_parser(
-        "train",
-        help="train DT-Pro (plan search, plan coding, policy) or plain DT; evaluate; append to the ledger",
-        formatter_class=Formatter,
-        description="Resolves a TrainConfig (defaults < training/configs/<dataset>.json < --preset < --config < --set),\n"
-        "trains with resumable checkpoints in --run-dir, evaluates the last checkpoint on the shared\n"
-        "evaluation env (DT-Pro also with zeroed and shuffled z) and appends the result to a ledger:\n"
-        "runs/ledger.jsonl (scratch) by default, the committed benchmarks/ledger.jsonl with --record\n"
-        "(refused from a tree with uncommitted changes unless --allow-dirty).",
-    )
+    tr = add_command(sub, "train", _cmd_train, "train DT-Pro (plan search, plan coding, policy) or plain DT; evaluate; append to the ledger")
     _add_config_args(tr)
     tr.add_argument("--record", action="store_true",
                     help="append to the committed ledger benchmarks/ledger.jsonl (needs a clean tree)")
@@ -143,26 +143,20 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--skip-if-recorded", action="store_true",
                     help="do nothing if the ledger already has a row with this exact config (seed included)")
     tr.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
-    tr.set_defaults(func=_cmd_train)
 
-    ev = sub.add_parser("eval", help="evaluate a trained run directory on the evaluation env", formatter_class=Formatter)
+    ev = add_command(sub, "eval", _cmd_eval, "evaluate a trained run directory on the evaluation env")
     ev.add_argument("run_dir", help="a run folder written by dtpro train")
     ev.add_argument("--episodes", type=int, default=None, help="episodes (default: the run's eval_episodes)")
     ev.add_argument("--seed", type=int, default=None, help="first evaluation seed (default: the run's eval_seed)")
     ev.add_argument("--target-return", type=float, default=None, help="target return in reward units (default: the run's)")
-    ev.set_defaults(func=_cmd_eval)
 
-    pl = sub.add_parser("plans", help="draw decoded plans vs plan-search subgoals on the maze (PNG)",
-                        formatter_class=Formatter,
-                        description="For a few start states of a DT-Pro Maze2d run: the subgoals plan search found in\n"
-                        "the data next to the subgoals the plan decoder produces from z alone (paper D.4).")
+    pl = add_command(sub, "plans", _cmd_plans, "draw decoded plans vs plan-search subgoals on the maze (PNG)")
     pl.add_argument("run_dir", help="a DT-Pro run folder on a maze2d dataset")
     pl.add_argument("--out", default=None, help="PNG path (default docs/plans/<dataset>.png)")
     pl.add_argument("--starts", type=int, default=4, help="number of start states (distinct cells)")
     pl.add_argument("--seed", type=int, default=0, help="which start states are picked")
-    pl.set_defaults(func=_cmd_plans)
 
-    rs = sub.add_parser("results", help="rebuild the results table from the ledger", formatter_class=Formatter)
+    rs = add_command(sub, "results", _cmd_results, "rebuild the results table from the ledger")
     rs.add_argument("--ledger", default="benchmarks/ledger.jsonl", help="ledger file")
     rs.add_argument("--readme", default=None, help="also rewrite the table between the markers in this file (e.g. README.md)")
     rs.add_argument("--ablations", action="store_true",
@@ -171,11 +165,14 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
                     help="with --ablations: datasets whose studies to render")
     rs.add_argument("--doc", default=None, help="with --ablations: also write the tables to this Markdown file")
     rs.add_argument("--figures", default=None, help="with --ablations: write score-vs-setting PNGs to this folder")
-    rs.set_defaults(func=_cmd_results)
 
 
 # --------------------------------------------------------------------------------------- export
 def _cmd_export(args: argparse.Namespace) -> int:
+    """Writes plan_encoder.onnx, policy.onnx (optionally plan_decoder.onnx) and manifest.json,
+    verifies the bundle loads, evaluates it with onnxruntime on the evaluation env and stores that
+    score and the command in the manifest.
+    """
     import shlex
 
     from training.export import export_and_evaluate
@@ -200,14 +197,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
-    ex = sub.add_parser(
-        "export",
-        help="export a trained run to an ONNX policy bundle (evaluated with onnxruntime)",
-        formatter_class=Formatter,
-        description="Writes plan_encoder.onnx, policy.onnx (optionally plan_decoder.onnx) and manifest.json,\n"
-        "verifies the bundle loads, evaluates it with onnxruntime on the evaluation env and stores that\n"
-        "score and the command in the manifest.",
-    )
+    ex = add_command(sub, "export", _cmd_export, "export a trained run to an ONNX policy bundle (evaluated with onnxruntime)")
     ex.add_argument("run_dir", help="a run folder written by dtpro train")
     ex.add_argument("--name", required=True, help="bundle name (folder under exported_models/)")
     ex.add_argument("--out", default=None, help="output folder (default exported_models/<name>)")
@@ -215,7 +205,6 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("--decoder", action="store_true", help="also export the plan decoder (plan visualisation)")
     ex.add_argument("--int8", action="store_true",
                     help="also write <out>-int8: dynamic int8 quantization of the policy, scored the same way")
-    ex.set_defaults(func=_cmd_export)
 
 
 
