@@ -10,14 +10,13 @@ from __future__ import annotations
 import asyncio
 import socket
 import time
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
-from services import missing_service
+from services import redis_test_prefix
 
 from serving.episode_store import ContextRing, EpisodeNotFound, EpisodeState, StoreFull
 from serving.errors import StoreUnavailable
@@ -29,24 +28,10 @@ REDIS_URL = "redis://127.0.0.1:6379/0"
 K, OBS, ACT, PLAN = 5, 3, 2, 4
 
 
-@pytest.fixture(scope="module")
-def redis_url() -> str:
-    try:
-        with redis.Redis.from_url(REDIS_URL, socket_connect_timeout=0.5, socket_timeout=0.5) as r:
-            r.ping()
-    except redis.exceptions.RedisError as exc:
-        missing_service(f"no Redis at 127.0.0.1:6379 ({exc}); .ci/run starts one")
-    return REDIS_URL
-
-
 @pytest.fixture
-def prefix(redis_url: str) -> Iterator[str]:
-    p = f"dtpro-test-{uuid.uuid4().hex[:12]}"
-    yield p
-    with redis.Redis.from_url(redis_url) as r:
-        keys = list(r.scan_iter(match=f"{p}:*"))
-        if keys:
-            r.delete(*keys)
+def prefix() -> Iterator[str]:
+    with redis_test_prefix(REDIS_URL) as p:
+        yield p
 
 
 def _store(prefix: str, max_episodes: int = 10, ttl_s: float = 60.0, **kw) -> RedisEpisodeStore:

@@ -21,16 +21,14 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 from collections.abc import Iterator
-from dataclasses import dataclass
-from functools import cache
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
-from services import missing_service
+from reference_episode import Trace, reference
+from services import missing_service, redis_test_prefix
 
 from serving.client import DTProClient
 
@@ -48,17 +46,8 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def prefix() -> Iterator[str]:
-    try:
-        with redis.Redis.from_url(REDIS_URL, socket_connect_timeout=0.5, socket_timeout=0.5) as r:
-            r.ping()
-    except redis.exceptions.RedisError as exc:
-        missing_service(f"no Redis at 127.0.0.1:6379 ({exc}); .ci/run starts one")
-    p = f"dtpro-test-{uuid.uuid4().hex[:12]}"
-    yield p
-    with redis.Redis.from_url(REDIS_URL) as r:
-        keys = list(r.scan_iter(match=f"{p}:*"))
-        if keys:
-            r.delete(*keys)
+    with redis_test_prefix(REDIS_URL) as p:
+        yield p
 
 
 class Replica:
@@ -127,34 +116,6 @@ def pair(start_replica, prefix: str) -> list[Replica]:
 
 
 # ------------------------------------------------------------------------------- the reference
-@dataclass(frozen=True)
-class Trace:
-    observations: np.ndarray  # (T, obs_dim): S_t
-    rewards: np.ndarray  # (T,): the reward of a_{t-1} (0 at t = 0)
-    actions: np.ndarray  # (T, act_dim) from run_episodes
-
-
-@cache
-def reference(bundle_dir: Path, seed: int) -> Trace:
-    """``run_episodes`` with the bundle (onnxruntime), then the env replayed with its actions."""
-    from dtpro_core.bundle import load_bundle
-    from dtpro_core.envs.maze2d import make_eval_env
-    from dtpro_core.features import Normalizer
-    from dtpro_core.rollout import run_episodes
-
-    b = load_bundle(bundle_dir)
-    env = make_eval_env(b.manifest.env_id)
-    res = run_episodes(b, Normalizer.from_dict(b.manifest.model_dump()), [env], [seed], b.manifest.default_target_return,
-                       env.action_space.low, env.action_space.high, record_actions=True)
-    obs, _ = env.reset(seed=seed)
-    observations, rewards, prev_r = [], [], 0.0
-    for a in res.actions[0]:
-        observations.append(obs)
-        rewards.append(prev_r)
-        obs, prev_r, *_ = env.step(a)
-    return Trace(np.asarray(observations), np.asarray(rewards), res.actions[0])
-
-
 def _body(ref: Trace, t: int, extra_reward: float = 0.0) -> dict:
     return {"observation": ref.observations[t].tolist(), "reward": float(ref.rewards[t]) + extra_reward, "step": t}
 

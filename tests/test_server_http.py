@@ -10,48 +10,16 @@ import asyncio
 import json
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
-from functools import cache
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from reference_episode import reference
 
 from clients.driver import make_env, run_episode
-from dtpro_core.bundle import load_bundle
-from dtpro_core.envs.maze2d import make_eval_env
-from dtpro_core.features import Normalizer
-from dtpro_core.rollout import run_episodes
 from dtpro_core.scoring import normalized_score
 from serving.client import AsyncDTProClient, DTProClient
-
-
-@dataclass(frozen=True)
-class Trace:
-    """What a client sends and gets in the reference run: S_t, the reward before it, a_t."""
-
-    observations: np.ndarray  # (T, obs_dim)
-    rewards: np.ndarray  # (T,) reward of the previous action (0 at t = 0)
-    actions: np.ndarray  # (T, act_dim), from run_episodes
-    episode_return: float
-
-
-@cache
-def reference(bundle_dir: Path, seed: int) -> Trace:
-    """``run_episodes`` with the bundle (onnxruntime) and the default target, then the env replayed with its actions."""
-    b = load_bundle(bundle_dir)
-    env = make_eval_env(b.manifest.env_id)
-    res = run_episodes(b, Normalizer.from_dict(b.manifest.model_dump()), [env], [seed], b.manifest.default_target_return,
-                       env.action_space.low, env.action_space.high, record_actions=True)
-    actions = res.actions[0]
-    obs, _ = env.reset(seed=seed)
-    observations, rewards, prev_r = [], [], 0.0
-    for a in actions:
-        observations.append(obs)
-        rewards.append(prev_r)
-        obs, prev_r, *_ = env.step(a)
-    return Trace(np.asarray(observations), np.asarray(rewards), actions, float(res.returns[0]))
 
 
 def _bundle(models_dir: Path, name: str) -> Path:
