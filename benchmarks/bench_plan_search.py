@@ -47,11 +47,10 @@ from training.data.dataset import OfflineDataset  # noqa: E402
 from training.plan_search import (  # noqa: E402
     build_subgoal_dataset,
     decay_factors,
-    episode_shapes,
-    rtg_search,
     subgoal_indices,
     subgoal_indices_naive,
 )
+from training.rtg_search import episode_shapes, rtg_search  # noqa: E402
 
 SHAPE_NAMES = ("non_increasing", "non_decreasing", "general")
 

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import training.plan_search as ps
+import training.rtg_search as rtg_search_module
 from training.data.dataset import OfflineDataset
 from training.plan_search import (
     SubgoalDataset,
@@ -321,7 +321,7 @@ def test_build_rtg_matches_per_episode_search_across_chunks(monkeypatch) -> None
         [subgoal_indices_naive(rtg[s:e], 5) + s for s, e in zip(starts, ends)]
     )
     for chunk_queries in (1, 37, 1 << 16):
-        monkeypatch.setattr(ps, "_CHUNK_QUERIES", chunk_queries)
+        monkeypatch.setattr(rtg_search_module, "_CHUNK_QUERIES", chunk_queries)
         sg = build_subgoal_dataset(ds, 5)
         np.testing.assert_array_equal(sg.subgoal_index, expected)
     check_subgoal_dataset(ds, sg, 5, rtg)
