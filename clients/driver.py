@@ -1,10 +1,10 @@
 """The gymnasium driver: run evaluation episodes against a policy server (``dtpro drive``).
 
 The env is the model's evaluation env (``env_id`` from GET /v1/models, built by
-:func:`dtpro_core.envs.maze2d.make_eval_env`), episode ``i`` is reset with ``seed + i`` as
+:func:`dtpro_core.envs.registry.make_eval_env`), episode ``i`` is reset with ``seed + i`` as
 :func:`dtpro_core.rollout.run_episodes` does, and each step sends the observation with the reward of the
 previous action. Returns and, when the model's bundle records reference scores, normalized scores.
-Torch-free, like the rest of serving.
+Torch-free (a client of the server: it uses serving.client and dtpro_core, never training).
 """
 
 from __future__ import annotations

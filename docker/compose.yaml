@@ -58,8 +58,9 @@ services:
         condition: service_healthy
     restart: unless-stopped
 
-  # `dtpro drive` runs gymnasium episodes against the lb (the training image has the env);
-  # replace with `dtpro loadtest` once it exists. Only with `run` or `--profile loadtest`.
+  # `dtpro drive` runs gymnasium episodes against the lb (the training image has the env and the
+  # clients); `run --rm loadtest loadtest --url http://lb:8000` runs `dtpro loadtest` instead.
+  # Only with `run` or `--profile loadtest`.
   loadtest:
     build:
       context: ..

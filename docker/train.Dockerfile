@@ -1,6 +1,6 @@
 # syntax=docker/dockerfile:1
 # The training image: data generation, training, evaluation and export on CPU (`dtpro data make`,
-# `dtpro train`, `dtpro eval`, `dtpro export`), and the clients (`dtpro drive`, later `dtpro
+# `dtpro train`, `dtpro eval`, `dtpro export`), and the clients (`dtpro drive`, `dtpro
 # loadtest`). Work happens in /work: mount it to keep datasets, runs and exported bundles.
 #
 #   docker build -f docker/train.Dockerfile -t dtpro-train .          # from the repository root

@@ -61,7 +61,7 @@ class ServerSettings(BaseSettings):
     access_log: bool = Field(
         False,
         description="uvicorn's per-request access log line (off: it cost 40-50 us of server CPU per step, "
-        "docs/serving-performance.md; /metrics counts every request by route and status anyway)",
+        "docs/serving-performance.md; /metrics counts answered steps per model and error responses by code)",
     )
     store: Literal["memory", "redis"] = Field(
         "memory", description="episode store backend ('memory': in-process, one replica; 'redis': shared by replicas, survives restarts)"

@@ -1,6 +1,6 @@
 """Gym-MuJoCo locomotion: the dataset ids, their ``*-v5`` evaluation envs and the delayed-reward wrapper.
 
-Torch-free (the serving driver and ``dtpro drive`` import it). D4RL's locomotion datasets were made on
+Torch-free (the driver, ``dtpro drive``, imports it). D4RL's locomotion datasets were made on
 ``*-v2`` envs with mujoco-py, which no longer installs; ours are made on gymnasium's ``*-v5`` with the
 D4RL recipe (a SAC behaviour policy stopped at the "medium" level, see
 :mod:`training.datagen.locomotion`). Scores are normalised with D4RL's ``REF_MAX`` (the expert level)

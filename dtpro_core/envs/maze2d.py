@@ -1,7 +1,7 @@
 """Maze2d on today's gymnasium-robotics: layouts, dataset specs, THE evaluation env, the controller.
 
 Everything that must agree between dataset generation, training's evaluation, the reference scores
-and the serving driver lives here, so there is exactly one definition of each:
+and the driver (clients/driver.py) lives here, so there is exactly one definition of each:
 
 - the D4RL maze layouts (with their ``G`` goal cell) and the dataset registry ``MAZE2D_DATASETS``;
 - :func:`maze2d_reward`, the reward used both to relabel the generated datasets and inside the
@@ -11,7 +11,7 @@ and the serving driver lives here, so there is exactly one definition of each:
   early termination (always the full horizon, then ``truncated``);
 - :class:`WaypointController`, D4RL's waypoint controller (grid shortest path + PD control).
 
-This module must not import torch: the serving driver (a serving-only install) uses it.
+This module must not import torch: the driver (clients/driver.py, no torch) uses it.
 
 Where today's environment differs from D4RL's (details in the docstrings below):
 
