@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 BLOCK_TORCH = """
 import sys
@@ -16,31 +17,16 @@ sys.meta_path.insert(0, _NoTorch())
 
 
 def test_torch_free_modules_import_without_torch():
-    modules = [
-        "dtpro_core.bundle",
-        "dtpro_core.manifest",
-        "serving.app",
-        "serving.client",
-        "serving.dependencies",
-        "clients.driver",
-        "serving.episode_service",
-        "serving.episode_store",
-        "serving.errors",
-        "serving.metrics",
-        "serving.middleware",
-        "serving.model_registry",
-        "serving.redis_store",
-        "serving.routes",
-        "serving.schemas",
-        "serving.server",
-        "serving.settings",
-        "dtpro_cli.main",
-        "dtpro_core.rollout",
-        "dtpro_core.features",
-        "dtpro_core.scoring",
-        "dtpro_core.envs.maze2d",
-        "training.data.loading",
-    ]
+    # every module of the torch-free packages (found on disk, so a new one is covered too), and the
+    # data loading that the evaluation env's users share with training
+    root = Path(__file__).resolve().parents[1]
+    modules = sorted(
+        ".".join(p.relative_to(root).with_suffix("").parts).removesuffix(".__init__")
+        for pkg in ("dtpro_core", "serving", "clients", "dtpro_cli")
+        for p in (root / pkg).rglob("*.py")
+        if p.name != "__main__.py"  # running it would run the CLI
+    ) + ["training.data.loading"]
+    assert {"serving.app", "clients.driver", "dtpro_core.bundle", "dtpro_cli.main"} <= set(modules)
     code = BLOCK_TORCH + "\n".join(f"import {m}" for m in modules) + "\nprint('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
