@@ -35,11 +35,13 @@ class DriveReport:
     env_id: str
     target_return: float
     episodes: list[EpisodeReport]
+    transport: str = "http"  # "http" (one POST per step) or "stream" (one WebSocket per episode)
 
     def summary(self) -> dict[str, Any]:
         rets = np.array([e.return_ for e in self.episodes], np.float64)
         out: dict[str, Any] = {
-            "url": self.url, "model": self.model, "env_id": self.env_id, "target_return": self.target_return,
+            "url": self.url, "transport": self.transport, "model": self.model, "env_id": self.env_id,
+            "target_return": self.target_return,
             "n_episodes": len(self.episodes), "seeds": [e.seed for e in self.episodes],
             "return_mean": float(rets.mean()), "return_std": float(rets.std()),
             "returns": rets.tolist(), "length_mean": float(np.mean([e.length for e in self.episodes])),
@@ -118,4 +120,4 @@ def drive(
         finally:
             env.close()
     target = info.default_target_return if target_return is None else target_return
-    return DriveReport(url, info.name, info.env_id, float(target), reports)
+    return DriveReport(url, info.name, info.env_id, float(target), reports, "stream" if stream else "http")

@@ -38,6 +38,8 @@ def test_dtpro_drive_over_the_stream_scores_as_over_http(live_server):
     over_ws = drive(live_server.url, episodes=1, seed=3, stream=True)
     assert over_ws.episodes[0].return_ == over_http.episodes[0].return_
     assert over_ws.episodes[0].length == over_http.episodes[0].length == 300
+    # the report says which transport carried the steps
+    assert (over_http.summary()["transport"], over_ws.summary()["transport"]) == ("http", "stream")
 
 
 def test_http_and_stream_steps_mix_and_a_resent_step_gets_the_same_answer(live_server, models_dir):

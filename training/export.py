@@ -8,8 +8,11 @@ and the batch axis is dynamic so a server can run many episodes in one call.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import io
 import json
+import logging
 import shutil
 import warnings
 from pathlib import Path
@@ -30,19 +33,32 @@ POLICY_INPUTS = ["rtg", "states", "plans", "actions", "timesteps", "attention_ma
 
 def export_onnx(module: torch.nn.Module, args: tuple[torch.Tensor, ...], names: list[str], out_names: list[str], path: Path) -> None:
     batch = torch.export.Dim("batch", min=1, max=4096)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            module,
-            args,
-            str(path),
-            input_names=names,
-            output_names=out_names,
-            opset_version=OPSET,
-            dynamo=True,
-            dynamic_shapes={n: {0: batch} for n in names},
-            external_data=False,
-        )
+    # The exporter narrates every pass ("[torch.onnx] ... ✅") and logs that torchvision's ops are
+    # skipped: nothing a user can act on, so both are silenced; a failure still raises.
+    quiet = logging.getLogger("torch.onnx")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            _onnx_export(module, args, path, names, out_names, batch)
+    finally:
+        quiet.setLevel(level)
+
+
+def _onnx_export(module, args, path, names, out_names, batch) -> None:
+    torch.onnx.export(
+        module,
+        args,
+        str(path),
+        input_names=names,
+        output_names=out_names,
+        opset_version=OPSET,
+        dynamo=True,
+        dynamic_shapes={n: {0: batch} for n in names},
+        external_data=False,
+        verbose=False,
+    )
 
 
 class _Encoder(torch.nn.Module):

@@ -32,15 +32,22 @@ Where today's environment differs from D4RL's (details in the docstrings below):
 
 from __future__ import annotations
 
+import contextlib
+import io
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
-import gymnasium_robotics
 import numpy as np
-from gymnasium_robotics.envs.maze.maps import GOAL
-from gymnasium_robotics.envs.maze.maze_v4 import Maze
+
+# gymnasium-robotics prints a notice about its Adroit envs' rewards to stderr on import, in every
+# dtpro command that touches an env; it is about envs this project never uses, so it is swallowed.
+# An import error still raises.
+with contextlib.redirect_stderr(io.StringIO()):
+    import gymnasium_robotics
+from gymnasium_robotics.envs.maze.maps import GOAL  # noqa: E402
+from gymnasium_robotics.envs.maze.maze_v4 import Maze  # noqa: E402
 
 gym.register_envs(gymnasium_robotics)
 
