@@ -54,7 +54,9 @@ def _timed_post(url: str, body: dict) -> tuple[float, httpx.Response]:
 
 # ------------------------------------------------------------------------------ 5. stall and resume
 def test_after_a_redis_pause_no_episode_is_locked_out_by_a_gone_request(live_server_factory, smoke_bundle_dir: Path, own_redis):
-    lock_ms = 10_000  # a lock-out would show as a ~10 s wait; the steps after resume must not wait for it
+    # a lease far longer than the client's hang guard below: a step locked out by a gone request
+    # would wait for the whole lease and fail that guard, so no timing is asserted
+    lock_ms = 120_000
     srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_lock_ms=lock_ms,
                               redis_timeout_s=0.5, worker_threads=2)
     n = 4
@@ -73,10 +75,18 @@ def test_after_a_redis_pause_no_episode_is_locked_out_by_a_gone_request(live_ser
             time.sleep(2.0)
         finally:
             own_redis.signal(signal.SIGCONT)
-        after = list(pool.map(lambda e: _timed_post(f"{srv.url}/v1/episodes/{e}/step", _body(1)), eids))
-    for elapsed, r in after:
+        # the stalled acquires ran inside Redis when it resumed; the abandoned tokens must not hold
+        # any lock: every lock key is gone without waiting for its 120 s lease (hang guard: 20 s)
+        with redis.Redis.from_url(own_redis.url) as rc:
+            for _ in range(200):
+                held = list(rc.scan_iter(match="dtpro:lock:*"))
+                if not held:
+                    break
+                time.sleep(0.1)
+            assert held == [], f"locks still held by gone requests: {held}"
+        after = list(pool.map(lambda e: httpx.post(f"{srv.url}/v1/episodes/{e}/step", json=_body(1), timeout=30), eids))
+    for r in after:
         assert r.status_code == 200, r.text
-        assert elapsed < lock_ms / 1000 / 3, f"a step after resume waited {elapsed:.1f} s (an abandoned lock held it)"
     with redis.Redis.from_url(own_redis.url) as rc:  # and no lock is left held by a request that no longer exists
         assert list(rc.scan_iter(match="dtpro:lock:*")) == []
     for eid in eids:
