@@ -6,8 +6,8 @@
    and the resend of the same body gets the same action without applying it twice. The reply is
    lost by a TCP relay between the server and Redis that passes everything until the save script's
    call, then drops what Redis answers on that connection: the server and Redis are the real ones.
-7. Create, ``/readyz`` and ``/metrics`` on a paused Redis answer within the configured timeout once,
-   not once per retry.
+7. Create, ``/readyz`` and ``/metrics`` on a paused Redis answer with one attempt each (Redis's own
+   command counts after the resume), not one per retry.
 10. The per-key cap on live episodes with the Redis store.
 """
 
@@ -183,25 +183,53 @@ def test_a_503_after_the_write_landed_says_so_and_the_resend_is_answered_once(li
 
 
 # ------------------------------------------------------------------------------ 7. bounded calls
-def test_create_readyz_and_metrics_on_a_paused_redis_answer_within_the_timeout_once(live_server_factory, smoke_bundle_dir: Path,
-                                                                                   own_redis):
-    timeout_s = 0.5
-    srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_timeout_s=timeout_s)
-    with httpx.Client(base_url=srv.url, timeout=60) as h:
-        assert h.get("/readyz").status_code == 200
+def _settled_stats(adm) -> tuple[int, dict[str, int]]:
+    """(connections Redis accepted, {command: times run}) since the last CONFIG RESETSTAT, read on the
+    admin connection ``adm`` (opened before, so it adds no connection) once Redis has worked off what
+    queued up while it was paused: two equal reads in a row. Our own INFO calls are left out."""
+    def read() -> tuple[int, dict[str, int]]:
+        conns = int(adm.info("stats")["total_connections_received"])
+        cmds = {k.removeprefix("cmdstat_"): int(v["calls"]) for k, v in adm.info("commandstats").items()}
+        cmds.pop("info", None)
+        return conns, cmds
+    last = read()
+    for _ in range(100):
+        time.sleep(0.05)
+        now = read()
+        if now == last:
+            return now
+        last = now
+    return last
+
+
+def test_create_readyz_and_metrics_on_a_paused_redis_answer_with_one_attempt_each(live_server_factory, smoke_bundle_dir: Path,
+                                                                                 own_redis):
+    # "once, not once per retry": each of the three calls gives up at redis_timeout_s and is not resent
+    # (a resend of a command that timed out would run again when Redis comes back; a reconnect-retry
+    # would open another connection). Redis's own counters after the resume say what each request
+    # did while it was paused. (Before issue 17 the retries of connect + read made these calls take
+    # ~9 timeouts each.)
+    srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_timeout_s=0.5)
+    with httpx.Client(base_url=srv.url, timeout=60) as h, redis.Redis(port=own_redis.port, socket_timeout=30) as adm:
+        assert h.get("/readyz").status_code == 200  # the timeout above only guards against a hang
         assert h.post("/v1/episodes", json={}).status_code == 201
+        adm.config_resetstat()
         own_redis.signal(signal.SIGSTOP)
         try:
-            for method, path, status in (("POST", "/v1/episodes", 503), ("GET", "/readyz", 503), ("GET", "/metrics", 200)):
-                t0 = time.monotonic()
-                r = h.request(method, path, json={} if method == "POST" else None)
-                elapsed = time.monotonic() - t0
-                assert r.status_code == status, (path, r.text)
-                # one timeout, with room for a loaded machine; three retries of connect + read took ~9 timeouts
-                assert elapsed < 4 * timeout_s, f"{method} {path} took {elapsed:.2f} s on a paused Redis"
-            assert "may have been created" in h.post("/v1/episodes", json={}).json()["error"]["message"]
+            created, ready, metrics = (h.request(m, p, json={} if m == "POST" else None)
+                                       for m, p in (("POST", "/v1/episodes"), ("GET", "/readyz"), ("GET", "/metrics")))
         finally:
             own_redis.signal(signal.SIGCONT)
+        assert created.status_code == 503 and created.json()["error"]["code"] == "store_unavailable", created.text
+        assert "may have been created" in created.json()["error"]["message"]
+        assert ready.status_code == 503, ready.text
+        assert metrics.status_code == 200, metrics.text  # /metrics answers without the store's numbers
+        conns, ran = _settled_stats(adm)
+        # at most one new connection per request (a reconnect-retry opens more: redis-py's 2 retries, 3 each)
+        assert conns <= 3, (conns, ran)
+        # at most one script per request reached Redis, and the create's ran exactly once
+        assert ran.get("evalsha", 0) + ran.get("eval", 0) <= 3, ran
+        assert adm.zcard("dtpro:live") == 2, ran  # the episode from before and the one the 503 said may exist
         assert h.get("/readyz").status_code == 200
 
 
