@@ -1,19 +1,29 @@
 # dtpro behind a load balancer: Redis, 3 server replicas sharing it, nginx in front, and a client.
 #
-#   docker compose -f docker/compose.yaml up --build -d            # redis + 3 replicas + lb on :8000
-#   docker compose -f docker/compose.yaml run --rm loadtest        # 10 episodes through the lb
-#   docker compose -f docker/compose.yaml up -d --scale server=5   # then: restart lb (see nginx.conf)
+#   bash docker/build.sh                                  # the images (Docker or podman; see the script)
+#   cp docker/.env.example docker/.env                    # then put real keys in it (git-ignored)
+#   bash docker/compose.sh up -d                          # redis + 3 replicas + lb on :8000
+#   bash docker/compose.sh run --rm loadtest              # 10 episodes through the lb
+#   bash docker/compose.sh up -d --scale server=5         # then: restart lb (see nginx.conf)
 #
-# Relative paths are relative to this folder (docker/), hence the build context "..".
+# docker/compose.sh runs `docker compose` or `podman-compose` on this file with what build.sh chose;
+# plain `docker compose -f docker/compose.yaml ...` works too on a Docker host (every variable below
+# defaults to the public images). Relative paths are relative to this folder (docker/), hence the
+# build context "..".
+#
+# Secure by default: the replicas require API keys, from DTPRO_API_KEYS in docker/.env (compose's
+# env file, or --env-file FILE) or the environment; without it compose refuses to start the stack.
 name: dtpro
 
 services:
   redis:
-    image: redis:7.2-alpine
+    # where no registry is reachable, docker/build.sh makes this image from Debian's redis-server
+    image: ${DTPRO_REDIS_IMAGE:-redis:7.2-alpine}
     # append-only file, fsync every second: episodes survive a Redis restart too (at most ~1 s lost);
-    # the memory limit with volatile-ttl eviction only drops keys that expire anyway (episodes)
+    # the memory limit with volatile-ttl eviction only drops keys that expire anyway (episodes).
+    # Protected mode off: Redis is reachable only on the stack's network (no ports published).
     command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--save", "",
-              "--maxmemory", "512mb", "--maxmemory-policy", "volatile-ttl"]
+              "--maxmemory", "512mb", "--maxmemory-policy", "volatile-ttl", "--protected-mode", "no"]
     volumes:
       - redis-data:/data
     healthcheck:
@@ -27,7 +37,9 @@ services:
     build:
       context: ..
       dockerfile: docker/serve.Dockerfile
-    image: dtpro-serve:latest
+      args:
+        PYTHON_IMAGE: ${DTPRO_PYTHON_IMAGE:-python:3.11-slim}
+    image: ${DTPRO_SERVE_IMAGE:-dtpro-serve:latest}
     environment:
       DTPRO_STORE: redis
       DTPRO_REDIS_URL: redis://redis:6379/0
@@ -37,22 +49,26 @@ services:
       DTPRO_EPISODE_TTL_S: "600"
       DTPRO_WORKER_THREADS: "2"
       DTPRO_LOG_LEVEL: warning
-      # DTPRO_API_KEYS: "key1,key2"    # to require a key on /v1/*
+      # /v1/* needs 'Authorization: Bearer <key>' or 'X-API-Key: <key>' (comma-separated keys)
+      DTPRO_API_KEYS: ${DTPRO_API_KEYS:?set DTPRO_API_KEYS (comma-separated API keys) in docker/.env or the environment; see docker/.env.example}
     expose:
       - "8000"
     deploy:
-      replicas: 3
+      mode: replicated  # Docker's default; podman-compose honours replicas only when it is spelled out
+      replicas: ${DTPRO_REPLICAS:-3}
     depends_on:
       redis:
         condition: service_healthy
     restart: unless-stopped
 
   lb:
-    image: nginx:1.27-alpine
+    # where no registry is reachable, docker/build.sh makes this image from Debian's nginx
+    image: ${DTPRO_NGINX_IMAGE:-nginx:1.27-alpine}
     volumes:
       - ./nginx.conf:/etc/nginx/nginx.conf:ro
     ports:
-      - "8000:8000"
+      # DTPRO_LB_BIND=127.0.0.1 keeps the load balancer local
+      - "${DTPRO_LB_BIND:-0.0.0.0}:${DTPRO_LB_PORT:-8000}:8000"
     depends_on:
       server:
         condition: service_healthy
@@ -65,8 +81,12 @@ services:
     build:
       context: ..
       dockerfile: docker/train.Dockerfile
-    image: dtpro-train:latest
+      args:
+        PYTHON_IMAGE: ${DTPRO_PYTHON_IMAGE:-python:3.11-slim}
+    image: ${DTPRO_TRAIN_IMAGE:-dtpro-train:latest}
     command: ["drive", "--url", "http://lb:8000", "--episodes", "10"]
+    environment:
+      DTPRO_API_KEY: ${DTPRO_CLIENT_API_KEY:-}   # one of DTPRO_API_KEYS (docker/.env)
     depends_on:
       lb:
         condition: service_started

@@ -3,12 +3,20 @@
 # default policy bundle baked in. Configured only by DTPRO_* environment variables (see
 # docs/deployment.md; `dtpro serve --help` lists them all).
 #
-#   docker build -f docker/serve.Dockerfile -t dtpro-serve .          # from the repository root
-#   docker run --rm -p 8000:8000 dtpro-serve
-#   docker run --rm -p 8000:8000 -e DTPRO_STORE=redis -e DTPRO_REDIS_URL=redis://redis:6379/0 dtpro-serve
+#   bash docker/build.sh serve                                         # Docker or podman (see the script)
+#   docker build -f docker/serve.Dockerfile -t dtpro-serve .          # or by hand, from the repository root
+#   docker run --rm -p 8000:8000 -e DTPRO_API_KEYS=a-long-random-key dtpro-serve
+#   docker run --rm -p 8000:8000 -e DTPRO_API_KEYS=... -e DTPRO_STORE=redis -e DTPRO_REDIS_URL=redis://redis:6379/0 dtpro-serve
 #
-# tests/test_serving_image_install.py installs what this file installs into a fresh venv and serves
-# a bundle from it (docker itself is not available where the tests run).
+# Secure by default: the server binds 0.0.0.0 here, and without DTPRO_API_KEYS it refuses to start
+# (exit 2, one line naming the fix) unless DTPRO_ALLOW_OPEN=true says to run open on purpose (it then
+# prints a WARNING line).
+#
+# tests/test_containers.py builds and runs this image (docker/build.sh); tests/test_serving_image_install.py
+# replays its pip install in a fresh venv, for machines without a container engine.
+#
+# PYTHON_IMAGE is the base: python:3.11-slim from a registry, or the Debian base image that
+# docker/build.sh makes with debootstrap where there is none.
 ARG PYTHON_IMAGE=python:3.11-slim
 
 # ---------------------------------------------------------------- build: a venv with the package

@@ -26,6 +26,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         print(f"error: invalid server settings:\n{exc}", file=sys.stderr)
         return 2
+    problem = settings.open_bind_problem()  # before importing the server (onnxruntime): a one-line answer
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     from serving.server import serve
 
     return serve(settings)
@@ -67,10 +71,12 @@ def _add_serving(sub: argparse._SubParsersAction) -> None:
         shown = ",".join(default) if isinstance(default, list) else default
         shown = "none" if shown in (None, "") else shown
         choices = typing.get_args(f.annotation) if typing.get_origin(f.annotation) is typing.Literal else None
+        # a bool flag alone means true (--allow-open); it also takes a value (--access-log false)
+        flag = {"nargs": "?", "const": "true"} if f.annotation is bool else {}
         sv.add_argument(
             "--" + name.replace("_", "-"), dest=name, default=argparse.SUPPRESS, choices=choices,
             metavar=None if choices else name.upper(),
-            help=f"{f.description} (default: {shown}; env DTPRO_{name.upper()})",
+            help=f"{f.description} (default: {shown}; env DTPRO_{name.upper()})", **flag,
         )
 
     dr = add_command(sub, "drive", _cmd_drive, "run gymnasium evaluation episodes against a running server; print return and normalized score")

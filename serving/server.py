@@ -47,6 +47,14 @@ def serve(settings: ServerSettings) -> int:
     # fail fast with one line for the common mistakes (no folder, no bundles, unknown default, an
     # edited or corrupt bundle: hashes checked here); what only onnxruntime can find wrong in a
     # consistent bundle is still refused at startup, by the lifespan, naming the file (exit 3)
+    # secure by default: a server reachable from other machines needs keys, or an explicit opt-in
+    problem = settings.open_bind_problem()
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
+    warning = settings.open_bind_warning()
+    if warning is not None:
+        print(warning, file=sys.stderr, flush=True)
     try:
         ModelRegistry.verify_dir(settings.resolved_models_dir(), settings.default_model)
     except RegistryError as exc:

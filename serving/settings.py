@@ -7,6 +7,7 @@ generated from :data:`ServerSettings.model_fields`, so a new field is a new flag
 
 from __future__ import annotations
 
+import ipaddress
 import os
 from pathlib import Path
 from typing import Annotated, Literal
@@ -57,6 +58,11 @@ class ServerSettings(BaseSettings):
         default_factory=list,
         description="comma-separated API keys; when set, /v1/* needs 'Authorization: Bearer <key>' or 'X-API-Key: <key>'",
     )
+    allow_open: bool = Field(
+        False,
+        description="serve on a non-loopback host without api_keys (refused otherwise: anyone who reaches the port "
+        "could create and step episodes); prints a warning when it does",
+    )
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field("info", description="uvicorn log level")
     access_log: bool = Field(
         False,
@@ -91,3 +97,33 @@ class ServerSettings(BaseSettings):
     def resolved_models_dir(self) -> Path:
         """``models_dir`` if set, else ``<repo>/exported_models`` (``DTPRO_MODELS_DIR`` is read by pydantic-settings)."""
         return Path(self.models_dir) if self.models_dir is not None else REPO_MODELS_DIR
+
+    def is_loopback(self) -> bool:
+        """Whether ``host`` accepts only local clients: ``localhost`` or a loopback address (127.0.0.0/8, ::1).
+
+        Any other name or address, 0.0.0.0 and :: included, may be reachable from other machines.
+        """
+        if self.host.strip().lower() == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host.strip().strip("[]")).is_loopback
+        except ValueError:
+            return False  # a host name: it may resolve to a public interface
+
+    def open_bind_problem(self) -> str | None:
+        """The one-line refusal for a server that would be open to the network, or None when it is not.
+
+        Open = bound beyond loopback with no ``api_keys``. Refused unless ``allow_open`` says it is on purpose.
+        """
+        if self.api_keys or self.is_loopback() or self.allow_open:
+            return None
+        return (f"refusing to serve on {self.host}:{self.port} without API keys: anyone who can reach it could create "
+                f"and step episodes; set DTPRO_API_KEYS (or --api-keys KEY1,KEY2), bind 127.0.0.1, or run open on "
+                f"purpose with DTPRO_ALLOW_OPEN=true (--allow-open)")
+
+    def open_bind_warning(self) -> str | None:
+        """The warning line for a server that runs open on purpose (``allow_open``), or None."""
+        if self.api_keys or self.is_loopback():
+            return None
+        return (f"WARNING: serving on {self.host}:{self.port} with NO API KEYS (DTPRO_ALLOW_OPEN=true): anyone who can "
+                f"reach this port can create and step episodes; set DTPRO_API_KEYS to require keys")
