@@ -76,6 +76,15 @@ if [ "$engine" = podman ]; then
   podman_flags+=(--layers --format docker)
 fi
 
+# one build at a time per machine and engine (e.g. .ci/run's early build and the tests' own): a second
+# build.sh waits here, then finds every layer cached
+lockdir=${TMPDIR:-/tmp}/dtpro-containers-$(id -u)
+mkdir -p "$lockdir"
+if command -v flock >/dev/null 2>&1; then
+  exec 9> "$lockdir/build-$engine.lock"
+  flock 9
+fi
+
 # ------------------------------------------------------------------------------------- base images
 base=${DTPRO_BASE:-}
 if [ "$engine" = podman ]; then

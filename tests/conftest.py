@@ -131,3 +131,9 @@ def live_server_factory() -> Iterator[Callable[..., LiveServer]]:
 def live_server(live_server_factory: Callable[..., LiveServer], models_dir: Path) -> LiveServer:
     """The shared server: both smoke bundles, default ``dtpro-smoke``, no API keys."""
     return live_server_factory(models_dir=models_dir, default_model="dtpro-smoke")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The container tests run last: their images build in the background meanwhile (.ci/run starts
+    docker/build.sh before the suite; the tests' own build.sh call waits for it and finds the layers cached)."""
+    items.sort(key=lambda item: item.get_closest_marker("containers") is not None)  # stable: the rest keep their order

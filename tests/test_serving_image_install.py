@@ -1,7 +1,7 @@
 """What docker/serve.Dockerfile installs, installed into a fresh venv, serves a bundle without torch.
 
-There is no Docker engine where the tests run, so this is the part of the image that can be checked:
-the same sources (the Dockerfile's COPY lines) and the same ``pip install ".[serve]"``, into a new
+It checks the image's install where no container engine runs (tests/test_containers.py builds
+and runs the image itself where one does): the same sources (the Dockerfile's COPY lines) and the same ``pip install ".[serve]"``, into a new
 venv that sees nothing of the dev one; then ``torch`` must not be importable there, and that venv's
 ``dtpro serve`` must start on a free loopback port, turn ready and answer an episode's steps.
 Takes about a minute (pip uses the local package mirror).
