@@ -122,3 +122,26 @@ def test_a_seed_rerun_at_a_clean_commit_replaces_the_dirty_row_in_tables(tmp_pat
     table = ledger.render_table(ledger.load(led))
     assert "| 2 | 32.0 ± 2.8 |" in table and "aaa1111, ccc3333" in table
     assert len(ledger.load(led)) == 4  # nothing is deleted from the ledger
+
+
+def test_fp32_rows_form_their_own_study_tables_with_their_own_references(tmp_path):
+    # a machine without native bf16 trains the study with bf16=false: those rows compare with fp32
+    # references only, under their own heading, and never average with the preset's bf16 rows
+    led = tmp_path / "ledger.jsonl"
+    rows = [_row("dt", 0, 30.0), _row("dtpro", 0, 40.0), _row("dtpro", 0, 20.0, subgoal_method="random"),
+            _row("dt", 0, 50.0, bf16="false"), _row("dt", 1, 52.0, bf16="false"),
+            _row("dtpro", 0, 60.0, bf16="false"), _row("dtpro", 1, 62.0, bf16="false"),
+            _row("dtpro", 0, 70.0, bf16="false", subgoal_method="fixed"), _row("dtpro", 1, 74.0, bf16="false", subgoal_method="fixed")]
+    for r in rows:
+        ledger.append(r, led, rev="abc1234")
+    text = render_ablations(ledger.load(led), [DATASET])
+    own, fp32 = text.split(f"### {DATASET}, fp32: Subgoal selection")
+    own = own.split(f"### {DATASET}: Subgoal selection")[1].split("###")[0]
+    assert "| — | DT (reference) | 1 | 30.0 |" in own and "| random | DT-Pro | 1 | 20.0 |" in own and "| fixed interval |" not in own
+    fp32 = fp32.split("###")[0]
+    assert "| — | DT (reference) | 2 | 51.0 ± 1.4 |" in fp32
+    assert "| RTG decay (plan search) (default) | DT-Pro | 2 | 61.0 ± 1.4 |" in fp32
+    assert "| fixed interval | DT-Pro | 2 | 72.0 ± 2.8 |" in fp32 and "| random |" not in fp32
+    # the fp32 study point is an ablation row (left out of the README's main table), its reference is not
+    table = ledger.render_table(ledger.load(led))
+    assert "70.0" not in table and "61.0 ± 1.4" in table and "fp32" in table

@@ -287,12 +287,16 @@ def test_skip_if_recorded_does_not_train_a_config_twice(tiny_dataset, tmp_path, 
             "--set", "eval_episodes=1", "--skip-if-recorded"]
     assert cli_main([*args, "--run-dir", str(tmp_path / "a")]) == 0
     assert len(ledger.load(led)) == 1
+    # bf16 autocast (the presets' default) is emulated, ~8x slower, on a CPU without native bf16: said so
+    from training.trainer import native_bf16
+    assert ("[warn] bf16 autocast is on" in capsys.readouterr().err) == (not native_bf16())
     # same config (another run dir does not change it): skipped, nothing trained
     assert cli_main([*args, "--run-dir", str(tmp_path / "b")]) == 0
     assert "already recorded" in capsys.readouterr().out
     assert len(ledger.load(led)) == 1 and not (tmp_path / "b").exists()
-    assert cli_main([*args, "--run-dir", str(tmp_path / "c"), "--seed", "1"]) == 0  # another seed runs
+    assert cli_main([*args, "--run-dir", str(tmp_path / "c"), "--seed", "1", "--set", "bf16=false"]) == 0  # another runs
     assert len(ledger.load(led)) == 2
+    assert "[warn] bf16" not in capsys.readouterr().err
 
 
 def test_plan_drop_zeroes_that_share_of_z_and_keeps_old_hashes(tiny_dataset):

@@ -58,8 +58,29 @@ STUDIES: tuple[Study, ...] = (
 )
 
 
-def reference_config(dataset: str, preset: str = "cpu") -> dict[str, Any]:
-    return build_config(dataset=dataset, preset=preset, method="dtpro").to_dict()
+# How the arithmetic was done, not what was learned: a row compares only with reference rows computed
+# the same way (bf16 autocast is ~8x slower than fp32 on a CPU without native bf16, e.g. AVX2-only,
+# so such a machine trains the whole study, references included, with bf16=false; docs/training.md).
+NUMERICS = ("bf16", "attn_impl")
+
+
+def reference_config(dataset: str, preset: str = "cpu", numerics: dict[str, Any] | None = None) -> dict[str, Any]:
+    return {**build_config(dataset=dataset, preset=preset, method="dtpro").to_dict(), **(numerics or {})}
+
+
+def numerics_of(cfg: dict[str, Any], reference: dict[str, Any]) -> dict[str, Any]:
+    """The row's NUMERICS keys (the reference's value where the row predates a key)."""
+    return {k: cfg.get(k, reference[k]) for k in NUMERICS}
+
+
+def numerics_label(numerics: dict[str, Any], reference: dict[str, Any]) -> str:
+    """"" for the preset's own numerics, else e.g. "fp32" or "fp32, sdpa attention"."""
+    parts = []
+    if numerics.get("bf16", reference["bf16"]) != reference["bf16"]:
+        parts.append("bf16" if numerics["bf16"] else "fp32")
+    if numerics.get("attn_impl", reference["attn_impl"]) != reference["attn_impl"]:
+        parts.append(f"{numerics['attn_impl']} attention")
+    return ", ".join(parts)
 
 
 def _full(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -79,12 +100,30 @@ class StudyRows:
     settings: dict[Any, list[dict[str, Any]]]  # setting -> DT-Pro rows (the default setting included)
     default: Any  # the reference's setting
     dt_rows: list[dict[str, Any]]
+    numerics: str = ""  # numerics_label of the group ("" = the preset's own)
 
 
-def collect(rows: list[dict[str, Any]], dataset: str, preset: str = "cpu") -> list[StudyRows]:
+def numerics_groups(rows: list[dict[str, Any]], dataset: str, preset: str = "cpu") -> list[dict[str, Any]]:
+    """The distinct NUMERICS of the dataset's rows, the preset's own first (always present)."""
+    base = reference_config(dataset, preset)
+    own = numerics_of(base, base)
+    seen = [own]
+    for r in rows:
+        if r.get("dataset") == dataset and isinstance(r.get("config"), dict):
+            n = numerics_of(r["config"], base)
+            if n not in seen:
+                seen.append(n)
+    return seen
+
+
+def collect(rows: list[dict[str, Any]], dataset: str, preset: str = "cpu",
+            numerics: dict[str, Any] | None = None) -> list[StudyRows]:
+    """Every study's rows on ``dataset`` among rows computed with ``numerics`` (default: the preset's)."""
     from training.ledger import latest_per_seed
 
-    ref = reference_config(dataset, preset)
+    base = reference_config(dataset, preset)
+    ref = reference_config(dataset, preset, numerics)
+    label = numerics_label(numerics_of(ref, base), base)
     mine = [r for r in latest_per_seed(rows) if r.get("dataset") == dataset and r.get("normalized_score") is not None]
     dt_rows = [r for r in mine if r.get("config", {}).get("method") == "dt"
                and not config_diff(r["config"], ref, IGNORED | DTPRO_ONLY)]
@@ -95,7 +134,18 @@ def collect(rows: list[dict[str, Any]], dataset: str, preset: str = "cpu") -> li
         for r, diff in dtpro:
             if diff <= {study.key}:
                 settings[_full(r["config"])[study.key]].append(r)
-        out.append(StudyRows(study, dataset, dict(settings), ref[study.key], dt_rows))
+        out.append(StudyRows(study, dataset, dict(settings), ref[study.key], dt_rows, label))
+    return out
+
+
+def collect_all(rows: list[dict[str, Any]], dataset: str, preset: str = "cpu") -> list[StudyRows]:
+    """collect() for every numerics group of the dataset; groups without a single DT-Pro row are dropped
+    (except the preset's own, so an empty ledger still shows its tables)."""
+    out: list[StudyRows] = []
+    for i, n in enumerate(numerics_groups(rows, dataset, preset)):
+        group = collect(rows, dataset, preset, n)
+        if i == 0 or any(sr.settings for sr in group):
+            out.extend(group)
     return out
 
 
@@ -105,9 +155,10 @@ def study_of(row: dict[str, Any], preset: str = "cpu") -> str | None:
     if cfg.get("method") != "dtpro" or "dataset" not in cfg:
         return None
     try:
-        ref = reference_config(cfg["dataset"], preset)
+        base = reference_config(cfg["dataset"], preset)
     except ValueError:
         return None
+    ref = {**base, **numerics_of(cfg, base)}
     diff = config_diff(cfg, ref)
     keys = {s.key for s in STUDIES}
     return next(iter(diff)) if len(diff) == 1 and diff <= keys else None
@@ -141,7 +192,8 @@ def _sort_key(value: Any) -> tuple[int, Any]:
 
 def render_study(sr: StudyRows) -> str:
     s = sr.study
-    lines = [f"### {sr.dataset}: {s.name}", "",
+    where = f"{sr.dataset}, {sr.numerics}" if sr.numerics else sr.dataset
+    lines = [f"### {where}: {s.name}", "",
              f"Paper: {s.paper}. Setting: `{s.key}` (default {_fmt_setting(s, sr.default)}).", "",
              f"| {s.label} | method | seeds | normalized score | zeroed z | shuffled z | commit |",
              "|---|---|---|---|---|---|---|"]
@@ -165,7 +217,7 @@ def render_ablations(rows: list[dict[str, Any]], datasets: list[str], preset: st
              "Mean ± sample std (n − 1) over seeds, CPU preset, last checkpoint, 50 evaluation episodes per run. "
              "Zeroed / shuffled z: the same policy evaluated with z = 0 or z of random dataset steps."]
     for ds in datasets:
-        for sr in collect(rows, ds, preset):
+        for sr in collect_all(rows, ds, preset):
             parts.append(render_study(sr))
     return "\n\n".join(parts) + "\n"
 
@@ -180,7 +232,7 @@ def draw_figures(rows: list[dict[str, Any]], datasets: list[str], out_dir: str |
     out_dir = Path(out_dir)
     written = []
     for ds in datasets:
-        for sr in collect(rows, ds, preset):
+        for sr in collect_all(rows, ds, preset):
             if not sr.study.numeric or len(sr.settings) < 2:
                 continue
             xs = sorted(sr.settings, key=_sort_key)
@@ -198,13 +250,14 @@ def draw_figures(rows: list[dict[str, Any]], datasets: list[str], out_dir: str |
                 ax.axhline(np.mean(dt), color="gray", ls="--", label=f"DT ({len(dt)} seeds)")
             ax.set_xlabel(sr.study.label)
             ax.set_ylabel("normalized score")
-            ax.set_title(f"{ds}: {sr.study.name}", fontsize=9)
+            ax.set_title(f"{ds}{', ' + sr.numerics if sr.numerics else ''}: {sr.study.name}", fontsize=9)
             if sr.study.key == "subgoal_noise_share":
                 ax.xaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
             ax.legend(fontsize=7)
             fig.tight_layout()
             out_dir.mkdir(parents=True, exist_ok=True)
-            path = out_dir / f"{ds}-{sr.study.key}.png"
+            suffix = "-" + sr.numerics.replace(", ", "-").replace(" ", "-") if sr.numerics else ""
+            path = out_dir / f"{ds}{suffix}-{sr.study.key}.png"
             fig.savefig(path, dpi=120)
             plt.close(fig)
             written.append(path)

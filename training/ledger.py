@@ -95,14 +95,16 @@ _LEGACY = {"plan_token_mode": "separate", "plan_embed": "linear", "standardize_p
 
 def setup_label(row: dict[str, Any]) -> str:
     """The DT-Pro design a row was trained with (layout, z embedding, z scaling, decoder queries)."""
+    # fp32: trained without bf16 autocast (on a CPU without native bf16, where it is ~8x slower)
+    fp32 = row.get("config", {}).get("bf16", True) is False
     if not str(row.get("method", "")).startswith("dtpro"):
-        return "—"
+        return "— (fp32)" if fp32 else "—"
     cfg = {**_LEGACY, **row.get("config", {})}
     label = (f"{cfg['plan_token_mode']}, {cfg['plan_embed']} z, {'std' if cfg['standardize_plans'] else 'raw'} z, "
              f"{cfg['decoder_queries']} dec")
     if cfg.get("plan_drop_prob"):
         label += f", z drop {cfg['plan_drop_prob']:g}"
-    return label
+    return label + (", fp32" if fp32 else "")
 
 
 def _mean_or_dash(rows: list[dict[str, Any]], key: str) -> str:
@@ -164,7 +166,8 @@ def render_table(rows: list[dict[str, Any]]) -> str:
         "One row per seed: a seed trained twice shows its latest run from a clean commit. "
         "Zeroed / shuffled z: the same DT-Pro policy evaluated on the same seeds with z = 0 (the standardized "
         "dataset mean) or z of random dataset steps; a DT-Pro that uses its plan scores above both. "
-        "Setup: token layout, z embedding, z standardized or raw, plan-decoder queries (docs/training.md)."
+        "Setup: token layout, z embedding, z standardized or raw, plan-decoder queries, and fp32 where bf16 "
+        "autocast was off (docs/training.md)."
     )
     if n_ablation:
         lines.append(f"\n{n_ablation} ablation-study rows are tabulated in docs/ablations.md (`dtpro results --ablations`).")

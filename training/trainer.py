@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -220,6 +221,21 @@ def default_run_dir(cfg: TrainConfig) -> Path:
     return Path("runs") / Path(cfg.dataset).stem / f"{cfg.method}-s{cfg.seed}"
 
 
+
+BF16_EMULATED_WARNING = (
+    "[warn] bf16 autocast is on (bf16=true, the presets' default) but this CPU has no native bf16 "
+    "(no AVX-512-BF16 or AMX): a policy step here is ~8x slower than fp32 (docs/training.md, "
+    "'Speed choices'). For speed pass --set bf16=false; that is another variant, so compare it only "
+    "with rows trained the same way."
+)
+
+
+def native_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (AVX-512-BF16 or AMX); without it bf16 autocast is emulated."""
+    cpu = torch.cpu
+    return bool(cpu._is_avx512_bf16_supported() or cpu._is_amx_tile_supported())
+
+
 def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
     """Train both stages (or just the policy for plain DT); resumes from ``run_dir`` if present."""
     cfg.validate()
@@ -239,6 +255,8 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
     log = Logger(run_dir, quiet)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
+    if cfg.bf16 and not native_bf16():
+        print(BF16_EMULATED_WARNING, file=sys.stderr, flush=True)  # even when quiet: it costs hours
     torch.manual_seed(cfg.seed)
     wall: dict[str, float] = {}
     losses: dict[str, list[float]] = {}
