@@ -191,7 +191,8 @@ def test_the_compose_stack_finishes_an_episode_through_nginx_with_a_replica_kill
         sender.join(timeout=90)
         assert answered and answered[0].status_code == 200, answered and answered[0].text
         got.append(answered[0].json()["action"])
-        assert engine.cmd("inspect", "--format", "{{.State.Status}}", servers[0]).stdout.strip() == "exited"
+        assert engine.cmd("inspect", "--format", "{{.State.Running}}", servers[0]).stdout.strip() == "false"
+        assert engine.cmd("inspect", "--format", "{{.State.ExitCode}}", servers[0]).stdout.strip() == "137"  # SIGKILL
         _episode(h, ref, range(101, 200), eid, got)  # one replica left
 
         # the killed replica started again: its new address reaches nginx when nginx resolves the
