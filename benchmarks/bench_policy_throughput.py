@@ -291,7 +291,10 @@ def cpu_preset_main(args: argparse.Namespace) -> None:
         "command": "python " + " ".join(sys.argv),
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         "machine": {"cpus": __import__("os").cpu_count(), "torch_threads": torch.get_num_threads(),
-                    "torch": torch.__version__, "platform": platform.platform()},
+                    "torch": torch.__version__, "platform": platform.platform(),
+                    # bf16 autocast is emulated (several times slower than fp32) without AVX-512-BF16 / AMX
+                    "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                    "native_bf16": bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())},
         "config": {"rounds": args.rounds, "iters": args.iters, "B": B, "K": K, **CPU_SHAPE},
         "median_step_ms_alone": med_a,
         "median_step_ms_side_by_side": med_s,
