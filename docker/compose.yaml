@@ -3,7 +3,7 @@
 #   bash docker/build.sh                                  # the images (Docker or podman; see the script)
 #   cp docker/.env.example docker/.env                    # then put real keys in it (git-ignored)
 #   bash docker/compose.sh up -d                          # redis + 3 replicas + lb on :8000
-#   bash docker/compose.sh run --rm loadtest              # 10 episodes through the lb
+#   bash docker/compose.sh --profile loadtest run --rm loadtest   # 10 episodes through the lb
 #   bash docker/compose.sh up -d --scale server=5         # then: restart lb (see nginx.conf)
 #
 # docker/compose.sh runs `docker compose` or `podman-compose` on this file with what build.sh chose;
@@ -76,7 +76,7 @@ services:
 
   # `dtpro drive` runs gymnasium episodes against the lb (the training image has the env and the
   # clients); `run --rm loadtest loadtest --url http://lb:8000` runs `dtpro loadtest` instead.
-  # Only with `run` or `--profile loadtest`.
+  # Only with `--profile loadtest` (podman-compose needs it for `run` too).
   loadtest:
     build:
       context: ..

@@ -125,7 +125,8 @@ def test_the_serving_image_serves_the_in_process_rollout_through_its_port(engine
 def stack(engine: Engine) -> Iterator[tuple[str, str, dict[str, str]]]:
     project = f"dtpro-test-{uuid.uuid4().hex[:8]}"
     port = free_port()
-    env = {"DTPRO_API_KEYS": KEY, "DTPRO_REPLICAS": "2", "DTPRO_LB_BIND": "127.0.0.1", "DTPRO_LB_PORT": str(port)}
+    env = {"DTPRO_API_KEYS": KEY, "DTPRO_CLIENT_API_KEY": KEY, "DTPRO_REPLICAS": "2", "DTPRO_LB_BIND": "127.0.0.1",
+           "DTPRO_LB_PORT": str(port)}
     try:
         engine.compose(project, "up", "-d", env=env)
         for c in engine.project_containers(project, "server"):
@@ -133,7 +134,7 @@ def stack(engine: Engine) -> Iterator[tuple[str, str, dict[str, str]]]:
         wait_http_ready(f"http://127.0.0.1:{port}/readyz")
         yield project, f"http://127.0.0.1:{port}", env
     finally:
-        engine.compose(project, "down", "-v", env=env, check=False)
+        engine.compose(project, "--profile", "loadtest", "down", "-v", env=env, check=False)
 
 
 def _steps_answered(engine: Engine, container: str) -> float:
@@ -207,6 +208,19 @@ def test_the_compose_stack_finishes_an_episode_through_nginx_with_a_replica_kill
         summary = h.delete(f"/v1/episodes/{eid}", headers=AUTH).json()
     np.testing.assert_array_equal(np.asarray(got, np.float32), ref.actions)  # exact, every step
     assert summary["steps"] == n and summary["total_reward"] == pytest.approx(ref.rewards.sum())
+
+
+def test_the_loadtest_service_drives_gymnasium_episodes_through_nginx(engine: Engine, stack):
+    # the compose file's client: the training image running `dtpro drive` against http://lb:8000 with
+    # DTPRO_CLIENT_API_KEY; its episode on seed 0 is the in-process rollout's, so the return is too
+    project, _, env = stack
+    out = engine.compose(project, "--profile", "loadtest", "run", "--rm", "loadtest", "drive", "--url", "http://lb:8000",
+                         "--episodes", "1", "--seed", "0", env=env, timeout=600)
+    text = out.stdout
+    summary = json.loads(text[text.index("{"):text.rindex("}") + 1])
+    ref = reference(DEFAULT_BUNDLE, 0)
+    assert summary["length_mean"] == len(ref.actions)
+    assert summary["return_mean"] == pytest.approx(ref.episode_return, rel=1e-9)
 
 
 # ----------------------------------------------------------------------------- the training image
