@@ -106,7 +106,8 @@ if [ ${#targets[@]} -eq 0 ]; then
   if [ "$base" = local ]; then targets+=(redis nginx); fi
 fi
 
-local_base=localhost/dtpro-base:$SUITE
+# podman names local images localhost/...; for Docker "localhost/" would be a registry host
+if [ "$engine" = podman ]; then local_base=localhost/dtpro-base:$SUITE; else local_base=dtpro-base:$SUITE; fi
 make_base() {
   if "$engine" image inspect "$local_base" >/dev/null 2>&1 && [ -z "${DTPRO_REBUILD_BASE:-}" ]; then
     say "base image $local_base exists (DTPRO_REBUILD_BASE=1 remakes it)"
