@@ -15,23 +15,36 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 SEEDS=${SEEDS:-"0 1"}
 source scripts/lib_runs.sh
+# EXTRA: key=value settings added to every run (references included). Default: bf16=false on a CPU
+# without native bf16, where bf16 autocast is ~6x slower than fp32 (docs/training.md, "Speed
+# choices"); the tables keep fp32 and bf16 rows apart, each with its own references.
+if [ -z "${EXTRA+set}" ]; then
+  EXTRA=""
+  PYBIN=${PYBIN:-.venv/bin/python}
+  if [ -x "$PYBIN" ] && [ "$("$PYBIN" -c 'from training.trainer import native_bf16; print(native_bf16())' 2>/dev/null)" = "False" ]; then
+    EXTRA="bf16=false"
+    echo "this CPU has no native bf16: every run adds bf16=false (set EXTRA= to override)"
+  fi
+fi
 
 datasets=("$@")
 [ ${#datasets[@]} -gt 0 ] || datasets=(maze2d-umaze-dense)
 need_data "${datasets[@]}"
 specs=()
 for ds in "${datasets[@]}"; do
-  for s in $SEEDS; do
-    specs+=("$ds dt $s" "$ds dtpro $s")
-    specs+=("$ds dtpro $s subgoal_method=random" "$ds dtpro $s subgoal_method=fixed")
-    specs+=("$ds dtpro $s contrastive_weight=0")
-    specs+=("$ds dtpro $s n_subgoals=3" "$ds dtpro $s n_subgoals=10")
-    for share in 0.2 0.4 0.6; do specs+=("$ds dtpro $s subgoal_noise_share=$share"); done
+  # references first, then one study after another with all its seeds, so that a study cut short by
+  # the end of a session leaves the earlier studies complete (rerun to resume)
+  for s in $SEEDS; do specs+=("$ds dt $s $EXTRA" "$ds dtpro $s $EXTRA"); done
+  for kv in subgoal_method=random subgoal_method=fixed contrastive_weight=0 n_subgoals=3 n_subgoals=10 \
+            subgoal_noise_share=0.2 subgoal_noise_share=0.4 subgoal_noise_share=0.6; do
+    for s in $SEEDS; do specs+=("$ds dtpro $s $EXTRA $kv"); done
   done
 done
-# ~10 min per DT-Pro run, ~8 per DT run on one lane (session 4/5 wall times); two lanes.
-echo "ablation study: ${#specs[@]} runs (reference rows already in the ledger are skipped);" \
-     "expect ~$(( ${#specs[@]} * 10 / 2 )) min on 2 cores if none is recorded yet"
+# ~10 min per DT-Pro run on one lane with native bf16 (sessions 4/5), ~15 in fp32 on the AVX2 EPYC
+# of session 6; two lanes.
+per=10; [ -n "$EXTRA" ] && per=15
+echo "ablation study: ${#specs[@]} runs (runs already in the ledger are skipped);" \
+     "expect ~$(( ${#specs[@]} * per / 2 )) min on 2 cores if none is recorded yet"
 lanes "${specs[@]}"
 "$DTPRO" results --ablations --datasets "${datasets[@]}" --doc docs/ablations.md --figures docs/ablations > /dev/null
 echo "wrote docs/ablations.md and docs/ablations/*.png"
