@@ -13,4 +13,13 @@ if [ -n "${DTPRO_TORCH_INDEX:-}" ]; then
 fi
 .venv/bin/pip install --quiet -c constraints.txt -e '.[dev]'
 .venv/bin/ruff check .
-exec .venv/bin/pytest -q "$@"
+if [ $# -gt 0 ]; then exec .venv/bin/pytest -q "$@"; fi
+# The whole suite: the schemathesis file in a second interpreter. CPython 3.11.7 (this machine's) leaks
+# the AST builder's recursion counter when one ast.parse fails deep in the stack (cpython#106905,
+# fixed in 3.11.8); after that every ast.parse in the process raises "SystemError: AST constructor
+# recursion depth mismatch". An earlier test's Hypothesis run can leave it so, and the schemathesis
+# fixture is the next to parse (seen once in two full runs, never with the file alone).
+status=0
+.venv/bin/pytest -q --ignore=tests/test_server_schemathesis.py || status=$?
+.venv/bin/pytest -q -p no:cacheprovider tests/test_server_schemathesis.py || status=$((status ? status : $?))
+exit $status
