@@ -100,7 +100,7 @@ def test_ablation_tables_and_figures_render_from_a_fixture_ledger(tmp_path, caps
     assert len(studies["contrastive_weight"].settings) == 1  # only the default: the double change is out
     assert [r["normalized_score"] for r in studies["subgoal_method"].dt_rows] == [30.0, 32.0]
     text = render_ablations(ledger.load(led), [DATASET])
-    assert "| random | DT-Pro | 2 | 22.0 ± 2.8 | 11.0 ± 1.4 | 5.5 ± 0.7 | abc1234 |" in text
+    assert "| random | DT-Pro | 2 | 22.0 ± 2.8 | s0 20.0, s1 24.0 | 11.0 ± 1.4 | 5.5 ± 0.7 | 2/2 | abc1234 |" in text
     assert "| RTG decay (plan search) (default) | DT-Pro | 2 | 42.0 ± 2.8 |" in text
     assert "| — | DT (reference) | 2 | 31.0 ± 1.4 |" in text
     assert "| 20% | DT-Pro | 2 | 37.0 ± 1.4 |" in text and "99.0" not in text and "98.0" not in text
@@ -132,6 +132,7 @@ def test_fp32_rows_form_their_own_study_tables_with_their_own_references(tmp_pat
             _row("dt", 0, 50.0, bf16="false"), _row("dt", 1, 52.0, bf16="false"),
             _row("dtpro", 0, 60.0, bf16="false"), _row("dtpro", 1, 62.0, bf16="false"),
             _row("dtpro", 0, 70.0, bf16="false", subgoal_method="fixed"), _row("dtpro", 1, 74.0, bf16="false", subgoal_method="fixed")]
+    rows[-1]["normalized_score_zeroed_z"] = 80.0  # this seed fails the z check: z = 0 does better than its own z
     for r in rows:
         ledger.append(r, led, rev="abc1234")
     text = render_ablations(ledger.load(led), [DATASET])
@@ -141,7 +142,8 @@ def test_fp32_rows_form_their_own_study_tables_with_their_own_references(tmp_pat
     fp32 = fp32.split("###")[0]
     assert "| — | DT (reference) | 2 | 51.0 ± 1.4 |" in fp32
     assert "| RTG decay (plan search) (default) | DT-Pro | 2 | 61.0 ± 1.4 |" in fp32
-    assert "| fixed interval | DT-Pro | 2 | 72.0 ± 2.8 |" in fp32 and "| random |" not in fp32
+    assert "| fixed interval | DT-Pro | 2 | 72.0 ± 2.8 | s0 70.0, s1 74.0 | 57.5 ± 31.8 | 18.0 ± 0.7 | 1/2 |" in fp32
+    assert "| random |" not in fp32
     # the fp32 study point is an ablation row (left out of the README's main table), its reference is not
     table = ledger.render_table(ledger.load(led))
     assert "70.0" not in table and "61.0 ± 1.4" in table and "fp32" in table
