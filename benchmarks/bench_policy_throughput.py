@@ -47,6 +47,7 @@ import torch.nn.functional as F
 
 from training.models.decision_transformer import DecisionTransformer
 from training.models.plan_coder import PlanCoder
+from training.trainer import native_bf16
 
 OBS, ACT, PLAN, K, B = 4, 2, 4, 20, 64
 
@@ -294,7 +295,7 @@ def cpu_preset_main(args: argparse.Namespace) -> None:
                     "torch": torch.__version__, "platform": platform.platform(),
                     # bf16 autocast is emulated (several times slower than fp32) without AVX-512-BF16 / AMX
                     "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-                    "native_bf16": bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())},
+                    "native_bf16": native_bf16()},
         "config": {"rounds": args.rounds, "iters": args.iters, "B": B, "K": K, **CPU_SHAPE},
         "median_step_ms_alone": med_a,
         "median_step_ms_side_by_side": med_s,

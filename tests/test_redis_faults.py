@@ -46,10 +46,8 @@ def own_redis():
         r.signal(signal.SIGKILL)
 
 
-def _timed_post(url: str, body: dict) -> tuple[float, httpx.Response]:
-    t0 = time.monotonic()
-    r = httpx.post(url, json=body, timeout=60)
-    return time.monotonic() - t0, r
+def _post(url: str, body: dict) -> httpx.Response:
+    return httpx.post(url, json=body, timeout=60)
 
 
 # ------------------------------------------------------------------------------ 5. stall and resume
@@ -65,12 +63,12 @@ def test_after_a_redis_pause_no_episode_is_locked_out_by_a_gone_request(live_ser
         # all at once, so that the server's Redis pool holds several connections: each stalled
         # acquire is then already written to Redis when it stops, and runs there when it resumes
         for _ in range(3):
-            first = list(pool.map(lambda e: _timed_post(f"{srv.url}/v1/episodes/{e}/step", _body(0)), eids))
-            assert all(r.status_code == 200 for _, r in first), [r.text for _, r in first]
+            first = list(pool.map(lambda e: _post(f"{srv.url}/v1/episodes/{e}/step", _body(0)), eids))
+            assert all(r.status_code == 200 for r in first), [r.text for r in first]
         own_redis.signal(signal.SIGSTOP)
         try:
-            stalled = list(pool.map(lambda e: _timed_post(f"{srv.url}/v1/episodes/{e}/step", _body(1)), eids))
-            for _, r in stalled:
+            stalled = list(pool.map(lambda e: _post(f"{srv.url}/v1/episodes/{e}/step", _body(1)), eids))
+            for r in stalled:
                 assert r.status_code == 503 and r.json()["error"]["code"] == "store_unavailable", r.text
             time.sleep(2.0)
         finally:

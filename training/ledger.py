@@ -95,7 +95,7 @@ _LEGACY = {"plan_token_mode": "separate", "plan_embed": "linear", "standardize_p
 
 def setup_label(row: dict[str, Any]) -> str:
     """The DT-Pro design a row was trained with (layout, z embedding, z scaling, decoder queries)."""
-    # fp32: trained without bf16 autocast (on a CPU without native bf16, where it is ~8x slower)
+    # fp32: trained without bf16 autocast (on a CPU without native bf16, where bf16 is ~6x slower)
     fp32 = row.get("config", {}).get("bf16", True) is False
     if not str(row.get("method", "")).startswith("dtpro"):
         return "— (fp32)" if fp32 else "—"
