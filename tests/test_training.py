@@ -109,6 +109,25 @@ def test_run_dir_refuses_a_different_config(tiny_dataset, tmp_path):
         train(smoke_cfg(tiny_dataset, tmp_path / "r", n_subgoals=3), quiet=True)
 
 
+def test_stage1_seed_takes_plan_coding_from_another_seed(tiny_dataset, tmp_path):
+    """stage1_seed=k: plan search and plan coding exactly as in seed k's run, stage 2 as in this seed's."""
+    def weights(path):
+        return torch.load(path, weights_only=False)["model"]
+
+    a = train(smoke_cfg(tiny_dataset, tmp_path / "s1", seed=1, stage2_steps=4), quiet=True)
+    b = train(smoke_cfg(tiny_dataset, tmp_path / "s0", seed=0, stage2_steps=4), quiet=True)
+    mix = train(smoke_cfg(tiny_dataset, tmp_path / "mix", seed=0, stage1_seed=1, stage2_steps=4), quiet=True)
+    for k, v in weights(tmp_path / "s1" / "stage1.pt").items():
+        torch.testing.assert_close(weights(tmp_path / "mix" / "stage1.pt")[k], v, rtol=0, atol=0, msg=k)
+    assert any(not torch.equal(v, weights(tmp_path / "s0" / "stage1.pt")[k])
+               for k, v in weights(tmp_path / "mix" / "stage1.pt").items())
+    np.testing.assert_array_equal(np.load(tmp_path / "mix" / "plans.npy"), np.load(tmp_path / "s1" / "plans.npy"))
+    # stage 2 starts from seed 0's initial policy, so it ends elsewhere than seed 1's policy
+    assert any(not torch.equal(v, a.policy.state_dict()[k]) for k, v in mix.policy.state_dict().items())
+    assert b.cfg.hash() == smoke_cfg(tiny_dataset, tmp_path / "x", seed=0, stage1_seed=-1, stage2_steps=4).hash()
+    assert mix.cfg.hash() != b.cfg.hash()
+
+
 def test_policy_windows_are_left_padded_within_one_episode(tiny_dataset):
     from dtpro_core.features import Normalizer
     from training.data.loading import load_dataset
@@ -305,7 +324,7 @@ def test_plan_drop_zeroes_that_share_of_z_and_keeps_old_hashes(tiny_dataset):
 
     base = build_config(dataset=DATASET, preset="cpu")
     d = base.to_dict()
-    for k in ("plan_drop_prob", "subgoal_noise_share", "subgoal_noise_std"):  # switches added later
+    for k in ("plan_drop_prob", "subgoal_noise_share", "subgoal_noise_std", "stage1_seed"):  # added later
         d.pop(k)
     # a config that does not use the switch hashes as configs from before it existed
     import hashlib

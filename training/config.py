@@ -44,7 +44,9 @@ class RunNotFoundError(UserError, FileNotFoundError):
 
 # Switches added after rows were recorded: at these values they change nothing, and they are left out
 # of the hash there, so a config that does not use them keeps the hash (the variant) it had before.
-HASH_NEUTRAL: dict[str, Any] = {"plan_drop_prob": 0.0, "subgoal_noise_share": 0.0, "subgoal_noise_std": 1.0}
+HASH_NEUTRAL: dict[str, Any] = {
+    "plan_drop_prob": 0.0, "subgoal_noise_share": 0.0, "subgoal_noise_std": 1.0, "stage1_seed": -1,
+}
 
 
 @dataclass
@@ -54,6 +56,8 @@ class TrainConfig:
     data_dir: str = "datasets"  # where dataset ids are looked up (env DTPRO_DATA_DIR)
     method: Method = "dtpro"  # "dtpro" (plan token) or "dt" (the same policy with the plan token off)
     seed: int = 0  # seeds torch, numpy sampling and evaluation resets
+    stage1_seed: int = -1  # seed of plan search + plan coding alone; -1 = `seed` (a study of which stage
+    #                        decides a seed's score: stage 1 of one seed under stage 2 of another)
     run_dir: str = ""  # empty: runs/<dataset>/<method>-s<seed>
     num_threads: int = 0  # torch intra-op threads; 0 = torch's default (all cores)
 

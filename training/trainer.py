@@ -284,9 +284,10 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
             t = time.perf_counter()
             plan_rtg, diagnostics = relabel_rtg(cfg, ds, data, run_dir, log)
             wall["critic_s"] = time.perf_counter() - t
+        s1 = cfg.seed if cfg.stage1_seed < 0 else cfg.stage1_seed  # plan search + plan coding
         t = time.perf_counter()
         subgoals = build_subgoal_dataset(
-            ds, cfg.n_subgoals, method=cfg.subgoal_method, seed=cfg.seed, rtg=plan_rtg,
+            ds, cfg.n_subgoals, method=cfg.subgoal_method, seed=s1, rtg=plan_rtg,
             fixed_interval=cfg.fixed_interval or None,
         )
         wall["plan_search_s"] = time.perf_counter() - t
@@ -294,7 +295,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         clean_subgoals = subgoals  # the decode diagnostics below score against the true subgoals
         if cfg.subgoal_noise_share > 0:
             subgoals, noisy = add_subgoal_noise(
-                subgoals, cfg.subgoal_noise_share, cfg.subgoal_noise_std, stats.state_std, cfg.seed
+                subgoals, cfg.subgoal_noise_share, cfg.subgoal_noise_std, stats.state_std, s1
             )
             diagnostics["subgoal_noise"] = {"share": cfg.subgoal_noise_share, "std": cfg.subgoal_noise_std,
                                             "corrupted_share": float(noisy.mean())}
@@ -302,10 +303,10 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
                      f"{noisy.mean():.1%} of the subgoal labels")
 
         t = time.perf_counter()
-        torch.manual_seed(cfg.seed)
+        torch.manual_seed(s1)
         coder = build_plan_coder(cfg, ds.obs_dim)
         opt = coder.configure_optimizers(cfg.stage1_weight_decay, cfg.stage1_lr)
-        rng1 = np.random.default_rng([cfg.seed, 1])
+        rng1 = np.random.default_rng([s1, 1])
 
         def plan_step(rng: np.random.Generator) -> dict[str, torch.Tensor]:
             batch = _to_torch(sample_plan_batch(data, subgoals, norm, cfg.stage1_batch_size, rng))
@@ -323,7 +324,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         plan_stats = PlanStandardizer.fit(raw_plans) if cfg.standardize_plans else PlanStandardizer.identity(cfg.plan_dim)
         plans = plan_stats(raw_plans)
         decode = subgoal_decode_errors(
-            coder, _to_torch(sample_plan_batch(data, clean_subgoals, norm, 4096, np.random.default_rng([cfg.seed, 3]))), cfg.seed
+            coder, _to_torch(sample_plan_batch(data, clean_subgoals, norm, 4096, np.random.default_rng([s1, 3]))), s1
         )
         diagnostics["plan"] = {"raw_z_std_mean": float(raw_plans.std(axis=0).mean()),
                                "raw_z_norm_mean": float(np.linalg.norm(raw_plans, axis=1).mean()),
