@@ -1,10 +1,12 @@
 """Score trained runs at several target returns (the "small target sweep" of issue 13).
 
     python scripts/target_sweep.py RUN_DIR... --targets 2500 3000 3500 4000 [--episodes 50]
-        [--out benchmarks/results/target_sweep-walker2d-medium.json]
+        [--eval-seed 1000] [--out benchmarks/results/target_sweep-walker2d-medium.json]
 
 Each run is evaluated as `dtpro eval RUN --target-return T` does (same evaluation seeds as its
-ledger row, eval_seed + episode index), for every target. Prints one line per run and target as it
+ledger row, eval_seed + episode index, unless --eval-seed moves them), for every target; without
+--targets, at the run's own target (a re-evaluation on other seeds: how much of a seed spread is
+evaluation noise). Prints one line per run and target as it
 goes, then mean ± sample std over seeds per (method, target), and writes a JSON record with the
 command, date, commit and machine. Targets apply to DT and DT-Pro alike.
 """
@@ -31,7 +33,9 @@ from training.trainer import load_run
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", help="trained run folders")
-    ap.add_argument("--targets", type=float, nargs="+", required=True, help="target returns, reward units")
+    ap.add_argument("--targets", type=float, nargs="+", default=None,
+                    help="target returns, reward units (default: each run's own)")
+    ap.add_argument("--eval-seed", type=int, default=None, help="first evaluation seed (default: each run's own)")
     ap.add_argument("--episodes", type=int, default=None, help="default: each run's eval_episodes")
     ap.add_argument("--out", default=None, help="JSON record (default: print only)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: runs side by side)")
@@ -41,18 +45,20 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     records = []
     t0 = time.perf_counter()
-    total = len(args.runs) * len(args.targets)
+    total = len(args.runs) * len(args.targets or [0])
     for run in args.runs:
         art = load_run(run)
         actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None, plan_stats=art.plan_stats)
-        for target in args.targets:
+        eval_seed = art.cfg.eval_seed if args.eval_seed is None else args.eval_seed
+        for target in args.targets or [art.target_return]:
             out, _ = evaluate_actor(actor, art.normalizer, env_id_of(art.dataset, art.cfg),
-                                    args.episodes or art.cfg.eval_episodes, art.cfg.eval_seed, target,
+                                    args.episodes or art.cfg.eval_episodes, eval_seed, target,
                                     reference_scores(art.dataset))
             records.append({"run_dir": str(run), "method": art.cfg.method, "seed": art.cfg.seed,
                             "variant": art.cfg.hash(include_seed=False), "target_return": target,
-                            "normalized_score": out.get("normalized_score_mean"), "return_mean": out["return_mean"],
-                            "n_episodes": out["n_episodes"]})
+                            "eval_seed": eval_seed, "normalized_score": out.get("normalized_score_mean"),
+                            "normalized_score_std_episodes": out.get("normalized_score_std"),
+                            "return_mean": out["return_mean"], "n_episodes": out["n_episodes"]})
             done = len(records)
             el = time.perf_counter() - t0
             print(f"[{done}/{total}] {run} target {target:g}: normalized {out.get('normalized_score_mean', float('nan')):.1f} "

@@ -346,3 +346,28 @@ def test_plan_drop_zeroes_that_share_of_z_and_keeps_old_hashes(tiny_dataset):
     share = 1.0 - dropped["plans"][real][:, 0].mean()
     assert 0.22 < share < 0.28
     np.testing.assert_array_equal(dropped["states"], kept["states"])  # only z is touched
+
+
+def test_target_sweep_reevaluates_on_other_seeds(tiny_dataset, tmp_path):
+    """scripts/target_sweep.py without --targets scores each run at its own target, on the seeds asked for."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    train(smoke_cfg(tiny_dataset, tmp_path / "r"), quiet=True)
+    out = tmp_path / "sweep.json"
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, str(root / "scripts" / "target_sweep.py"), str(tmp_path / "r"), "--episodes", "2",
+           "--out", str(out)]
+    same = subprocess.run(cmd, cwd=root, capture_output=True, text=True, env={"PYTHONPATH": str(root), "PATH": ""})
+    assert same.returncode == 0, same.stderr
+    first = json.loads(out.read_text())["runs"][0]
+    other = subprocess.run([*cmd, "--eval-seed", "5000"], cwd=root, capture_output=True, text=True,
+                           env={"PYTHONPATH": str(root), "PATH": ""})
+    assert other.returncode == 0, other.stderr
+    moved = json.loads(out.read_text())["runs"][0]
+    art = load_run(tmp_path / "r")
+    assert first["eval_seed"] == art.cfg.eval_seed and moved["eval_seed"] == 5000
+    assert first["target_return"] == moved["target_return"] == art.target_return
+    assert first["n_episodes"] == moved["n_episodes"] == 2
+    assert first["return_mean"] != moved["return_mean"]  # other start states, another score
