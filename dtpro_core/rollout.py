@@ -121,15 +121,21 @@ class EpisodeResults:
     lengths: np.ndarray  # (E,)
     seeds: list[int]
     actions: list[np.ndarray] = field(default_factory=list)  # per episode (T, act_dim), if recorded
+    # Envs whose step info reports ``success`` (Maze2d: within 0.5 of the goal): that flag at the last
+    # step, per episode; None for envs without it (locomotion).
+    success: np.ndarray | None = None
 
     def summary(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "return_mean": float(self.returns.mean()),
             "return_std": float(self.returns.std()),
             "n_episodes": int(self.returns.size),
             "length_mean": float(self.lengths.mean()),
             "seeds": self.seeds,
         }
+        if self.success is not None:
+            out["success_rate"] = float(self.success.mean())
+        return out
 
 
 def run_episodes(
@@ -157,6 +163,7 @@ def run_episodes(
     lengths = np.zeros(b, np.int64)
     alive = np.ones(b, bool)
     recorded: list[list[np.ndarray]] = [[] for _ in range(b)]
+    success: np.ndarray | None = None  # created at the first step whose info reports "success"
     t = 0
     while alive.any():
         states_norm = normalizer.states(obs)
@@ -167,7 +174,11 @@ def run_episodes(
         action = np.clip(action, action_low, action_high).astype(np.float32)
         window.set_last_action(action)
         for i in np.flatnonzero(alive):
-            o, r, term, trunc, _ = envs[i].step(action[i])
+            o, r, term, trunc, info = envs[i].step(action[i])
+            if "success" in info:
+                if success is None:
+                    success = np.zeros(b, bool)
+                success[i] = bool(info["success"])
             if record_actions:
                 recorded[i].append(action[i].copy())
             returns[i] += r
@@ -184,4 +195,5 @@ def run_episodes(
         lengths=lengths,
         seeds=list(seeds),
         actions=[np.asarray(a) for a in recorded] if record_actions else [],
+        success=success,
     )

@@ -58,11 +58,13 @@ def main() -> int:
                             "variant": art.cfg.hash(include_seed=False), "target_return": target,
                             "eval_seed": eval_seed, "normalized_score": out.get("normalized_score_mean"),
                             "normalized_score_std_episodes": out.get("normalized_score_std"),
+                            "success_rate": out.get("success_rate"),
                             "return_mean": out["return_mean"], "n_episodes": out["n_episodes"]})
             done = len(records)
             el = time.perf_counter() - t0
+            ok = f" success {out['success_rate']:.0%}" if "success_rate" in out else ""
             print(f"[{done}/{total}] {run} target {target:g}: normalized {out.get('normalized_score_mean', float('nan')):.1f} "
-                  f"return {out['return_mean']:.0f} ({el / done * (total - done):.0f} s left)", flush=True)
+                  f"return {out['return_mean']:.0f}{ok} ({el / done * (total - done):.0f} s left)", flush=True)
     groups: dict[tuple[str, str, float], list[float]] = defaultdict(list)
     for r in records:
         groups[(r["method"], r["variant"], r["target_return"])].append(r["normalized_score"])

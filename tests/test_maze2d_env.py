@@ -180,3 +180,43 @@ def test_env_module_does_not_import_torch() -> None:
         "sys.exit(1 if 'torch' in sys.modules else 0)"
     )
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+class _ControllerActor:
+    """The data's waypoint controller behind the rollout's Actor interface (identity normaliser)."""
+
+    context_length, max_timestep, plan_dim = 1, 300, 0
+
+    def __init__(self, n: int, goal_cell: tuple[int, int]) -> None:
+        self.ctrls = [WaypointController("umaze") for _ in range(n)]
+        self.goal_cell = goal_cell
+
+    def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
+        return np.stack([c.get_action(s[:2], s[2:], self.goal_cell)[0] for c, s in zip(self.ctrls, states[:, -1])])
+
+
+class _StillActor(_ControllerActor):
+    def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
+        return np.zeros((states.shape[0], 2), np.float32)
+
+
+def test_rollout_reports_the_share_of_episodes_that_end_at_the_goal() -> None:
+    from dtpro_core.features import Normalizer
+    from dtpro_core.rollout import run_episodes
+
+    n, seeds = 6, list(range(300, 306))
+    norm = Normalizer(np.zeros(4, np.float32), np.ones(4, np.float32), 1.0)
+    goal_cell = get_spec(UMAZE).goal_cell
+    results = {}
+    for name, actor in (("controller", _ControllerActor(n, goal_cell)), ("still", _StillActor(n, goal_cell))):
+        envs = [make_eval_env(UMAZE) for _ in range(n)]
+        space = envs[0].action_space
+        results[name] = run_episodes(actor, norm, envs, seeds, 0.0, space.low, space.high)
+        for env in envs:
+            env.close()
+    assert results["controller"].summary()["success_rate"] == 1.0
+    # standing still succeeds exactly where the episode starts within GOAL_RADIUS of the goal
+    env = make_eval_env(UMAZE)
+    at_goal = [np.linalg.norm(env.reset(seed=s)[0][:2] - goal_xy(UMAZE)) <= GOAL_RADIUS for s in seeds]
+    env.close()
+    assert results["still"].summary()["success_rate"] == float(np.mean(at_goal)) < 1.0

@@ -48,6 +48,9 @@ def test_dtpro_and_dt_train_evaluate_and_reach_the_ledger(tiny_dataset, tmp_path
     # every DT-Pro row proves (or disproves) that it uses z: the same policy with zeroed and shuffled z
     assert np.isfinite(rows[0]["normalized_score_zeroed_z"]) and np.isfinite(rows[0]["normalized_score_shuffled_z"])
     assert "normalized_score_zeroed_z" not in rows[1]
+    # Maze2d rows say how many episodes ended at the goal (DT-Pro: with each plan source)
+    assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)
+    assert 0.0 <= rows[0]["success_rate_zeroed_z"] <= 1.0 and "success_rate_zeroed_z" not in rows[1]
     decode = rows[0]["diagnostics"]["plan"]["decode_mse"]
     assert len(decode["from_z_real"]) == len(decode["from_z_shuffled"]) == rows[0]["config"]["n_subgoals"]
     stats = json.loads((tmp_path / "dtpro" / "plan_stats.json").read_text())

@@ -48,15 +48,17 @@ def train_and_record(
             ab = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return,
                               art.plan_stats, plan_source=source, plan_pool=art.plans, progress=not quiet)
             art.wall_s[f"eval_{source}_s"] = time.perf_counter() - t
-            plan_ablation[source] = {"normalized_score": ab.get("normalized_score_mean"), "return_mean": ab["return_mean"]}
+            plan_ablation[source] = {"normalized_score": ab.get("normalized_score_mean"), "return_mean": ab["return_mean"],
+                                     "success_rate": ab.get("success_rate")}
             if not quiet and ab.get("normalized_score_mean") is not None:
                 print(f"[eval] {source} z: normalized {ab['normalized_score_mean']:.1f}", flush=True)
     art.wall_s["total_s"] = time.perf_counter() - t0
     score = ev.get("normalized_score_mean")
     if not quiet:
         txt = f"normalized {score:.1f} ± {ev['normalized_score_std']:.1f}, " if score is not None else ""
+        ok = f", success {ev['success_rate']:.0%}" if "success_rate" in ev else ""
         print(f"[eval] {cfg.method} seed {cfg.seed}: {txt}return {ev['return_mean']:.1f} ± {ev['return_std']:.1f} "
-              f"over {ev['n_episodes']} episodes", flush=True)
+              f"over {ev['n_episodes']} episodes{ok}", flush=True)
     method = cfg.method
     if cfg.method == "dtpro" and cfg.subgoal_method != "rtg":
         method = f"{cfg.method}-{cfg.subgoal_method}-subgoals"
@@ -74,6 +76,11 @@ def train_and_record(
             "return_mean_shuffled_z": plan_ablation["shuffled"]["return_mean"]} if plan_ablation else {}),
         "return_mean": ev["return_mean"],
         "return_std_episodes": ev["return_std"],
+        # Maze2d: share of episodes that end within 0.5 of the goal (real z; then zeroed / shuffled z)
+        **({"success_rate": ev["success_rate"]} if "success_rate" in ev else {}),
+        **({"success_rate_zeroed_z": plan_ablation["zeroed"]["success_rate"],
+            "success_rate_shuffled_z": plan_ablation["shuffled"]["success_rate"]}
+           if plan_ablation and "success_rate" in ev else {}),
         "eval_episodes": ev["n_episodes"],
         "target_return": ev["target_return"],
         "train_steps": {"stage1": cfg.stage1_steps if cfg.method == "dtpro" else 0, "stage2": cfg.stage2_steps,
