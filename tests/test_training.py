@@ -374,3 +374,26 @@ def test_target_sweep_reevaluates_on_other_seeds(tiny_dataset, tmp_path):
     assert first["target_return"] == moved["target_return"] == art.target_return
     assert first["n_episodes"] == moved["n_episodes"] == 2
     assert first["return_mean"] != moved["return_mean"]  # other start states, another score
+
+
+def test_rollout_figure_draws_one_panel_per_run_with_its_own_score(tiny_dataset, tmp_path):
+    """scripts/rollout_figure.py: one panel per run, the score it prints is the run's own evaluation."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    art = train(smoke_cfg(tiny_dataset, tmp_path / "p"), quiet=True)
+    train(smoke_cfg(tiny_dataset, tmp_path / "d", method="dt"), quiet=True)
+    out = tmp_path / "fig.png"
+    env = {"PYTHONPATH": str(root), "PATH": "", "MPLBACKEND": "Agg"}
+    done = subprocess.run([sys.executable, str(root / "scripts" / "rollout_figure.py"), str(tmp_path / "p"),
+                           str(tmp_path / "d"), "--episodes", "2", "--out", str(out)],
+                          cwd=root, capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"\x89PNG"
+    from training.evaluate import evaluate_run
+
+    ev = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, art.cfg.__class__(
+        **{**art.cfg.to_dict(), "eval_episodes": 2}), art.target_return, art.plan_stats)
+    assert f"normalized {ev['normalized_score_mean']:.1f}" in done.stdout
