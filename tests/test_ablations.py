@@ -104,6 +104,9 @@ def test_ablation_tables_and_figures_render_from_a_fixture_ledger(tmp_path, caps
     assert "| RTG decay (plan search) (default) | DT-Pro | 2 | 42.0 ± 2.8 |" in text
     assert "| — | DT (reference) | 2 | 31.0 ± 1.4 |" in text
     assert "| 20% | DT-Pro | 2 | 37.0 ± 1.4 |" in text and "99.0" not in text and "98.0" not in text
+    # a study with nothing but its default is not a table, it is named as not run yet
+    assert "Contrastive regularizer (§5.3.2)" not in text.split("Not run yet")[0]
+    assert f"Not run yet on {DATASET} (only the references): Contrastive regularizer" in text
     doc, figs = tmp_path / "ablations.md", tmp_path / "figs"
     assert cli_main(["results", "--ablations", "--ledger", str(led), "--datasets", DATASET,
                      "--doc", str(doc), "--figures", str(figs)]) == 0

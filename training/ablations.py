@@ -233,8 +233,15 @@ def render_ablations(rows: list[dict[str, Any]], datasets: list[str], preset: st
              "Zeroed / shuffled z: the same policy evaluated with z = 0 or z of random dataset steps; "
              "z used: the seeds whose real-z score beats both (a DT-Pro that fails it is not using its plan)."]
     for ds in datasets:
+        not_run: dict[str, list[str]] = {}  # heading -> studies with no point besides the default
         for sr in collect_all(rows, ds, preset):
-            parts.append(render_study(sr))
+            if any(value != sr.default for value in sr.settings):
+                parts.append(render_study(sr))
+            else:
+                where = f"{sr.dataset}, {sr.numerics}" if sr.numerics else sr.dataset
+                not_run.setdefault(where, []).append(sr.study.name)
+        for where, names in not_run.items():
+            parts.append(f"Not run yet on {where} (only the references): {'; '.join(names)}.")
     return "\n\n".join(parts) + "\n"
 
 
