@@ -21,6 +21,7 @@ import numpy as np
 
 from dtpro_core.scoring import normalized_score
 from training.evaluate import env_id_of, evaluate_actor, reference_scores
+from training.plan_figure import draw_maze
 from training.torch_actor import TorchActor
 from training.trainer import load_run
 
@@ -54,7 +55,7 @@ def main() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dtpro_core.envs.maze2d import MAZE2D_DATASETS, goal_xy, make_maze
+    from dtpro_core.envs.maze2d import MAZE2D_DATASETS, goal_xy
 
     torch.set_num_threads(1)
     fig, axes = plt.subplots(1, len(args.runs), figsize=(4.2 * len(args.runs), 4.6), squeeze=False)
@@ -64,8 +65,6 @@ def main() -> int:
         if env_id not in MAZE2D_DATASETS:
             print(f"error: {run} is on {env_id!r}; this figure draws Maze2d layouts", file=sys.stderr)
             return 2
-        spec = MAZE2D_DATASETS[env_id]
-        maze = make_maze(spec.maze)
         rec = _PathRecorder(TorchActor(art.policy, art.coder.encoder if art.coder is not None else None,
                                        plan_stats=art.plan_stats))
         refs = reference_scores(art.dataset)
@@ -74,11 +73,7 @@ def main() -> int:
                                   art.target_return, refs)
         xy = (np.stack(rec.states) * art.normalizer.state_std + art.normalizer.state_mean)[..., :2]  # T, E, 2
         scores = np.asarray(normalized_score(res.returns, *refs)) if refs else np.zeros(len(res.returns))
-        for i, line in enumerate(spec.layout):
-            for j, c in enumerate(line):
-                if c == "#":
-                    x, y = maze.cell_rowcol_to_xy(np.array([i, j]))
-                    ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.25"))
+        draw_maze(ax, env_id)
         for e in range(xy.shape[1]):
             path = xy[: res.lengths[e], e]
             col = "tab:green" if scores[e] >= 40 else ("tab:orange" if scores[e] >= 10 else "tab:red")
@@ -86,12 +81,6 @@ def main() -> int:
             ax.plot(*path[0], ".", color="k", ms=3)
             ax.plot(*path[-1], "x", color=col, ms=5)
         ax.plot(*goal_xy(env_id), "*", color="gold", mec="k", ms=14, zorder=5)
-        h, w = len(spec.layout), len(spec.layout[0])
-        ax.set_xlim(-w / 2, w / 2)
-        ax.set_ylim(-h / 2, h / 2)
-        ax.set_aspect("equal")
-        ax.set_xticks([])
-        ax.set_yticks([])
         ok = f", success {out['success_rate']:.0%}" if "success_rate" in out else ""
         ax.set_title(f"{Path(run).parent.name}/{Path(run).name}\nnormalized {out.get('normalized_score_mean', float('nan')):.1f}"
                      f"{ok}", fontsize=9)

@@ -62,6 +62,27 @@ def decode_plans(art: Any, rows: np.ndarray) -> np.ndarray:
     return dec * norm.state_std + norm.state_mean
 
 
+def draw_maze(ax: Any, env_id: str) -> None:
+    """Walls of ``env_id``'s maze as dark cells, the axes fitted to the maze, no ticks (matplotlib ``ax``)."""
+    import matplotlib.pyplot as plt
+
+    from dtpro_core.envs.maze2d import MAZE2D_DATASETS, make_maze
+
+    spec = MAZE2D_DATASETS[env_id]
+    maze = make_maze(spec.maze)
+    for i, line in enumerate(spec.layout):
+        for j, c in enumerate(line):
+            if c == "#":
+                x, y = maze.cell_rowcol_to_xy(np.array([i, j]))
+                ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.25"))
+    h, w = len(spec.layout), len(spec.layout[0])
+    ax.set_xlim(-w / 2, w / 2)
+    ax.set_ylim(-h / 2, h / 2)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
 def draw_plans(run_dir: str | Path, out: str | Path | None = None, n_starts: int = 4, seed: int = 0) -> Path:
     """Draw the figure for a finished DT-Pro maze run; returns the PNG path."""
     import matplotlib
@@ -94,11 +115,7 @@ def draw_plans(run_dir: str | Path, out: str | Path | None = None, n_starts: int
     fig, axes = plt.subplots(1, len(rows), figsize=(3.6 * len(rows), 3.8), squeeze=False)
     goal = goal_xy(env_id)
     for ax, e, row, f, d in zip(axes[0], episodes, rows, found, decoded):
-        for i, line in enumerate(spec.layout):
-            for j, c in enumerate(line):
-                if c == "#":
-                    x, y = maze.cell_rowcol_to_xy(np.array([i, j]))
-                    ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.25"))
+        draw_maze(ax, env_id)
         path = ds.observations[starts[e] : ends[e], :2]
         ax.plot(path[:, 0], path[:, 1], color="0.75", lw=0.8, zorder=1, label="episode path")
         ax.plot(*np.vstack([path[:1], f[:, :2]]).T, "o-", color="tab:blue", ms=5, lw=1.2, zorder=3,
@@ -110,12 +127,6 @@ def draw_plans(run_dir: str | Path, out: str | Path | None = None, n_starts: int
             ax.annotate(str(k), b[:2], fontsize=7, color="tab:red", xytext=(3, -9), textcoords="offset points")
         ax.plot(*path[0], "k^", ms=8, zorder=5, label="start")
         ax.plot(*goal, "*", color="gold", mec="k", ms=13, zorder=5, label="goal")
-        h, w = len(spec.layout), len(spec.layout[0])
-        ax.set_xlim(-w / 2, w / 2)
-        ax.set_ylim(-h / 2, h / 2)
-        ax.set_aspect("equal")
-        ax.set_xticks([])
-        ax.set_yticks([])
         ax.set_title(f"episode {e}, R̂₀ = {ds.returns_to_go()[row]:.0f}", fontsize=9)
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
