@@ -327,7 +327,8 @@ def test_plan_drop_zeroes_that_share_of_z_and_keeps_old_hashes(tiny_dataset):
 
     base = build_config(dataset=DATASET, preset="cpu")
     d = base.to_dict()
-    for k in ("plan_drop_prob", "subgoal_noise_share", "subgoal_noise_std", "stage1_seed"):  # added later
+    for k in ("plan_drop_prob", "subgoal_noise_share", "subgoal_noise_std", "stage1_seed", "attn_dropout",
+              "resid_dropout"):  # added later
         d.pop(k)
     # a config that does not use the switch hashes as configs from before it existed
     import hashlib
@@ -397,3 +398,22 @@ def test_rollout_figure_draws_one_panel_per_run_with_its_own_score(tiny_dataset,
     ev = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, art.cfg.__class__(
         **{**art.cfg.to_dict(), "eval_episodes": 2}), art.target_return, art.plan_stats)
     assert f"normalized {ev['normalized_score_mean']:.1f}" in done.stdout
+
+
+def test_attention_and_residual_dropout_have_their_own_keys_and_old_configs_keep_their_hash():
+    from training.trainer import build_policy
+
+    base = build_config(dataset=DATASET, preset="cpu")
+    off = build_config(dataset=DATASET, preset="cpu", overrides=["attn_dropout=0", "resid_dropout=0.0"])
+    assert off.hash() != base.hash()
+    # -1 (the default) means "same as dropout": the model is the one from before the keys existed
+    same = build_config(dataset=DATASET, preset="cpu", overrides=["attn_dropout=-1", "resid_dropout=-1"])
+    assert same.hash() == base.hash()
+    rates = lambda m: sorted({(n.rsplit(".", 1)[-1], x.p) for n, x in m.named_modules()  # noqa: E731
+                              if isinstance(x, torch.nn.Dropout)})
+    assert rates(build_policy(base, 4, 2)) == [("attn_dropout", 0.1), ("drop", 0.1), ("dropout", 0.1),
+                                               ("resid_dropout", 0.1)]
+    assert rates(build_policy(off, 4, 2)) == [("attn_dropout", 0.0), ("drop", 0.1), ("dropout", 0.0),
+                                              ("resid_dropout", 0.0)]
+    with pytest.raises(ValueError, match="attn_dropout=1.5"):
+        build_config(dataset=DATASET, overrides=["attn_dropout=1.5"])

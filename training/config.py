@@ -46,6 +46,7 @@ class RunNotFoundError(UserError, FileNotFoundError):
 # of the hash there, so a config that does not use them keeps the hash (the variant) it had before.
 HASH_NEUTRAL: dict[str, Any] = {
     "plan_drop_prob": 0.0, "subgoal_noise_share": 0.0, "subgoal_noise_std": 1.0, "stage1_seed": -1,
+    "attn_dropout": -1.0, "resid_dropout": -1.0,
 }
 
 
@@ -104,7 +105,9 @@ class TrainConfig:
     embed_dim: int = 128  # Table 4
     n_layers: int = 4  # Table 4
     n_heads: int = 4  # Table 4
-    dropout: float = 0.1  # embedding/attention/residual dropout (Table 4)
+    dropout: float = 0.1  # embedding dropout (Table 4), and attention/residual dropout unless set below
+    attn_dropout: float = -1.0  # dropout on the attention weights; -1 = `dropout`
+    resid_dropout: float = -1.0  # dropout on each block's attention and MLP output; -1 = `dropout`
     plan_token_mode: PlanTokenLayout = "fused"  # "fused" (z added to the S token, a read there; 3 tokens/step),
     #                    "before_state" ((R̂, z, S, a), read at S) or "separate" ((R̂, S, z, a), read at z)
     plan_embed: PlanEmbedKind = "mlp"  # how z is embedded: "mlp" (Linear-ReLU-Linear, paper D.1) or "linear"
@@ -146,6 +149,10 @@ class TrainConfig:
                 raise ConfigError(f"config {key}={getattr(self, key)}: must be >= 1")
         if self.embed_dim % self.n_heads or self.decoder_embed % self.decoder_heads:
             raise ConfigError("config: embed_dim must be divisible by n_heads (and decoder_embed by decoder_heads)")
+        for key in ("dropout", "attn_dropout", "resid_dropout"):
+            value = getattr(self, key)
+            if not (0.0 <= value < 1.0 or (key != "dropout" and value == -1.0)):
+                raise ConfigError(f"config {key}={value}: must be in [0, 1)" + (" or -1 (= dropout)" if key != "dropout" else ""))
         if not 0.0 <= self.plan_drop_prob < 1.0:
             raise ConfigError(f"config plan_drop_prob={self.plan_drop_prob}: must be in [0, 1)")
         if not 0.0 <= self.subgoal_noise_share <= 1.0:

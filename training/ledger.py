@@ -97,14 +97,27 @@ def setup_label(row: dict[str, Any]) -> str:
     """The DT-Pro design a row was trained with (layout, z embedding, z scaling, decoder queries)."""
     # fp32: trained without bf16 autocast (on a CPU without native bf16, where bf16 is ~6x slower)
     fp32 = row.get("config", {}).get("bf16", True) is False
+    drop = _dropout_label(row.get("config", {}))
     if not str(row.get("method", "")).startswith("dtpro"):
-        return "— (fp32)" if fp32 else "—"
+        tags = ", ".join(t for t in (drop, "fp32" if fp32 else "") if t)
+        return f"— ({tags})" if tags else "—"
     cfg = {**_LEGACY, **row.get("config", {})}
     label = (f"{cfg['plan_token_mode']}, {cfg['plan_embed']} z, {'std' if cfg['standardize_plans'] else 'raw'} z, "
              f"{cfg['decoder_queries']} dec")
     if cfg.get("plan_drop_prob"):
         label += f", z drop {cfg['plan_drop_prob']:g}"
+    if drop:
+        label += f", {drop}"
     return label + (", fp32" if fp32 else "")
+
+
+def _dropout_label(cfg: dict[str, Any]) -> str:
+    """'attn/resid drop 0/0' where a row set its own attention / residual dropout (-1 or absent: = dropout)."""
+    attn, resid = cfg.get("attn_dropout", -1.0), cfg.get("resid_dropout", -1.0)
+    if attn < 0 and resid < 0:
+        return ""
+    base = cfg.get("dropout", 0.1)
+    return f"attn/resid drop {attn if attn >= 0 else base:g}/{resid if resid >= 0 else base:g}"
 
 
 def _mean_or_dash(rows: list[dict[str, Any]], key: str) -> str:

@@ -202,6 +202,8 @@ def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> DecisionTransf
         plan_token_mode=cfg.plan_token_mode if dtpro else "off",
         attn_impl=cfg.attn_impl,
         plan_embed=cfg.plan_embed,
+        attn_dropout=None if cfg.attn_dropout < 0 else cfg.attn_dropout,
+        resid_dropout=None if cfg.resid_dropout < 0 else cfg.resid_dropout,
     )
 
 

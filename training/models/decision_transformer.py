@@ -70,14 +70,16 @@ class CausalSelfAttention(nn.Module):
     way.
     """
 
-    def __init__(self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl):
+    def __init__(
+        self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl, resid_dropout: float | None = None
+    ):
         super().__init__()
         assert embed_dim % n_heads == 0, "n_heads must divide embed_dim"
         self.n_heads = n_heads
         self.qkv = nn.Linear(embed_dim, 3 * embed_dim)
         self.proj = nn.Linear(embed_dim, embed_dim)
         self.attn_dropout = nn.Dropout(dropout)
-        self.resid_dropout = nn.Dropout(dropout)
+        self.resid_dropout = nn.Dropout(dropout if resid_dropout is None else resid_dropout)
         self.attn_impl: AttnImpl = attn_impl
 
     def forward(
@@ -116,13 +118,16 @@ class Block(nn.Module):
     """Pre-LN transformer block (GPT-2 / nanoGPT)."""
 
     def __init__(
-        self, embed_dim: int, n_heads: int, dropout: float, activation: str, attn_impl: AttnImpl
+        self, embed_dim: int, n_heads: int, dropout: float, activation: str, attn_impl: AttnImpl,
+        resid_dropout: float | None = None,
     ):
         super().__init__()
+        resid = dropout if resid_dropout is None else resid_dropout
         self.ln_1 = nn.LayerNorm(embed_dim)
-        self.attn = CausalSelfAttention(embed_dim, n_heads, dropout, attn_impl)
+        # ``dropout`` is on the attention weights; ``resid`` on each branch's output before the residual add
+        self.attn = CausalSelfAttention(embed_dim, n_heads, dropout, attn_impl, resid)
         self.ln_2 = nn.LayerNorm(embed_dim)
-        self.mlp = MLP(embed_dim, dropout, activation)
+        self.mlp = MLP(embed_dim, resid, activation)
 
     def forward(
         self, x: torch.Tensor, allowed: torch.Tensor, queries: slice | None = None
@@ -161,7 +166,11 @@ class DecisionTransformer(nn.Module):
         plan_token_mode: PlanTokenMode = "fused",
         attn_impl: AttnImpl = "sdpa",
         plan_embed: PlanEmbed = "mlp",
+        attn_dropout: float | None = None,
+        resid_dropout: float | None = None,
     ):
+        """``dropout`` is the embedding dropout, and also the attention-weight and residual dropout
+        unless ``attn_dropout`` / ``resid_dropout`` name their own (None: same as ``dropout``)."""
         super().__init__()
         if plan_token_mode not in PLAN_TOKEN_MODES:
             raise ValueError(f"plan_token_mode must be one of {PLAN_TOKEN_MODES}, got {plan_token_mode!r}")
@@ -188,7 +197,9 @@ class DecisionTransformer(nn.Module):
         self.embed_ln = nn.LayerNorm(embed_dim)
         self.drop = nn.Dropout(dropout)
         self.blocks = nn.ModuleList(
-            Block(embed_dim, n_heads, dropout, activation, attn_impl) for _ in range(n_layers)
+            Block(embed_dim, n_heads, dropout if attn_dropout is None else attn_dropout, activation, attn_impl,
+                  resid_dropout)
+            for _ in range(n_layers)
         )
         self.ln_f = nn.LayerNorm(embed_dim)
         self.action_head = nn.Linear(embed_dim, act_dim)
