@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dtpro_cli import data, serve, train
+from dtpro_cli import data, serve, sweep, train
 from dtpro_cli.common import Formatter
 from dtpro_core.errors import UserError
 
@@ -28,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="cmd", required=True)
     data.add_parsers(sub)
     train.add_parsers(sub)
+    sweep.add_parsers(sub)
     serve.add_parsers(sub)
     return parser
 

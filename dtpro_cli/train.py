@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -12,10 +13,15 @@ from dtpro_cli.common import DEFAULT_DATA_DIR, add_command
 
 # ------------------------------------------------------------------------------------- training
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dataset", default="maze2d-umaze-dense", help="dataset id in --data-dir, or a path")
-    p.add_argument("--data-dir", default=DEFAULT_DATA_DIR, help="where dataset ids are looked up")
-    p.add_argument("--method", choices=("dtpro", "dt"), default="dtpro", help="DT-Pro or the plain-DT baseline")
-    p.add_argument("--seed", type=int, default=0)
+    # Defaults are None ("not given") so that a --config file's values are not overridden by flags the
+    # user never typed; the effective defaults (maze2d-umaze-dense, dtpro, seed 0) are TrainConfig's.
+    p.add_argument("--dataset", default=None, help="dataset id in --data-dir, or a path (default maze2d-umaze-dense)")
+    p.add_argument("--data-dir", default=None, help=f"where dataset ids are looked up (default {DEFAULT_DATA_DIR})")
+    p.add_argument("--method", choices=("dtpro", "dt"), default=None,
+                   help="DT-Pro or the plain-DT baseline (default dtpro)")
+    p.add_argument("--seed", type=int, default=None, help="default 0")
+    p.add_argument("--device", default=None,
+                   help="auto (CUDA when available, else CPU; the default), cpu, cuda or cuda:N")
     p.add_argument("--preset", default=None, help="budget preset: cpu, paper, smoke (training/config.py)")
     p.add_argument("--config", default=None, help="a JSON file of config overrides")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -24,16 +30,20 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def _resolve_config(args: argparse.Namespace):
-    from training.config import build_config
+    from training.config import TrainConfig, build_config
 
+    data_dir = args.data_dir
+    if data_dir is None and TrainConfig.data_dir != DEFAULT_DATA_DIR:  # DTPRO_DATA_DIR set
+        data_dir = DEFAULT_DATA_DIR
     return build_config(
         dataset=args.dataset,
         preset=args.preset,
         config_file=args.config,
         overrides=args.overrides,
-        data_dir=args.data_dir,
+        data_dir=data_dir,
         method=args.method,
         seed=args.seed,
+        device=getattr(args, "device", None),
         run_dir=args.run_dir or None,
     )
 
@@ -45,9 +55,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     runs/ledger.jsonl (scratch) by default, the committed benchmarks/ledger.jsonl with --record
     (refused from a tree with uncommitted changes unless --allow-dirty).
     """
+    from training.device import resolve_device, resolve_numerics
     from training.ledger import LEDGER, SCRATCH_LEDGER
 
     cfg = _resolve_config(args)
+    resolve_device(cfg.device)  # a device this torch cannot use is refused before anything runs
+    cfg = resolve_numerics(cfg)  # bf16 "auto" -> this device's bool, before any hash
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
@@ -89,27 +102,30 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_results(args: argparse.Namespace) -> int:
-    from training import ledger
+    """Prints the headline table (or, with --ablations, the ablation tables). --readme rewrites the
+    README's results block and writes docs/results.md beside it with its figures, so that the README's
+    table and the doc it points to always come from the same ledger."""
+    from training import ledger, results
+    from training.ablations import render_ablations
 
     rows = ledger.load(Path(args.ledger))
+    doc = Path(args.doc) if args.doc else (Path(args.readme).parent / "docs" / "results.md" if args.readme else None)
     if args.ablations:
-        from training.ablations import draw_figures, render_ablations
-
-        text = render_ablations(rows, args.datasets)
-        print(text)
-        if args.doc:
-            Path(args.doc).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.doc).write_text("# Ablations and robustness (generated)\n\n" + text)
-            print(f"wrote {args.doc}", file=sys.stderr)
-        if args.figures:
-            for path in draw_figures(rows, args.datasets, args.figures):
-                print(f"wrote {path}", file=sys.stderr)
-        return 0
-    table = ledger.render_table(rows)
-    print(table)
+        clean = results.split_clean(rows)[0]
+        print(render_ablations(clean, args.datasets or results.study_datasets(clean)))
     if args.readme:
-        changed = ledger.update_readme(Path(args.readme), table)
+        link = os.path.relpath(doc, Path(args.readme).parent).replace(os.sep, "/")
+        changed = ledger.update_readme(Path(args.readme), results.readme_block(rows, link))
         print(f"{args.readme}: {'updated' if changed else 'already up to date'}", file=sys.stderr)
+    if doc is not None:
+        figures = Path(args.figures) if args.figures else doc.parent / "figures"
+        for path in results.write_all(rows, doc, figures, args.datasets, source=args.ledger):
+            print(f"wrote {path}", file=sys.stderr)
+    elif args.figures:
+        for path in results.draw_all_figures(rows, args.figures, args.datasets):
+            print(f"wrote {path}", file=sys.stderr)
+    if not args.ablations:
+        print(results.render_headline(rows))
     return 0
 
 
@@ -156,15 +172,19 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("--starts", type=int, default=4, help="number of start states (distinct cells)")
     pl.add_argument("--seed", type=int, default=0, help="which start states are picked")
 
-    rs = add_command(sub, "results", _cmd_results, "rebuild the results table from the ledger")
+    rs = add_command(sub, "results", _cmd_results,
+                     "the results tables from the ledger: headline (README), every variant and the studies (docs/results.md)")
     rs.add_argument("--ledger", default="benchmarks/ledger.jsonl", help="ledger file")
-    rs.add_argument("--readme", default=None, help="also rewrite the table between the markers in this file (e.g. README.md)")
-    rs.add_argument("--ablations", action="store_true",
-                    help="the ablation / robustness tables (one per study) instead of the results table")
-    rs.add_argument("--datasets", nargs="+", default=["maze2d-umaze-dense", "maze2d-medium-dense"],
-                    help="with --ablations: datasets whose studies to render")
-    rs.add_argument("--doc", default=None, help="with --ablations: also write the tables to this Markdown file")
-    rs.add_argument("--figures", default=None, help="with --ablations: write score-vs-setting PNGs to this folder")
+    rs.add_argument("--readme", default=None,
+                    help="rewrite the headline table between the markers in this file (e.g. README.md), and write "
+                         "--doc (None: docs/results.md beside it) with its figures")
+    rs.add_argument("--doc", default=None,
+                    help="write every variant, the ablation studies and the figures to this Markdown file")
+    rs.add_argument("--figures", default=None,
+                    help="folder for the per-seed dot plots and the ablation figures; None: figures/ beside --doc")
+    rs.add_argument("--ablations", action="store_true", help="print the ablation / robustness tables instead of the headline")
+    rs.add_argument("--datasets", nargs="+", default=None,
+                    help="datasets whose ablation studies to render; None: every dataset with a study row")
 
 
 # --------------------------------------------------------------------------------------- export

@@ -6,6 +6,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+"$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))' || {
+  echo "dtpro needs Python >= 3.11 (the pinned numpy needs it); $PY is $("$PY" -V 2>&1). Set PYTHON=python3.11 or newer." >&2
+  exit 1
+}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/pip install --quiet -c constraints.txt -e '.[serve,data]'
 PORT=${DTPRO_PORT:-$(.venv/bin/python -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}

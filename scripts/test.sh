@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
 # Install dtpro with its dev extras into ./.venv and run the whole test suite.
 # This is the README's test command and what CI runs; it needs nothing installed beforehand
-# except python3 (>= 3.10) with venv and pip.
+# except python3 (>= 3.11) with venv and pip.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+"$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))' || {
+  echo "dtpro needs Python >= 3.11 (the pinned numpy needs it); $PY is $("$PY" -V 2>&1). Set PYTHON=python3.11 or newer." >&2
+  exit 1
+}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 # torch is pinned in pyproject (train extra); on a plain PyPI machine set DTPRO_TORCH_INDEX to the
 # CPU wheel index to get the CPU build of that version (README "Installing by hand").

@@ -22,3 +22,7 @@ grid:
     variants:
       - {attn_dropout: 0.0, resid_dropout: 0.0}
     seeds: [0, 1, 2]
+# Result (session 8, rows at 8b686d1): NOT adopted. Seeds 0-2, real z (zeroed / shuffled):
+#   umaze  45.8 (42.0/27.5), 27.7 (9.4/-2.0), 24.3 (16.9/12.3): mean 32.6 < 38.0, rule (a) fails
+#   medium 21.7 (-0.5/-2.8), 16.0 (9.2/4.6), 4.3 (5.4/1.9):     mean 14.0 < 14.2, rule (a) fails
+# 5 of 6 use their plan (b holds); the step is cheaper (c holds), but the score does not hold.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -74,6 +76,8 @@ def test_noisy_subgoal_run_records_its_noise_and_is_its_own_variant(tiny_dataset
 def _row(method: str, seed: int, score: float, **changes) -> dict:
     cfg = build_config(dataset=DATASET, preset="cpu", method=method, seed=seed, num_threads=1,
                        overrides=[f"{k}={v}" for k, v in changes.items()])
+    if cfg.bf16 == "auto":  # a recorded row holds the bool its run resolved, never "auto"
+        cfg = dataclasses.replace(cfg, bf16=True)
     row = {"dataset": DATASET, "method": method, "seed": seed, "normalized_score": score, "return_mean": score,
            "train_steps": {"stage1": cfg.stage1_steps, "stage2": cfg.stage2_steps}, "wall_s": {"stage2_s": 1.0},
            "variant": cfg.hash(include_seed=False), "config": cfg.to_dict()}
@@ -107,10 +111,13 @@ def test_ablation_tables_and_figures_render_from_a_fixture_ledger(tmp_path, caps
     # a study with nothing but its default is not a table, it is named as not run yet
     assert "Contrastive regularizer (§5.3.2)" not in text.split("Not run yet")[0]
     assert f"Not run yet on {DATASET} (only the references): Contrastive regularizer" in text
-    doc, figs = tmp_path / "ablations.md", tmp_path / "figs"
+    doc, figs = tmp_path / "results.md", tmp_path / "figs"
     assert cli_main(["results", "--ablations", "--ledger", str(led), "--datasets", DATASET,
                      "--doc", str(doc), "--figures", str(figs)]) == 0
-    assert "22.0 ± 2.8" in doc.read_text() and "22.0 ± 2.8" in capsys.readouterr().out
+    # the study tables are part of the one results doc, with their figures
+    assert "## Ablation and robustness studies" in doc.read_text() and "22.0 ± 2.8" in doc.read_text()
+    assert "22.0 ± 2.8" in capsys.readouterr().out
+    assert f"![{DATASET}-n_subgoals](figs/{DATASET}-n_subgoals.png)" in doc.read_text()
     pngs = sorted(p.name for p in figs.glob("*.png"))
     assert pngs == [f"{DATASET}-n_subgoals.png", f"{DATASET}-subgoal_noise_share.png"]
     assert all((figs / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
@@ -125,6 +132,35 @@ def test_a_seed_rerun_at_a_clean_commit_replaces_the_dirty_row_in_tables(tmp_pat
     table = ledger.render_table(ledger.load(led))
     assert "| 2 | 32.0 ± 2.8 |" in table and "aaa1111, ccc3333" in table
     assert len(ledger.load(led)) == 4  # nothing is deleted from the ledger
+
+
+def test_dirty_rows_are_in_no_generated_table_and_the_doc_counts_them(tmp_path):
+    from training.results import render_doc
+
+    led = tmp_path / "ledger.jsonl"
+    rows = [_row("dt", 0, 30.0), _row("dt", 1, 32.0), _row("dtpro", 0, 40.0), _row("dtpro", 1, 44.0),
+            _row("dtpro", 0, 20.0, subgoal_method="random"), _row("dtpro", 1, 24.0, subgoal_method="random")]
+    for r in rows:
+        ledger.append(r, led, rev="abc1234")
+    ledger.append(_row("dtpro", 2, 91.0, subgoal_method="random"), led, rev="bbb2222-dirty")  # a third seed, dirty
+    ledger.append(_row("dt", 2, 93.0), led, rev="bbb2222-dirty")
+    doc = render_doc(ledger.load(led), [DATASET])
+    assert "91.0" not in doc and "93.0" not in doc
+    assert "| random | DT-Pro | 2 | 22.0 ± 2.8 |" in doc and "| — | DT (reference) | 2 | 31.0 ± 1.4 |" in doc
+    assert "2 of 8) are left out of every table here" in doc
+
+
+def test_rows_recorded_before_newer_keys_existed_keep_their_study(tmp_path):
+    # keys added later (device, compile, attn/resid dropout) are absent from old rows: they mean what
+    # the keys' neutral values mean, so the row stays in its study and the reference stays the reference
+    old = [_row("dt", 0, 30.0), _row("dtpro", 0, 40.0), _row("dtpro", 0, 20.0, subgoal_method="random")]
+    for r in old:
+        for k in ("device", "compile", "attn_dropout", "resid_dropout"):
+            r["config"].pop(k, None)
+    studies = {s.study.key: s for s in collect(old, DATASET)}
+    assert [r["normalized_score"] for r in studies["subgoal_method"].settings["random"]] == [20.0]
+    assert [r["normalized_score"] for r in studies["subgoal_method"].settings["rtg"]] == [40.0]
+    assert [r["normalized_score"] for r in studies["subgoal_method"].dt_rows] == [30.0]
 
 
 def test_fp32_rows_form_their_own_study_tables_with_their_own_references(tmp_path):

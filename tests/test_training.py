@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -10,6 +11,7 @@ import torch
 
 from training import ledger
 from training.config import TrainConfig, build_config
+from training.device import native_bf16
 from training.pipeline import train_and_record
 from training.sequence_data import PreparedData, sample_policy_batch
 from training.trainer import encode_all, load_run, train
@@ -42,7 +44,12 @@ def test_dtpro_and_dt_train_evaluate_and_reach_the_ledger(tiny_dataset, tmp_path
         assert np.isfinite(res["normalized_score"])
         assert res["train_steps"]["stage2"] == cfg.stage2_steps
         assert (tmp_path / method / "result.json").is_file()
-        assert TrainConfig.load(tmp_path / method / "config.json") == cfg
+        # the saved config is the one asked for, with bf16 "auto" resolved for this machine
+        saved = TrainConfig.load(tmp_path / method / "config.json")
+        assert cfg.bf16 == "auto" and saved.bf16 is native_bf16("cpu")
+        assert saved == dataclasses.replace(cfg, bf16=saved.bf16)
+        assert res["config_hash"] == saved.hash() == cfg.hash()
+        assert res["device"]["device"] == "cpu"
     rows = ledger.load(led)
     assert [r["method"] for r in rows] == ["dtpro", "dt"]
     # every DT-Pro row proves (or disproves) that it uses z: the same policy with zeroed and shuffled z
@@ -183,16 +190,17 @@ def test_results_command_regenerates_the_readme_table(tmp_path, capsys):
 
     led = tmp_path / "ledger.jsonl"
     base = {"dataset": "d", "train_steps": {"stage1": 1, "stage2": 2}, "config": {}, "return_mean": 1.0}
-    for seed, score in ((0, 10.0), (1, 20.0)):
+    for seed, score in ((0, 10.0), (1, 20.0)):  # a clean commit: rows from dirty trees are in no table
         ledger.append({**base, "method": "dtpro", "seed": seed, "normalized_score": score, "variant": "v",
-                       "wall_s": {"stage1_s": 60.0, "stage2_s": 120.0}}, led)
+                       "wall_s": {"stage1_s": 60.0, "stage2_s": 120.0}}, led, rev="abc1234")
     readme = tmp_path / "README.md"
     readme.write_text(f"# x\n{ledger.README_START}\nold\n{ledger.README_END}\ntail\n")
     assert cli_main(["results", "--ledger", str(led), "--readme", str(readme)]) == 0
     text = readme.read_text()
-    # mean ± sample std (n - 1)
-    assert "| d | dtpro | separate, linear z, raw z, teacher dec | 2 | 15.0 ± 7.1 |" in text
-    assert "old" not in text and text.endswith("tail\n")
+    assert "old" not in text and text.endswith("tail\n") and "[docs/results.md](docs/results.md)" in text
+    # the README has the headline only; every variant (mean ± sample std, n - 1) is in the doc beside it
+    doc = (tmp_path / "docs" / "results.md").read_text()
+    assert "| d | dtpro | separate, linear z, raw z, teacher dec | 2 | 15.0 ± 7.1 |" in doc
     with pytest.raises(ValueError, match="ledger entry lacks"):
         ledger.append({"dataset": "d"}, led)
 
@@ -326,16 +334,6 @@ def test_plan_drop_zeroes_that_share_of_z_and_keeps_old_hashes(tiny_dataset):
     from training.data.loading import load_dataset
 
     base = build_config(dataset=DATASET, preset="cpu")
-    d = base.to_dict()
-    for k in ("plan_drop_prob", "subgoal_noise_share", "subgoal_noise_std", "stage1_seed", "attn_dropout",
-              "resid_dropout"):  # added later
-        d.pop(k)
-    # a config that does not use the switch hashes as configs from before it existed
-    import hashlib
-
-    legacy = {k: v for k, v in d.items() if k not in ("run_dir", "data_dir", "num_threads", "log_every",
-                                                       "checkpoint_every", "eval_every", "extra")}
-    assert base.hash() == hashlib.sha256(json.dumps(legacy, sort_keys=True).encode()).hexdigest()[:12]
     assert build_config(dataset=DATASET, preset="cpu", overrides=["plan_drop_prob=0.25"]).hash() != base.hash()
     with pytest.raises(ValueError, match="plan_drop_prob"):
         build_config(dataset=DATASET, overrides=["plan_drop_prob=1.0"])
@@ -417,3 +415,16 @@ def test_attention_and_residual_dropout_have_their_own_keys_and_old_configs_keep
                                               ("resid_dropout", 0.0)]
     with pytest.raises(ValueError, match="attn_dropout=1.5"):
         build_config(dataset=DATASET, overrides=["attn_dropout=1.5"])
+
+
+def test_every_recorded_row_keeps_its_hash():
+    """Keys added later (z dropout, subgoal noise, stage-1 seed, attention/residual dropout, device,
+    compile, bf16 "auto") leave the hash of every committed row as it was recorded."""
+    from pathlib import Path
+
+    rows = [r for r in ledger.load(Path(__file__).parent.parent / "benchmarks" / "ledger.jsonl")
+            if "standardize_plans" in r["config"]]  # rows from before the design keys hash without them
+    assert len(rows) >= 80
+    for r in rows:
+        cfg = TrainConfig.from_saved(r["config"])
+        assert (cfg.hash(), cfg.hash(include_seed=False)) == (r["config_hash"], r["variant"]), r["run_dir"]

@@ -32,6 +32,7 @@ DecoderQueries = Literal["rtg", "teacher"]
 PlanTokenLayout = Literal["fused", "before_state", "separate"]
 PlanEmbedKind = Literal["mlp", "linear"]
 AttnImplName = Literal["matmul", "sdpa"]
+Bf16Setting = bool | Literal["auto"]
 
 
 class ConfigError(UserError, ValueError):
@@ -50,6 +51,15 @@ HASH_NEUTRAL: dict[str, Any] = {
 }
 
 
+# What a saved config (config.json, a ledger row) meant by a key it does not hold: the default of the
+# time before the key existed (bf16 was on by default before it became "auto").
+LEGACY_DEFAULTS: dict[str, Any] = {"bf16": True, "attn_dropout": -1.0, "resid_dropout": -1.0}
+
+# Keys that say where, how fast or how verbosely a run ran, not what it learned: never hashed.
+NOT_HASHED = ("run_dir", "data_dir", "num_threads", "device", "compile", "log_every", "checkpoint_every",
+              "eval_every", "extra")
+
+
 @dataclass
 class TrainConfig:
     # ---- run
@@ -61,6 +71,8 @@ class TrainConfig:
     #                        decides a seed's score: stage 1 of one seed under stage 2 of another)
     run_dir: str = ""  # empty: runs/<dataset>/<method>-s<seed>
     num_threads: int = 0  # torch intra-op threads; 0 = torch's default (all cores)
+    device: str = "auto"  # "auto" (CUDA when torch sees a GPU, else CPU), "cpu", "cuda", "cuda:N"; not in the
+    #                      hash (where a run ran, not what it learned); the ledger row records it
 
     # ---- returns and normalisation
     rtg_scale: float = 1000.0  # R̂ is divided by this before it enters a network (DT: 1000 for MuJoCo)
@@ -119,10 +131,13 @@ class TrainConfig:
     weight_decay: float = 1e-4  # Table 4
     warmup_steps: int = 10_000  # Table 4 prints 1e5, as long as the whole run; DT's own 1e4 is used
     grad_clip: float = 0.25  # Table 4
-    # bf16 autocast + written-out attention: the fastest training step on this CPU (AVX-512/AMX),
-    # 0.64x the fp32 step time with the same loss curve (benchmarks/bench_attention.py);
-    # torch.compile measured slower and is not used.
-    bf16: bool = True
+    # bf16 autocast: "auto" = on where the device computes bf16 natively (CUDA; CPUs with AVX-512-BF16
+    # or AMX, where it is 0.64-0.83x the fp32 step), fp32 elsewhere (AVX2 CPUs emulate bf16 at ~6x the
+    # fp32 step). Resolved to a bool when a run starts (training/device.py), and that bool is what the
+    # config.json, the ledger row and the hash hold: a hash names the numerics.
+    bf16: Bf16Setting = "auto"
+    compile: bool = False  # torch.compile the policy's training step; off: not measured faster here
+    #                        (docs/training.md, "Devices and numerics"); not in the hash
     attn_impl: AttnImplName = "matmul"  # "matmul" (fastest under bf16) or "sdpa" (fastest in fp32)
 
     # ---- evaluation
@@ -172,7 +187,11 @@ class TrainConfig:
         is how the results table groups seeds.
         """
         d = self.to_dict()
-        for k in ("run_dir", "data_dir", "num_threads", "log_every", "checkpoint_every", "eval_every", "extra"):
+        if d["bf16"] == "auto":  # resolved for this machine, as the run itself would be
+            from training.device import resolve_numerics
+
+            d["bf16"] = resolve_numerics(self).bf16
+        for k in NOT_HASHED:
             d.pop(k, None)
         for k, neutral in HASH_NEUTRAL.items():  # switches added later: at their neutral value, as before
             if d.get(k) == neutral:
@@ -193,8 +212,13 @@ class TrainConfig:
         return cls(**d)
 
     @classmethod
+    def from_saved(cls, d: dict[str, Any]) -> TrainConfig:
+        """A config as a run saved it: keys added since then take their :data:`LEGACY_DEFAULTS`."""
+        return cls.from_dict({**{k: v for k, v in LEGACY_DEFAULTS.items() if k not in d}, **d})
+
+    @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        return cls.from_saved(json.loads(Path(path).read_text()))
 
 
 # Presets scale budgets. "cpu" also halves the widths: the paper's 128-wide, 4-layer policy costs
@@ -290,7 +314,10 @@ def build_config(
 ) -> TrainConfig:
     """Resolve a config from defaults, the dataset's file, a preset, a file and ``key=value`` flags."""
     d = TrainConfig().to_dict()
-    ds = dataset or kwargs.get("dataset") or d["dataset"]
+    file_values = json.loads(Path(config_file).read_text()) if config_file else {}
+    if not isinstance(file_values, dict):
+        raise ConfigError(f"--config {config_file}: expected a JSON object of config keys")
+    ds = dataset or kwargs.get("dataset") or file_values.get("dataset") or d["dataset"]
     ds_file = CONFIG_DIR / f"{Path(str(ds)).stem}.json"
     if ds_file.is_file():
         d.update(json.loads(ds_file.read_text()))
@@ -299,8 +326,8 @@ def build_config(
         if preset not in PRESETS:
             raise ConfigError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
         d.update(PRESETS[preset])
-    if config_file:
-        d.update(json.loads(Path(config_file).read_text()))
+    d.update(file_values)
+    # keyword values (the CLI's flags) override the file only where given: None = not given
     d.update({k: v for k, v in kwargs.items() if v is not None})
     for item in overrides or []:
         if "=" not in item:

@@ -1,6 +1,7 @@
 """The results ledger (SPEC §6): one JSON object per line and per run, committed to git.
 
-The README's results table is generated from it by ``dtpro results``; no score is typed by hand.
+The README's headline table and docs/results.md are generated from it by ``dtpro results``
+(training/results.py); no score is typed by hand.
 Runs are grouped by (dataset, method, variant), where the variant is the config hash without the
 seed, so seeds of the same setup are averaged and different budgets never are.
 """
@@ -140,7 +141,11 @@ def latest_per_seed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return list(best.values())
 
 
-def render_table(rows: list[dict[str, Any]]) -> str:
+def render_table(rows: list[dict[str, Any]], comparisons: bool = False) -> str:
+    """One line per (dataset, method, variant). ``comparisons``: also each DT-Pro group against the DT
+    group trained like it (n, DT-Pro − DT with its 95% CI, Welch p, P(DT-Pro > DT); docs/results.md),
+    and "(default)" on the variants of today's default design. The caller picks the rows: ``dtpro
+    results`` passes those from clean commits only."""
     from training.ablations import study_of
 
     rows = latest_per_seed(rows)
@@ -148,15 +153,17 @@ def render_table(rows: list[dict[str, Any]]) -> str:
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
     n_ablation = 0
     for r in rows:
-        if study_of(r):  # a non-default point of an ablation study: docs/ablations.md shows it
+        if study_of(r):  # a non-default point of an ablation study: its study table shows it
             n_ablation += 1
             continue
         groups[(r["dataset"], r["method"], r.get("variant", "?"))].append(r)
-    lines = [
-        "| dataset | method | DT-Pro setup | seeds | normalized score | zeroed z | shuffled z | return "
-        "| stage-1 / stage-2 steps | wall per stage (min) | variant | commit |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    head = ("| dataset | method | DT-Pro setup | seeds | normalized score | zeroed z | shuffled z | return "
+            "| stage-1 / stage-2 steps | wall per stage (min) | variant | commit |")
+    extra: dict[tuple[str, str, str], list[str]] = {}
+    if comparisons:
+        extra = _comparison_columns(groups)
+        head += " DT variant (seeds) | DT-Pro − DT [95% CI] | Welch p | P(DT-Pro > DT) [95% CI] |"
+    lines = [head, "|---" * head.count(" | ") + "|---|"]
     for (dataset, method, variant), rs in sorted(groups.items()):
         steps = rs[-1]["train_steps"]
         walls = defaultdict(list)
@@ -170,7 +177,9 @@ def render_table(rows: list[dict[str, Any]]) -> str:
             f"| {dataset} | {method} | {setup_label(rs[-1])} | {len(rs)} | {_pm([r['normalized_score'] for r in rs])} | "
             f"{_mean_or_dash(rs, 'normalized_score_zeroed_z')} | {_mean_or_dash(rs, 'normalized_score_shuffled_z')} | "
             f"{_pm([r['return_mean'] for r in rs])} | {steps.get('stage1', 0)} / {steps.get('stage2', 0)} | "
-            f"{wall_txt} | `{variant}` | {', '.join(sorted({str(r.get('git_rev', '?')) for r in rs}))} |"
+            f"{wall_txt} | `{variant}`{extra.get((dataset, method, variant), [''])[0]} | "
+            f"{', '.join(sorted({str(r.get('git_rev', '?')) for r in rs}))} |"
+            + "".join(f" {c} |" for c in extra.get((dataset, method, variant), [""])[1:])
         )
     lines.append("")
     lines.append(
@@ -182,9 +191,35 @@ def render_table(rows: list[dict[str, Any]]) -> str:
         "Setup: token layout, z embedding, z standardized or raw, plan-decoder queries, and fp32 where bf16 "
         "autocast was off (docs/training.md)."
     )
+    if comparisons:
+        lines.append(
+            "\nDT variant: the DT group trained with every setting DT reads equal to the DT-Pro row's (budget, data, "
+            "numerics); the comparison columns are DT-Pro against it, \"—\" where either has fewer than two seeds. "
+            "(default): today's default design (the README's table). Intervals and tests as in the table above.")
     if n_ablation:
-        lines.append(f"\n{n_ablation} ablation-study rows are tabulated in docs/ablations.md (`dtpro results --ablations`).")
+        where = "the study tables below" if comparisons else "docs/results.md"
+        lines.append(f"\n{n_ablation} ablation-study rows are tabulated in {where}.")
     return "\n".join(lines)
+
+
+def _comparison_columns(groups: dict[tuple[str, str, str], list[dict[str, Any]]]) -> dict[tuple[str, str, str], list[str]]:
+    """Per group: [suffix of the variant cell, DT variant (seeds), DT-Pro − DT, Welch p, P(improvement)]."""
+    from training import results
+
+    out: dict[tuple[str, str, str], list[str]] = {}
+    for key, rs in groups.items():
+        dataset, method, variant = key
+        is_default = variant in {results.default_variant(dataset, m) for m in results.METHODS}
+        cells = [" (default)" if is_default else "", "—", "—", "—", "—"]
+        dt_key = results.dt_counterpart(rs, groups) if method.startswith("dtpro") else None
+        if dt_key is not None:
+            dt = groups[dt_key]
+            cells[1] = f"`{dt_key[2]}` ({len(dt)})"
+            if len(rs) >= 2 and len(dt) >= 2:
+                score = [r["normalized_score"] for r in rs], [r["normalized_score"] for r in dt]
+                cells[2:] = results.comparison_cells(results.compare(*score))
+        out[key] = cells
+    return out
 
 
 def update_readme(readme: Path, table: str) -> bool:

@@ -9,6 +9,7 @@ from typing import Any
 
 from training import ledger
 from training.config import TrainConfig
+from training.device import device_info
 from training.evaluate import evaluate_run
 
 
@@ -18,6 +19,7 @@ def train_and_record(
     ledger_path: Path | None = None,
     quiet: bool = False,
     allow_dirty: bool = False,
+    rev: str | None = None,
 ) -> dict[str, Any]:
     """Train, evaluate the last checkpoint (DT-Pro: with real, zeroed and shuffled z), write
     result.json and append a ledger row.
@@ -29,7 +31,7 @@ def train_and_record(
     from training.trainer import train
 
     path = ledger_path or ledger.SCRATCH_LEDGER
-    rev = ledger.git_rev()
+    rev = rev or ledger.git_rev()  # given: a copy of a commit without its .git (the GPU check's machine)
     if write_ledger and ledger.is_committed_ledger(path) and rev.endswith("-dirty") and not allow_dirty:
         raise ledger.DirtyTreeError(
             f"the working tree has uncommitted changes ({rev}): a row in {path} must name the commit it was "
@@ -37,6 +39,7 @@ def train_and_record(
         )
     t0 = time.perf_counter()
     art = train(cfg, quiet=quiet)
+    cfg = art.cfg  # with bf16 resolved for the device it trained on: the hash names the numerics
     t = time.perf_counter()
     ev = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return, art.plan_stats,
                       progress=not quiet)
@@ -91,6 +94,7 @@ def train_and_record(
         "config_hash": cfg.hash(),
         "config": cfg.to_dict(),
         "run_dir": str(art.run_dir),
+        "device": device_info(next(art.policy.parameters()).device),
     }
     if art.diagnostics:
         result["diagnostics"] = art.diagnostics

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from dtpro_core.features import Normalizer
 from training.data.dataset import OfflineDataset
@@ -69,11 +70,7 @@ def sample_policy_batch(
     probability, so the policy also learns to act where z is uninformative or wrong. At 0 no random
     number is drawn for it: runs without it are bit-identical to runs from before the switch.
     """
-    k = context_length
-    end = rng.integers(0, data.n_steps, size=batch_size)
-    idx = end[:, None] - (k - 1) + np.arange(k)[None, :]  # (B, K)
-    mask = idx >= data.episode_start[end][:, None]
-    idx = np.where(mask, idx, end[:, None])  # padded slots read a real row, then get zeroed
+    idx, mask = policy_window_indices(data, batch_size, context_length, rng)
     m = mask.astype(np.float32)
     batch = {
         "rtg": data.rtg[idx][..., None] * m[..., None],
@@ -90,6 +87,18 @@ def sample_policy_batch(
     return batch
 
 
+def policy_window_indices(
+    data: PreparedData, batch_size: int, context_length: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rows (B, K) of ``batch_size`` random left-padded windows and their mask (True = real step).
+    Padded slots point at the window's last row (a real one) and are zeroed by the caller."""
+    k = context_length
+    end = rng.integers(0, data.n_steps, size=batch_size)
+    idx = end[:, None] - (k - 1) + np.arange(k)[None, :]  # (B, K)
+    mask = idx >= data.episode_start[end][:, None]
+    return np.where(mask, idx, end[:, None]), mask
+
+
 def sample_plan_batch(
     data: PreparedData, subgoals: SubgoalDataset, norm: Normalizer, batch_size: int, rng: np.random.Generator
 ) -> dict[str, np.ndarray]:
@@ -98,7 +107,7 @@ def sample_plan_batch(
     Steps are drawn among those that have a successor in their episode, so every anchor has a
     true positive pair (z_t, z_{t+1}).
     """
-    i = _sample_non_last(data, batch_size, rng)
+    i = sample_plan_rows(data, batch_size, rng)
     nxt = i + 1
     return {
         "states_norm": data.states[i],
@@ -111,8 +120,71 @@ def sample_plan_batch(
     }
 
 
-def _sample_non_last(data: PreparedData, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+def sample_plan_rows(data: PreparedData, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+    """Rows for a plan-coding batch: steps that have a successor in their episode."""
     valid = np.flatnonzero(np.arange(data.n_steps) + 1 < data.episode_end)
     if valid.size == 0:  # every episode has length 1: fall back to the steps themselves
         return rng.integers(0, data.n_steps, size=batch_size)
     return valid[rng.integers(0, valid.size, size=batch_size)]
+
+
+class DeviceBatches:
+    """The same batches as :func:`sample_policy_batch` / :func:`sample_plan_batch`, gathered from
+    tensors that live on ``device``.
+
+    Every per-step array is copied to the device once, here; a training step then sends only the
+    drawn row indices (B×K int64) and gathers and masks on the device. Indices (and z dropout) are
+    drawn with the same NumPy generator calls in the same order as the NumPy functions, and the
+    gather and the masking multiply are exact, so the batches are bit-identical to theirs on any
+    device: a run's RNG streams do not depend on where it trains.
+    """
+
+    def __init__(self, data: PreparedData, device: torch.device, plans: np.ndarray | None = None,
+                 subgoals: SubgoalDataset | None = None, norm: Normalizer | None = None):
+        self.data, self.device = data, device
+        t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device)  # noqa: E731
+        self.states, self.rtg, self.actions, self.timesteps = t(data.states), t(data.rtg), t(data.actions), t(data.timesteps)
+        self.episode_id = t(data.episode_id)
+        self.plans = t(plans) if plans is not None else None
+        self.subgoal_rtg = self.subgoal_states = None
+        if subgoals is not None:
+            assert norm is not None, "plan batches need the normalizer"
+            # normalized once for all rows: elementwise, so equal to normalizing each batch
+            self.subgoal_rtg = t(norm.rtg(subgoals.subgoal_rtg))
+            self.subgoal_states = t(norm.states(subgoals.subgoal_states))
+
+    def _index(self, a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(a).to(self.device, non_blocking=True)
+
+    def policy(self, batch_size: int, context_length: int, rng: np.random.Generator,
+               plan_drop_prob: float = 0.0) -> dict[str, torch.Tensor]:
+        idx_np, mask_np = policy_window_indices(self.data, batch_size, context_length, rng)
+        idx, mask = self._index(idx_np), self._index(mask_np)
+        m = mask.float()
+        batch = {
+            "rtg": self.rtg[idx][..., None] * m[..., None],
+            "states": self.states[idx] * m[..., None],
+            "actions": self.actions[idx] * m[..., None],
+            "timesteps": self.timesteps[idx] * mask,
+            "attention_mask": m,
+        }
+        if self.plans is not None:
+            keep = m
+            if plan_drop_prob > 0:
+                keep = m * self._index((rng.random(mask_np.shape) >= plan_drop_prob).astype(np.float32))
+            batch["plans"] = self.plans[idx] * keep[..., None]
+        return batch
+
+    def plan(self, batch_size: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        assert self.subgoal_states is not None and self.subgoal_rtg is not None, "built without subgoals"
+        i = self._index(sample_plan_rows(self.data, batch_size, rng))
+        nxt = i + 1
+        return {
+            "states_norm": self.states[i],
+            "rtg_scaled": self.rtg[i][:, None],
+            "subgoal_rtg_scaled": self.subgoal_rtg[i],
+            "subgoal_states_norm": self.subgoal_states[i],
+            "next_states_norm": self.states[nxt],
+            "next_rtg_scaled": self.rtg[nxt][:, None],
+            "traj_ids": self.episode_id[i],
+        }

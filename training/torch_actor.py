@@ -29,16 +29,21 @@ class TorchActor:
         self.max_timestep = policy.max_timestep
         self.plan_dim = int(policy.plan_dim or 0)
         self.skip_final_layer = skip_final_layer
+        # the policy's device (the GPU a run trained on, or the CPU): inputs go there, actions come back
+        self.device = next(policy.parameters()).device
+
+    def _t(self, a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(a).to(self.device)
 
     @torch.no_grad()
     def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
         assert self.encoder is not None
-        z = self.encoder(torch.from_numpy(states_norm), torch.from_numpy(rtg_scaled)).numpy()
+        z = self.encoder(self._t(states_norm), self._t(rtg_scaled)).cpu().numpy()
         return z if self.plan_stats is None else self.plan_stats(z)
 
     @torch.no_grad()
     def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
-        t = torch.from_numpy
+        t = self._t
         out = self.policy.predict_last_action(
             t(rtg),
             t(states),
@@ -48,4 +53,4 @@ class TorchActor:
             t(attention_mask),
             skip_final_layer=self.skip_final_layer,
         )
-        return out.numpy()
+        return out.cpu().numpy()

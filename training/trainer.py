@@ -32,10 +32,12 @@ from dtpro_core.features import Normalizer, PlanStandardizer
 from training.config import ConfigError, RunNotFoundError, TrainConfig
 from training.data.dataset import OfflineDataset
 from training.data.loading import load_dataset
+from training.device import autocast, device_info, resolve_device, resolve_numerics, rng_state, set_rng_state
+from training.device import native_bf16 as _native_bf16
 from training.models.decision_transformer import DecisionTransformer
 from training.models.plan_coder import PlanCoder, subgoal_decode_errors
 from training.plan_search import build_subgoal_dataset
-from training.sequence_data import PreparedData, sample_plan_batch, sample_policy_batch
+from training.sequence_data import DeviceBatches, PreparedData, sample_plan_batch
 from training.subgoal_noise import add_subgoal_noise
 
 
@@ -101,35 +103,44 @@ def _optimize(
     cfg: TrainConfig,
     on_checkpoint: Callable[[int], None] | None = None,
 ) -> list[float]:
-    """Run ``n_steps`` of ``step_fn`` (returns a dict with "loss") with checkpoint/resume."""
+    """Run ``n_steps`` of ``step_fn`` (returns a dict with "loss") with checkpoint/resume.
+
+    Losses stay on the device between progress lines and are read back in one transfer per line,
+    so a GPU step never waits for the host; on the CPU this changes nothing.
+    """
+    device = next(model.parameters()).device
     base_lrs = [g["lr"] for g in optimizer.param_groups]
     start = 0
     if ckpt_path.is_file():
-        ck = torch.load(ckpt_path, weights_only=False)
+        ck = torch.load(ckpt_path, weights_only=False, map_location=device)
         model.load_state_dict(ck["model"])
         optimizer.load_state_dict(ck["optimizer"])
         rng.bit_generator.state = ck["rng_numpy"]
-        torch.set_rng_state(ck["rng_torch"])
+        set_rng_state(ck["rng_torch"], device)
         start = int(ck["step"])
         if start < n_steps:
             log.line(f"[{name}] resuming from step {start}/{n_steps}")
     losses: list[float] = []
+    pending: list[torch.Tensor] = []  # this interval's losses, still on the device
     model.train()
     t0 = time.perf_counter()
     last_t, last_step = t0, start
     for step in range(start, n_steps):
         for g, lr in zip(optimizer.param_groups, base_lrs):
             g["lr"] = lr * _warmup(step, warmup_steps)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+        with autocast(device, bool(cfg.bf16)):
             out = step_fn(rng)
         optimizer.zero_grad(set_to_none=True)
         out["loss"].backward()
         if grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
         optimizer.step()
-        loss = float(out["loss"].detach())
-        losses.append(loss)
+        pending.append(out["loss"].detach())
         done = step + 1
+        if done % cfg.log_every == 0 or done == n_steps or done % cfg.checkpoint_every == 0:
+            losses.extend(torch.stack(pending).float().cpu().tolist())
+            pending.clear()
+        loss = losses[-1] if losses else float("nan")
         if done % cfg.log_every == 0 or done == n_steps:
             now = time.perf_counter()
             rate = (done - last_step) / max(now - last_t, 1e-9)
@@ -156,7 +167,7 @@ def _save_checkpoint(path: Path, model, optimizer, rng, step: int, done: bool) -
             "model": model.state_dict(),
             "optimizer": optimizer.state_dict(),
             "rng_numpy": rng.bit_generator.state,
-            "rng_torch": torch.get_rng_state(),
+            "rng_torch": rng_state(next(model.parameters()).device),
             "step": step,
             "done": done,
         },
@@ -165,8 +176,8 @@ def _save_checkpoint(path: Path, model, optimizer, rng, step: int, done: bool) -
     tmp.replace(path)  # atomic: a kill mid-save never leaves a truncated checkpoint
 
 
-def _to_torch(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
+def _to_torch(batch: dict[str, np.ndarray], device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in batch.items()}
 
 
 def build_plan_coder(cfg: TrainConfig, obs_dim: int) -> PlanCoder:
@@ -211,11 +222,12 @@ def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> DecisionTransf
 def encode_all(coder: PlanCoder, data: PreparedData, chunk: int = 65_536) -> np.ndarray:
     """z for every dataset step from the frozen encoder, in eval mode (dropout off)."""
     coder.eval()
+    device = next(coder.parameters()).device
     out = []
     for s in range(0, data.n_steps, chunk):
-        states = torch.from_numpy(data.states[s : s + chunk])
-        rtg = torch.from_numpy(data.rtg[s : s + chunk, None])
-        out.append(coder.encoder(states, rtg).numpy())
+        states = torch.from_numpy(data.states[s : s + chunk]).to(device)
+        rtg = torch.from_numpy(data.rtg[s : s + chunk, None]).to(device)
+        out.append(coder.encoder(states, rtg).cpu().numpy())
     return np.concatenate(out).astype(np.float32)
 
 
@@ -233,13 +245,16 @@ BF16_EMULATED_WARNING = (
 
 def native_bf16() -> bool:
     """Whether this CPU computes bf16 natively (AVX-512-BF16 or AMX); without it bf16 autocast is emulated."""
-    cpu = torch.cpu
-    return bool(cpu._is_avx512_bf16_supported() or cpu._is_amx_tile_supported())
+    return _native_bf16("cpu")
 
 
 def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
-    """Train both stages (or just the policy for plain DT); resumes from ``run_dir`` if present."""
+    """Train both stages (or just the policy for plain DT); resumes from ``run_dir`` if present.
+
+    ``cfg.bf16 == "auto"`` is resolved here for the device (the returned ``cfg`` holds the bool)."""
     cfg.validate()
+    device = resolve_device(cfg.device)
+    cfg = resolve_numerics(cfg)
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     saved = run_dir / "config.json"
@@ -256,8 +271,10 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
     log = Logger(run_dir, quiet)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
-    if cfg.bf16 and not native_bf16():
+    if cfg.bf16 and device.type == "cpu" and not native_bf16():
         print(BF16_EMULATED_WARNING, file=sys.stderr, flush=True)  # even when quiet: it costs hours
+    log.line(f"[device] {device} ({'bf16 autocast' if cfg.bf16 else 'fp32'}"
+             f"{', torch.compile' if cfg.compile else ''}); {device_info(device)}")
     torch.manual_seed(cfg.seed)
     wall: dict[str, float] = {}
     losses: dict[str, list[float]] = {}
@@ -284,7 +301,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         plan_rtg = rtg
         if cfg.rtg_source != "dataset":
             t = time.perf_counter()
-            plan_rtg, diagnostics = relabel_rtg(cfg, ds, data, run_dir, log)
+            plan_rtg, diagnostics = relabel_rtg(cfg, ds, data, run_dir, log, device)
             wall["critic_s"] = time.perf_counter() - t
         s1 = cfg.seed if cfg.stage1_seed < 0 else cfg.stage1_seed  # plan search + plan coding
         t = time.perf_counter()
@@ -306,19 +323,20 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
 
         t = time.perf_counter()
         torch.manual_seed(s1)
-        coder = build_plan_coder(cfg, ds.obs_dim)
+        coder = build_plan_coder(cfg, ds.obs_dim).to(device)
         opt = coder.configure_optimizers(cfg.stage1_weight_decay, cfg.stage1_lr)
         rng1 = np.random.default_rng([s1, 1])
+        plan_batches = DeviceBatches(data, device, subgoals=subgoals, norm=norm)
 
         def plan_step(rng: np.random.Generator) -> dict[str, torch.Tensor]:
-            batch = _to_torch(sample_plan_batch(data, subgoals, norm, cfg.stage1_batch_size, rng))
-            return coder.loss(batch)
+            return coder.loss(plan_batches.plan(cfg.stage1_batch_size, rng))
 
         losses["stage1"] = _optimize(
             "plan coding", coder, opt, cfg.stage1_steps, cfg.stage1_warmup_steps, cfg.grad_clip,
             plan_step, run_dir / "stage1.pt", rng1, log, cfg,
         )
         wall["stage1_s"] = time.perf_counter() - t
+        del plan_batches  # the subgoal tensors are not needed on the device any more
 
         t = time.perf_counter()
         raw_plans = encode_all(coder, data)
@@ -326,7 +344,9 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         plan_stats = PlanStandardizer.fit(raw_plans) if cfg.standardize_plans else PlanStandardizer.identity(cfg.plan_dim)
         plans = plan_stats(raw_plans)
         decode = subgoal_decode_errors(
-            coder, _to_torch(sample_plan_batch(data, clean_subgoals, norm, 4096, np.random.default_rng([s1, 3]))), s1
+            coder,
+            _to_torch(sample_plan_batch(data, clean_subgoals, norm, 4096, np.random.default_rng([s1, 3])), device),
+            s1,
         )
         diagnostics["plan"] = {"raw_z_std_mean": float(raw_plans.std(axis=0).mean()),
                                "raw_z_norm_mean": float(np.linalg.norm(raw_plans, axis=1).mean()),
@@ -342,13 +362,16 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
 
     t = time.perf_counter()
     torch.manual_seed(cfg.seed)
-    policy = build_policy(cfg, ds.obs_dim, ds.act_dim)
+    policy = build_policy(cfg, ds.obs_dim, ds.act_dim).to(device)
     opt = policy.configure_optimizers(cfg.weight_decay, cfg.lr)
     rng2 = np.random.default_rng([cfg.seed, 2])
+    policy_batches = DeviceBatches(data, device, plans=plans)
+    # torch.compile wraps the loss function, not the module, so checkpoints keep their plain key names
+    policy_loss = torch.compile(policy.loss) if cfg.compile else policy.loss
 
     def policy_step(rng: np.random.Generator) -> dict[str, torch.Tensor]:
-        b = _to_torch(sample_policy_batch(data, plans, cfg.batch_size, cfg.context_length, rng, cfg.plan_drop_prob))
-        loss = policy.loss(b["rtg"], b["states"], b.get("plans"), b["actions"], b["timesteps"], b["attention_mask"])
+        b = policy_batches.policy(cfg.batch_size, cfg.context_length, rng, cfg.plan_drop_prob)
+        loss = policy_loss(b["rtg"], b["states"], b.get("plans"), b["actions"], b["timesteps"], b["attention_mask"])
         return {"loss": loss}
 
     eval_hook = None
@@ -385,7 +408,7 @@ def _base_dataset_rtg(cfg: TrainConfig, ds: OfflineDataset) -> np.ndarray | None
 
 
 def relabel_rtg(cfg: TrainConfig, ds: OfflineDataset, data: PreparedData, run_dir: Path,
-                log: Logger) -> tuple[np.ndarray, dict[str, Any]]:
+                log: Logger, device: torch.device | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """RTG for plan search from the critic (or the uniform spread), plus how close it is to the truth."""
     from training.models.return_critic import (
         CriticConfig,
@@ -405,12 +428,12 @@ def relabel_rtg(cfg: TrainConfig, ds: OfflineDataset, data: PreparedData, run_di
                             batch_episodes=cfg.critic_batch_episodes, lr=cfg.critic_lr)
         path = run_dir / "critic.pt"
         if path.is_file():
-            model = ReturnDecompositionDT(ds.obs_dim, ds.act_dim, ccfg)
-            model.load_state_dict(torch.load(path, weights_only=False)["model"])
+            model = ReturnDecompositionDT(ds.obs_dim, ds.act_dim, ccfg).to(device or "cpu")
+            model.load_state_dict(torch.load(path, weights_only=False, map_location=device or "cpu")["model"])
             log.line(f"[critic] loaded {path}")
         else:
             model = train_critic(data.states, data.actions, starts, ends, returns, cfg.rtg_scale, ccfg, cfg.seed,
-                                 log=log.line, log_every=cfg.log_every)
+                                 log=log.line, log_every=cfg.log_every, device=device)
             tmp = path.with_name(path.name + ".partial")
             torch.save({"model": model.state_dict()}, tmp)
             tmp.replace(path)
@@ -429,8 +452,9 @@ def relabel_rtg(cfg: TrainConfig, ds: OfflineDataset, data: PreparedData, run_di
     return out, diag
 
 
-def load_run(run_dir: str | Path) -> RunArtifacts:
-    """Rebuild a finished run's models and normaliser from its directory (for eval and export)."""
+def load_run(run_dir: str | Path, device: torch.device | str = "cpu") -> RunArtifacts:
+    """Rebuild a finished run's models and normaliser from its directory (for eval and export), on
+    ``device`` (the CPU by default, whatever the run trained on)."""
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").is_file():
         raise RunNotFoundError(f"{run_dir} is not a trained run (no config.json); train one with "
@@ -443,8 +467,8 @@ def load_run(run_dir: str | Path) -> RunArtifacts:
     coder = None
     plan_stats = plans = None
     if cfg.method == "dtpro":
-        coder = build_plan_coder(cfg, ds.obs_dim)
-        coder.load_state_dict(torch.load(run_dir / "stage1.pt", weights_only=False)["model"])
+        coder = build_plan_coder(cfg, ds.obs_dim).to(device)
+        coder.load_state_dict(torch.load(run_dir / "stage1.pt", weights_only=False, map_location=device)["model"])
         coder.eval()
         stats_file = run_dir / "plan_stats.json"
         # Runs from before z standardization have no plan_stats.json: identity, as they were trained.
@@ -452,7 +476,7 @@ def load_run(run_dir: str | Path) -> RunArtifacts:
                       else PlanStandardizer.identity(cfg.plan_dim))
         if (run_dir / "plans.npy").is_file():
             plans = plan_stats(np.load(run_dir / "plans.npy"))
-    policy = build_policy(cfg, ds.obs_dim, ds.act_dim)
-    policy.load_state_dict(torch.load(run_dir / "stage2.pt", weights_only=False)["model"])
+    policy = build_policy(cfg, ds.obs_dim, ds.act_dim).to(device)
+    policy.load_state_dict(torch.load(run_dir / "stage2.pt", weights_only=False, map_location=device)["model"])
     policy.eval()
     return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, plan_stats, plans)

@@ -355,7 +355,7 @@ def subgoal_decode_errors(coder: PlanCoder, batch: dict[str, torch.Tensor], seed
     """
     coder.eval()
     z = coder.encoder(batch["states_norm"], batch["rtg_scaled"])
-    perm = torch.randperm(z.shape[0], generator=torch.Generator().manual_seed(seed))
+    perm = torch.randperm(z.shape[0], generator=torch.Generator().manual_seed(seed)).to(z.device)
     truth, rtg = batch["subgoal_states_norm"], batch["subgoal_rtg_scaled"]
     out: dict[str, list[float]] = {}
     for name, zz in (("real", z), ("shuffled", z[perm])):

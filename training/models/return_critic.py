@@ -104,21 +104,24 @@ class _EpisodeTiles:
 
 def _episode_sums(shares: torch.Tensor, mask: torch.Tensor, owner: torch.Tensor, n_eps: int) -> torch.Tensor:
     per_window = (shares * mask).sum(dim=1)
-    return torch.zeros(n_eps, dtype=per_window.dtype).index_add_(0, owner, per_window)
+    return torch.zeros(n_eps, dtype=per_window.dtype, device=per_window.device).index_add_(0, owner, per_window)
 
 
 def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, ends: np.ndarray,
                  returns: np.ndarray, rtg_scale: float, cfg: CriticConfig, seed: int,
-                 log=print, log_every: int = 200) -> ReturnDecompositionDT:
-    """Fit the critic on normalised ``states``, ``actions`` and the episodes' ``returns`` (reward units)."""
+                 log=print, log_every: int = 200, device: torch.device | None = None) -> ReturnDecompositionDT:
+    """Fit the critic on normalised ``states``, ``actions`` and the episodes' ``returns`` (reward units).
+
+    On ``device`` (default CPU); bf16 autocast as always (the critic is trained in bf16 on every device)."""
+    device = device or torch.device("cpu")
     torch.manual_seed(seed)
     rng = np.random.default_rng([seed, 3])
-    model = ReturnDecompositionDT(states.shape[1], actions.shape[1], cfg)
+    model = ReturnDecompositionDT(states.shape[1], actions.shape[1], cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     tiles = _EpisodeTiles(states.astype(np.float32), actions.astype(np.float32), starts, ends,
                           cfg.context_length, cfg.max_timestep)
-    g = torch.from_numpy((returns / rtg_scale).astype(np.float32))
-    lengths = torch.from_numpy((ends - starts).astype(np.float32))
+    g = torch.from_numpy((returns / rtg_scale).astype(np.float32)).to(device)
+    lengths = torch.from_numpy((ends - starts).astype(np.float32)).to(device)
     n_eps = len(starts)
     t0 = time.perf_counter()
     model.train()
@@ -126,11 +129,11 @@ def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, en
         for grp in opt.param_groups:  # linear warm-up over the first 10%
             grp["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.steps // 10))
         eps = rng.integers(0, n_eps, size=min(cfg.batch_episodes, n_eps))
-        s, a, ts, m, owner = tiles.batch(eps)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        s, a, ts, m, owner = (x.to(device) for x in tiles.batch(eps))
+        with torch.autocast(device.type, dtype=torch.bfloat16):
             shares = model(s, a, ts)
         sums = _episode_sums(shares.float(), m.float(), owner, len(eps))
-        e = torch.from_numpy(eps)
+        e = torch.from_numpy(eps).to(device)
         loss = ((sums - g[e]) ** 2 / lengths[e]).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -154,8 +157,9 @@ def predict_rtg(model: ReturnDecompositionDT, states: np.ndarray, actions: np.nd
     out = np.empty(states.shape[0], dtype=np.float64)
     for c in range(0, len(starts), chunk_episodes):
         eps = np.arange(c, min(c + chunk_episodes, len(starts)))
-        s, a, ts, m, owner = tiles.batch(eps)
-        shares = (model(s, a, ts) * m).numpy().astype(np.float64) * rtg_scale
+        dev = next(model.parameters()).device
+        s, a, ts, m, owner = (x.to(dev) for x in tiles.batch(eps))
+        shares = (model(s, a, ts) * m).cpu().numpy().astype(np.float64) * rtg_scale
         w0 = 0
         for i in eps.tolist():
             nw = len(tiles.rows[i])
