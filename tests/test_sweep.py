@@ -195,3 +195,13 @@ def test_an_install_without_ray_says_which_extra_to_install(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 2, out.stderr
     assert "needs Ray" in out.stderr and ".[sweep]" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_trials_run_block_by_block_and_seed_by_seed():
+    """An interrupted study has each cell of a block at about the same number of seeds."""
+    from training.sweep import load_study, plan_trials
+
+    path = Path(__file__).resolve().parent.parent / "studies" / "budget_medium.yaml"
+    trials = plan_trials(load_study(path), path)
+    order = [(t.run_dir.count("embed_dim"), t.seed, t.method) for t in trials]
+    assert order == [(block, s, m) for block in (0, 1) for s in (0, 1, 2) for m in ("dtpro", "dt")]

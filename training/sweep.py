@@ -174,7 +174,8 @@ def plan_trials(
     only: list[str] | None = None,
     seeds: list[int] | None = None,
 ) -> list[Trial]:
-    """Every trial of the grid, in file order, each with its resolved config's hash.
+    """Every trial of the grid, block by block and seed by seed within a block, each with its resolved
+    config's hash.
 
     ``only``: keep the trials whose dataset (and/or method) is one of these; ``seeds`` replaces every
     block's seeds. A config ``dtpro train`` would refuse is refused here, before anything runs.
@@ -193,6 +194,7 @@ def plan_trials(
     by_dir: dict[str, Trial] = {}
     by_hash: dict[str, Trial] = {}
     for block in study.grid:
+        first = len(trials)
         for ds in block.datasets:
             if keep_ds and ds not in keep_ds:
                 continue
@@ -214,9 +216,10 @@ def plan_trials(
                             if t.config_hash:
                                 by_hash[t.config_hash] = t
                         trials.append(t)
-    # Seed by seed (stable within a seed): a study stopped half-way has every (dataset, method, variant)
-    # at about the same number of seeds, so its partial results already compare like with like.
-    trials.sort(key=lambda t: t.seed)
+        # Block by block, and seed by seed within a block (stable within a seed): a study stopped
+        # half-way has each of the block's (dataset, method, variant) at about the same number of
+        # seeds, so its partial results already compare like with like.
+        trials[first:] = sorted(trials[first:], key=lambda t: t.seed)
     return trials
 
 

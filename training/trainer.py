@@ -112,7 +112,8 @@ def _optimize(
     base_lrs = [g["lr"] for g in optimizer.param_groups]
     start = 0
     if ckpt_path.is_file():
-        ck = torch.load(ckpt_path, weights_only=False, map_location=device)
+        # on the CPU: the RNG states must be CPU tensors; load_state_dict moves weights and moments to the device
+        ck = torch.load(ckpt_path, weights_only=False, map_location="cpu")
         model.load_state_dict(ck["model"])
         optimizer.load_state_dict(ck["optimizer"])
         rng.bit_generator.state = ck["rng_numpy"]
