@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -205,3 +206,19 @@ def test_trials_run_block_by_block_and_seed_by_seed():
     trials = plan_trials(load_study(path), path)
     order = [(t.run_dir.count("embed_dim"), t.seed, t.method) for t in trials]
     assert order == [(block, s, m) for block in (0, 1) for s in (0, 1, 2) for m in ("dtpro", "dt")]
+
+
+def test_a_trial_trains_at_the_sweeps_priority_not_at_ray_workers_nice_15():
+    from training.sweep import _driver_priority
+
+    code = "import os, subprocess, sys; os.nice(15); print(subprocess.run([sys.executable, '-c', " \
+           "'import os; print(os.nice(0))'], preexec_fn=PRE, capture_output=True, text=True).stdout.strip())"
+    script = ("from training.sweep import _driver_priority\nPRE = _driver_priority(0)\n" + code)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                         cwd=Path(__file__).resolve().parent.parent)
+    assert out.returncode == 0, out.stderr
+    # as root (this project's machines and CI) the run gets the driver's nice 0 back; without the
+    # privilege it keeps the worker's 15, as documented
+    expected = "0" if os.geteuid() == 0 else "15"
+    assert out.stdout.strip() == expected
+    assert _driver_priority(None)() is None  # no priority known: leaves it as it is

@@ -15,6 +15,7 @@ all recorded starts nothing, not even Ray. Ray is imported only in :func:`run_sw
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import logging
@@ -301,6 +302,21 @@ def _die_with_parent() -> Callable[[], None] | None:
     return lambda: prctl(1, sig)  # 1 = PR_SET_PDEATHSIG
 
 
+def _driver_priority(nice: int | None) -> Callable[[], None]:
+    """A ``preexec_fn`` part: give the training run the sweep driver's CPU priority. Ray starts its
+    workers at nice 15 (so that its own daemons stay responsive), and a child inherits that: a trial
+    would then lose every core to any other process on the machine, which ``dtpro train`` itself does
+    not. Lowering nice needs the privilege to; without it the run keeps the worker's."""
+
+    def reset() -> None:
+        if nice is None:
+            return
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+
+    return reset
+
+
 def run_trial(config: dict[str, Any]) -> None:
     """Tune's function trainable: run one ``dtpro train`` subprocess to the end and report its scores.
 
@@ -315,12 +331,19 @@ def run_trial(config: dict[str, Any]) -> None:
     env = {**os.environ, **spec["env"]}
     # this worker's interpreter: on a cluster node, the venv at the repository's path there
     argv = [sys.executable, "-m", "dtpro_cli", *spec["argv"]]
+    die, priority = _die_with_parent(), _driver_priority(spec.get("nice"))
+
+    def preexec() -> None:
+        priority()
+        if die is not None:
+            die()
+
     start = time.time()
     with log.open("ab") as f:  # appended: a resumed run's log keeps the attempt before it
         f.write(f"=== {_now()} dtpro sweep, cwd {spec['cwd']}: {' '.join(argv)}\n".encode())
         f.flush()
         rc = subprocess.run(argv, cwd=spec["cwd"], env=env, stdout=f, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent()).returncode
+                            stdin=subprocess.DEVNULL, preexec_fn=preexec).returncode
     if rc != 0:
         raise RuntimeError(f"dtpro train exited {rc}: {_last_lines(log)}")
     result_file = Path(spec["cwd"]) / spec["run_dir"] / "result.json"
@@ -485,7 +508,9 @@ def _tune(study: Study, todo: list[Trial], outcome: SweepOutcome, *, ledger_path
     cwd = os.getcwd()
     env = {"DTPRO_DATA_DIR": data_dir, "PYTHONUNBUFFERED": "1"}
     specs = {t.name: {"name": t.name, "argv": t.argv(study.preset, ledger_path, data_dir, allow_dirty),
-                      "cwd": cwd, "run_dir": t.run_dir, "log": str(Path(cwd) / t.log), "env": env} for t in todo}
+                      "cwd": cwd, "run_dir": t.run_dir, "log": str(Path(cwd) / t.log), "env": env,
+                      "nice": os.getpriority(os.PRIO_PROCESS, 0) if hasattr(os, "getpriority") else None}
+             for t in todo}
     resources = {"cpu": cpus_per_trial, **({"gpu": gpus_per_trial} if gpus_per_trial else {})}
 
     class Progress(tune.Callback):
