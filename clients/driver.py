@@ -5,17 +5,31 @@ The env is the model's evaluation env (``env_id`` from GET /v1/models, built by
 :func:`dtpro_core.rollout.run_episodes` does, and each step sends the observation with the reward of the
 previous action. Returns and, when the model's bundle records reference scores, normalized scores.
 Torch-free (a client of the server: it uses serving.client and dtpro_core, never training).
+
+``protocol="v2"`` drives each episode as a Triton sequence through a stock
+``tritonclient.http.InferenceServerClient`` (the ``v2client`` extra) over the Open Inference
+Protocol: step 0 with ``sequence_start``, every step with its index (so a resend is safe), and a
+closing request with ``sequence_end`` that carries the final observation and the last reward (an
+env tells that its episode is over only after the last action; the closing answer's action is not
+used). The model's env and reference scores still come from ``GET /v1/models``.
 """
 
 from __future__ import annotations
 
+import secrets
 from dataclasses import asdict, dataclass, field
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 
+from dtpro_core.errors import UserError
 from serving.client import DTProClient, DTProError
 from serving.schemas import ModelInfo
+
+
+class MissingV2Client(UserError, ImportError):
+    """``--protocol v2`` without tritonclient installed."""
 
 
 @dataclass
@@ -35,7 +49,7 @@ class DriveReport:
     env_id: str
     target_return: float
     episodes: list[EpisodeReport]
-    transport: str = "http"  # "http" (one POST per step) or "stream" (one WebSocket per episode)
+    transport: str = "http"  # "http" (one POST per step), "stream" (one WebSocket per episode) or "v2" (tritonclient, /v2 infer)
 
     def summary(self) -> dict[str, Any]:
         rets = np.array([e.return_ for e in self.episodes], np.float64)
@@ -93,12 +107,77 @@ def run_episode(client: DTProClient, env: Any, info: ModelInfo, seed: int, targe
             length += 1
             if terminated or truncated:
                 break
-    score = None
+    return EpisodeReport(seed, ep.id, total, length, _score(info, total), actions)
+
+
+def _score(info: ModelInfo, total: float) -> float | None:
     if info.ref_min_score is not None and info.ref_max_score is not None and info.ref_max_score > info.ref_min_score:
         from dtpro_core.scoring import normalized_score
 
-        score = float(normalized_score(total, info.ref_min_score, info.ref_max_score))
-    return EpisodeReport(seed, ep.id, total, length, score, actions)
+        return float(normalized_score(total, info.ref_min_score, info.ref_max_score))
+    return None
+
+
+def triton_client(url: str, timeout: float = 10.0) -> Any:
+    """A stock ``tritonclient.http.InferenceServerClient`` for a server URL (``http[s]://host:port``)."""
+    try:
+        import tritonclient.http as triton_http
+    except ImportError as exc:
+        raise MissingV2Client(f"--protocol v2 needs tritonclient ({exc}); install it with: pip install -c constraints.txt '.[v2client]'") from None
+    u = urlsplit(url if "://" in url else f"http://{url}")
+    return triton_http.InferenceServerClient(u.netloc + u.path.rstrip("/"), ssl=u.scheme == "https", connection_timeout=timeout,
+                                             network_timeout=timeout)
+
+
+def _v2_error(exc: Any) -> DTProError:
+    """tritonclient's InferenceServerException as the DTProError the CLI reports: the v2 error is "<code>: <message>"."""
+    msg = str(exc.message() if hasattr(exc, "message") else exc)
+    code, sep, rest = msg.partition(": ")
+    status = exc.status() if hasattr(exc, "status") else None
+    return DTProError(int(status) if status and str(status).isdigit() else 0, code if sep else "v2_error", rest if sep else msg)
+
+
+def run_episode_v2(triton: Any, env: Any, info: ModelInfo, seed: int, target_return: float | None, record_actions: bool = False,
+                   api_key: str | None = None) -> EpisodeReport:
+    """One full episode as a Triton sequence over /v2 (see the module's docstring); the same steps as :func:`run_episode`."""
+    import tritonclient.http as triton_http
+    from tritonclient.utils import InferenceServerException
+
+    headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
+    sequence_id = secrets.randbits(63) + 1  # Triton's ids are uint64; a random one cannot meet another driver's
+    episode_id = ""
+
+    def infer(obs: Any, reward: float, t: int, start: bool = False, end: bool = False) -> np.ndarray:
+        nonlocal episode_id
+        inputs = []
+        for name, dtype, value in (("observation", "FP64", np.asarray(obs, np.float64).ravel()),
+                                   ("reward", "FP64", np.asarray([reward], np.float64)), ("step", "INT64", np.asarray([t], np.int64))):
+            tensor = triton_http.InferInput(name, list(value.shape), dtype)
+            tensor.set_data_from_numpy(value)  # binary, tritonclient's default
+            inputs.append(tensor)
+        params = {"target_return": float(target_return)} if start and target_return is not None else None
+        try:
+            # a fresh dict: infer() writes Inference-Header-Content-Length into the one it is given
+            res = triton.infer(info.name, inputs, sequence_id=sequence_id, sequence_start=start, sequence_end=end,
+                               headers=dict(headers) if headers else None, parameters=params)
+        except InferenceServerException as exc:
+            raise _v2_error(exc) from None
+        episode_id = res.get_response().get("parameters", {}).get("episode_id", episode_id)
+        return res.as_numpy("action")
+
+    obs, _ = env.reset(seed=seed)
+    total, length, reward, actions = 0.0, 0, 0.0, []
+    while True:
+        action = infer(obs, reward, length, start=length == 0)
+        if record_actions:
+            actions.append(action.tolist())
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total += float(reward)
+        length += 1
+        if terminated or truncated:
+            break
+    infer(obs, float(reward), length, end=True)  # closes the sequence (and reports the last reward)
+    return EpisodeReport(seed, episode_id, total, length, _score(info, total), actions)
 
 
 def drive(
@@ -111,13 +190,26 @@ def drive(
     record_actions: bool = False,
     timeout: float = 10.0,
     stream: bool = False,
+    protocol: str = "v1",
 ) -> DriveReport:
+    if protocol not in ("v1", "v2"):
+        raise ValueError(f"protocol is v1 or v2, not {protocol!r}")
+    if protocol == "v2" and stream:
+        raise ValueError("the step stream is a /v1 transport; --protocol v2 steps over /v2 infer requests")
     with DTProClient(url, api_key=api_key, timeout=timeout) as client:
         info = _pick_model(client, model)
         env = make_env(info.env_id)
         try:
-            reports = [run_episode(client, env, info, seed + i, target_return, record_actions, stream) for i in range(episodes)]
+            if protocol == "v2":
+                triton = triton_client(url, timeout)
+                try:
+                    reports = [run_episode_v2(triton, env, info, seed + i, target_return, record_actions, api_key) for i in range(episodes)]
+                finally:
+                    triton.close()
+            else:
+                reports = [run_episode(client, env, info, seed + i, target_return, record_actions, stream) for i in range(episodes)]
         finally:
             env.close()
     target = info.default_target_return if target_return is None else target_return
-    return DriveReport(url, info.name, info.env_id, float(target), reports, "stream" if stream else "http")
+    transport = "v2" if protocol == "v2" else "stream" if stream else "http"
+    return DriveReport(url, info.name, info.env_id, float(target), reports, transport)

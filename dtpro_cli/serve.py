@@ -47,7 +47,7 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     try:
         report = drive(args.url, args.episodes, args.seed, args.model, args.target_return,
                        api_key=args.api_key or os.environ.get("DTPRO_API_KEY") or None, timeout=args.timeout,
-                       stream=args.stream)
+                       stream=args.stream, protocol=args.protocol)
     except (DTProError, httpx.TransportError, OSError) as exc:
         print(f"error: {args.url}: {exc}", file=sys.stderr)
         return 2
@@ -88,10 +88,20 @@ def _add_serving(sub: argparse._SubParsersAction) -> None:
     dr.add_argument("--api-key", default=None, help="API key (default: env DTPRO_API_KEY)")
     dr.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in seconds")
     dr.add_argument("--stream", action="store_true", help="step each episode over one WebSocket (/v1/episodes/{id}/stream)")
+    dr.add_argument("--protocol", choices=("v1", "v2"), default="v1",
+                    help="v2: step each episode as a Triton sequence through tritonclient.http over the Open Inference "
+                         "Protocol (/v2/models/{name}/infer; needs the v2client extra)")
     dr.add_argument("--json-out", default=None, help="also write the full report (every episode) to this JSON file")
 
 
 # ------------------------------------------------------------------------------------- loadtest
+def _protocols(text: str) -> list[str]:
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    if not names or any(n not in ("v1", "v2") for n in names):
+        raise argparse.ArgumentTypeError(f"expected v1, v2 or v1,v2, got {text!r}")
+    return names
+
+
 def _add_loadtest(sub: argparse._SubParsersAction) -> None:
     def numbers(kind: type) -> object:
         def parse(text: str) -> list:
@@ -130,6 +140,9 @@ def _add_loadtest(sub: argparse._SubParsersAction) -> None:
     lt.add_argument("--warmup", type=float, default=2.0, help="seconds excluded before each measurement")
     lt.add_argument("--client", choices=("lean", "httpx", "ws"), default="lean",
                     help="client of the generator: lean HTTP/1.1, httpx (serving.client), or ws (steps over each episode's WebSocket stream)")
+    lt.add_argument("--protocol", type=_protocols, default=["v1"], metavar="v1|v2|v1,v2",
+                    help="the API the steps go over: /v1, the Open Inference Protocol /v2 (binary tensors, as tritonclient "
+                         "sends them; lean client only), or both, each load point run once per protocol, back to back")
     lt.add_argument("--timeout", type=float, default=10.0, help="per-request timeout in seconds")
     lt.add_argument("--seed", type=int, default=0, help="env reset seeds start here")
     lt.add_argument("--api-key", default=None, help="API key (default: env DTPRO_API_KEY)")

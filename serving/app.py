@@ -33,6 +33,7 @@ from serving.model_registry import ModelRegistry
 from serving.routes import api, probes
 from serving.settings import ServerSettings
 from serving.step_stream import step_stream
+from serving.v2_protocol import infer_routes, models_v2, probes_v2
 
 log = logging.getLogger("dtpro.serving")
 
@@ -53,6 +54,13 @@ Fast clients can stream an episode's steps over one WebSocket, `/v1/episodes/{ep
 (not listed below: OpenAPI has no WebSockets): send each StepRequest as a text frame, get each
 StepResponse back in order, or an error frame `{"status": int, "error": {...}}` that keeps the
 stream open. Same keys, same semantics as the step route.
+
+KServe/Triton clients use the Open Inference Protocol under `/v2` (not listed below: it has its own
+specification): `GET /v2`, `/v2/health/live|ready`, `/v2/models/{name}[/ready]` and
+`POST /v2/models/{name}/infer`, one step per request, the episode named by Triton's `sequence_id`
+(`sequence_start` creates it, `sequence_end` ends it). Errors there are `{"error": "<code>: <message>"}`
+with the same statuses. An episode belongs to the API key that created it: another key gets the
+404 of an unknown id, on every route.
 """
 
 
@@ -153,6 +161,11 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, on_reject=metrics.count_error)
     app.include_router(api)
     app.include_router(probes)
+    app.include_router(probes_v2)
+    app.include_router(models_v2)
+    # the v2 hot path: Starlette routes with a hand-written handler, first in the table (a request is matched
+    # against the routes in order, and every route before the one that matches costs a regex per request)
+    app.router.routes[0:0] = infer_routes
     # a Starlette route, not in OpenAPI (which has no WebSockets); described in DESCRIPTION, README and docs/decisions.md
     app.router.routes.append(WebSocketRoute("/v1/episodes/{episode_id}/stream", step_stream))
     return app

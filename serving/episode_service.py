@@ -12,6 +12,11 @@ A step, under the episode's lock:
 5. commit: the ring, the RTG, the counters and the idempotency record change only now, after the
    model answered, so a failed or cancelled step leaves the episode as it was (and a retry recomputes
    the very same action: inference is deterministic).
+
+One service under every protocol: the /v1 routes, the step stream and the Open Inference Protocol
+(/v2, serving/v2_protocol.py) all call these methods, so an episode is the same thing whichever way
+it is stepped. Every call takes the caller's ``owner`` (its API key's id): another key's episode is
+the same 404 as an unknown id (the stores check it, serving/episode_store.py).
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ import numpy as np
 
 from serving.batching import BatcherOverloaded, MicroBatcher
 from serving.bounds import RTG_SCALED_MAX
-from serving.episode_store import Clock, EpisodeNotFound, EpisodeState, EpisodeStore, StoreFull
+from serving.episode_store import Clock, EpisodeExists, EpisodeNotFound, EpisodeState, EpisodeStore, StoreFull
 from serving.errors import ApiError, ErrorCode
 from serving.metrics import Metrics
 from serving.model_registry import LoadedModel, ModelRegistry
@@ -75,6 +80,18 @@ def check_observation(model: LoadedModel, values: list[float]) -> np.ndarray:
     return state
 
 
+def check_step_input(model: LoadedModel, req: StepRequest) -> np.ndarray:
+    """What a step's values must be whatever the episode: the observation (:func:`check_observation`) and a
+    finite reward within the model's per-step bound; the normalized state, or a 422."""
+    state_norm = check_observation(model, req.observation)
+    if not math.isfinite(req.reward):
+        raise ApiError(ErrorCode.invalid_reward, f"reward is {req.reward!r}; it must be finite")
+    if abs(req.reward) > model.bounds.max_abs_reward:  # at every step (step 0's reward is ignored, not unchecked)
+        raise ApiError(ErrorCode.invalid_reward, f"reward {req.reward!r} is outside ±{model.bounds.max_abs_reward:g}, the range "
+                       f"model {model.name!r} accepts per step (GET /v1/models, serving/bounds.py); nothing was changed")
+    return state_norm
+
+
 class EpisodeService:
     def __init__(
         self,
@@ -92,7 +109,27 @@ class EpisodeService:
 
     # ------------------------------------------------------------------------------- lifecycle
     async def create(self, req: CreateEpisodeRequest, owner: str | None = None) -> EpisodeCreated:
-        """A new episode; ``owner`` (an API key's id) is counted against the per-key cap of the store."""
+        """A new episode; ``owner`` (an API key's id) owns it and is counted against the per-key cap of the store."""
+        return await self._insert(self._new_state(req, owner, secrets.token_urlsafe(16)), derived=False)
+
+    async def restart(self, episode_id: str, req: CreateEpisodeRequest, owner: str | None = None) -> EpisodeCreated:
+        """Create episode ``episode_id`` (a v2 sequence's derived id), ending a live one of that id first.
+
+        What a v2 ``sequence_start`` does: Triton's sequence batcher, given a START for a sequence
+        that is still in progress, terminates the old one early and starts the new one. The request
+        is checked first, so a refused start leaves the old episode as it was; the old one is ended
+        after any step in flight on it.
+        """
+        state = self._new_state(req, owner, episode_id)
+        try:
+            old = await self.store.delete(episode_id, owner)
+        except EpisodeNotFound:
+            pass
+        else:
+            self.metrics.episodes_ended.labels(model=old.model).inc()
+        return await self._insert(state, derived=True)
+
+    def _new_state(self, req: CreateEpisodeRequest, owner: str | None, episode_id: str) -> EpisodeState:
         model = self.registry.get(req.model)
         m = model.manifest
         target = float(m.default_target_return if req.target_return is None else req.target_return)
@@ -101,12 +138,21 @@ class EpisodeService:
                            f"model {model.name!r} accepts (half of {RTG_SCALED_MAX:g} × its rtg_scale {m.rtg_scale:g}; "
                            "GET /v1/models, serving/bounds.py)")
         now = self.clock()
-        state = EpisodeState(
-            episode_id=secrets.token_urlsafe(16), model=model.name, target_return=target, rtg=target,
+        return EpisodeState(
+            episode_id=episode_id, model=model.name, target_return=target, rtg=target,
             ring=model.new_ring(), created_at=now, last_seen=now, extra={"owner": owner} if owner is not None else {},
         )
+
+    async def _insert(self, state: EpisodeState, derived: bool) -> EpisodeCreated:
+        created = True
         try:
             await self.store.create(state)
+        except EpisodeExists:
+            if not derived:  # 128 random bits: a bug, not a client's doing
+                raise
+            # the same sequence started twice at once and the other start got there first; the Redis
+            # store says nothing then (it cannot tell it from its own retried create): both go on alike
+            created = False
         except StoreFull as exc:
             if exc.per_owner:
                 raise ApiError(
@@ -119,15 +165,17 @@ class EpisodeService:
                 f"the server holds its maximum of {exc.limit} live episodes; end finished episodes with DELETE, or retry later",
                 headers={"Retry-After": str(exc.retry_after_s)},
             ) from exc
-        self.metrics.episodes_started.labels(model=model.name).inc()
+        if created:
+            self.metrics.episodes_started.labels(model=state.model).inc()
+        m = self.registry.get(state.model).manifest
         return EpisodeCreated(
-            episode_id=state.episode_id, model=model.name, model_version=m.version, obs_dim=m.obs_dim, act_dim=m.act_dim,
-            context_length=m.context_length, target_return=target, max_episode_steps=m.max_episode_steps, ttl_s=self.ttl_s,
+            episode_id=state.episode_id, model=state.model, model_version=m.version, obs_dim=m.obs_dim, act_dim=m.act_dim,
+            context_length=m.context_length, target_return=state.target_return, max_episode_steps=m.max_episode_steps, ttl_s=self.ttl_s,
         )
 
-    async def status(self, episode_id: str) -> EpisodeStatus:
+    async def status(self, episode_id: str, owner: str | None = None) -> EpisodeStatus:
         try:
-            st = await self.store.peek(episode_id)
+            st = await self.store.peek(episode_id, owner)
         except EpisodeNotFound:
             raise _not_found(episode_id) from None
         now = self.clock()
@@ -138,9 +186,9 @@ class EpisodeService:
             idle_s=idle, expires_in_s=max(0.0, self.ttl_s - idle),
         )
 
-    async def end(self, episode_id: str) -> EpisodeSummary:
+    async def end(self, episode_id: str, owner: str | None = None) -> EpisodeSummary:
         try:
-            st = await self.store.delete(episode_id)
+            st = await self.store.delete(episode_id, owner)
         except EpisodeNotFound:
             raise _not_found(episode_id) from None
         self.metrics.episodes_ended.labels(model=st.model).inc()
@@ -162,12 +210,23 @@ class EpisodeService:
             raise ApiError(ErrorCode.capacity_exhausted, "the server is at capacity (every model has its maximum of steps waiting); "
                            "retry the same step later", headers={"Retry-After": "1"})
 
-    async def step(self, episode_id: str, req: StepRequest) -> StepResponse:
+    async def step(self, episode_id: str, req: StepRequest, owner: str | None = None, *, model: str | None = None,
+                   next_index: bool = False) -> StepResponse:
+        """Step ``episode_id`` (of ``owner``'s) with ``req``.
+
+        ``model``: the episode must run this model, else it is not found (a v2 sequence is addressed
+        through its model's URL). ``next_index``: ``req.step`` is ignored and the episode's next
+        index taken, under the lock (a v2 request without a step index): such a step is always new,
+        so a resend after a lost answer is applied again.
+        """
         t0 = time.perf_counter()
-        digest = request_hash(req)
         try:
-            async with self.store.acquire(episode_id) as st:
-                resp = await self._step_locked(st, req, digest)
+            async with self.store.acquire(episode_id, owner) as st:
+                if model is not None and st.model != model:
+                    raise EpisodeNotFound(episode_id)
+                if next_index:
+                    req = req.model_copy(update={"step": st.next_step})
+                resp = await self._step_locked(st, req, request_hash(req))
         except EpisodeNotFound:
             raise _not_found(episode_id) from None
         self.metrics.step_latency.labels(model=st.model).observe(time.perf_counter() - t0)
@@ -183,12 +242,7 @@ class EpisodeService:
             raise ApiError(ErrorCode.step_out_of_order, f"expected step {st.next_step}, got {req.step}")
 
         model = self.registry.get(st.model)
-        state_norm = check_observation(model, req.observation)
-        if not math.isfinite(req.reward):
-            raise ApiError(ErrorCode.invalid_reward, f"reward is {req.reward!r}; it must be finite")
-        if abs(req.reward) > model.bounds.max_abs_reward:  # at every step (step 0's reward is ignored, not unchecked)
-            raise ApiError(ErrorCode.invalid_reward, f"reward {req.reward!r} is outside ±{model.bounds.max_abs_reward:g}, the range "
-                           f"model {model.name!r} accepts per step (GET /v1/models, serving/bounds.py); nothing was changed")
+        state_norm = check_step_input(model, req)
         # step 0 carries no reward (nothing has been done yet); later ones the previous action's
         reward = float(req.reward) if req.step > 0 else 0.0
         rtg = st.rtg - reward * model.manifest.reward_scale if req.step > 0 else st.rtg

@@ -10,6 +10,12 @@ The store interface (:class:`EpisodeStore`) is deliberately small: create, ``acq
 episode's lock and get its state), ``save``, ``peek``, ``delete``, ``sweep``, ``count``. The lock is
 per episode, so two requests for one episode never interleave while different episodes proceed
 concurrently.
+
+Tenancy (issue 25): an episode belongs to the API key that created it (``extra["owner"]``, the key's
+id). ``acquire``, ``peek`` and ``delete`` take the caller's ``owner``; for an episode of another
+owner they raise :class:`EpisodeNotFound`, exactly as for an unknown id, before touching anything
+(no lock taken, no idle timer refreshed), so a key cannot even learn that another key's id exists.
+``owner=None`` (no API keys configured) checks nothing, as before.
 """
 
 from __future__ import annotations
@@ -34,6 +40,10 @@ class EpisodeNotFound(KeyError):
     """No live episode with this id (never created, ended, or expired)."""
 
 
+class EpisodeExists(ValueError):
+    """``create`` of an id that is live: only a v2 sequence's derived id can meet one (two starts at once)."""
+
+
 class StoreFull(RuntimeError):
     """The cap on live episodes is reached; ``retry_after_s`` is when a slot may free up.
 
@@ -49,6 +59,15 @@ def owner_of(state: EpisodeState) -> str | None:
     """Who created the episode (an API key's id, never the key), kept in ``extra``: no format change."""
     owner = state.extra.get("owner")
     return owner if isinstance(owner, str) else None
+
+
+def visible_to(state: EpisodeState, owner: str | None) -> bool:
+    """Whether a caller with key id ``owner`` may see the episode: its creator, or anyone when keys are off (None).
+
+    An episode created without a key (an open server, later restarted with keys on the same Redis)
+    belongs to nobody, so no key sees it.
+    """
+    return owner is None or owner_of(state) == owner
 
 
 # ------------------------------------------------------------------------------ the context window
@@ -184,11 +203,11 @@ class EpisodeStore(ABC):
         (``max_per_owner`` > 0) for the owner in ``state.extra["owner"]`` (:func:`owner_of`)."""
 
     @abstractmethod
-    def acquire(self, episode_id: str) -> AbstractAsyncContextManager[EpisodeState]:
+    def acquire(self, episode_id: str, owner: str | None = None) -> AbstractAsyncContextManager[EpisodeState]:
         """Hold the episode's lock for the ``async with`` block and yield its state (marked seen).
 
-        :class:`EpisodeNotFound` if it does not exist or has expired. Changes persist only through
-        :meth:`save`, called inside the block.
+        :class:`EpisodeNotFound` if it does not exist, has expired, or is not :func:`visible_to`
+        ``owner``. Changes persist only through :meth:`save`, called inside the block.
         """
 
     @abstractmethod
@@ -196,12 +215,12 @@ class EpisodeStore(ABC):
         """Persist a state changed under :meth:`acquire`."""
 
     @abstractmethod
-    async def peek(self, episode_id: str) -> EpisodeState:
-        """A read-only snapshot without taking the lock or refreshing the idle timer."""
+    async def peek(self, episode_id: str, owner: str | None = None) -> EpisodeState:
+        """A read-only snapshot without taking the lock or refreshing the idle timer (ownership as :meth:`acquire`)."""
 
     @abstractmethod
-    async def delete(self, episode_id: str) -> EpisodeState:
-        """Remove an episode (after any in-flight step on it) and return its final state."""
+    async def delete(self, episode_id: str, owner: str | None = None) -> EpisodeState:
+        """Remove an episode (after any in-flight step on it) and return its final state (ownership as :meth:`acquire`)."""
 
     @abstractmethod
     async def sweep(self) -> int:
@@ -250,12 +269,14 @@ class InProcessEpisodeStore(EpisodeStore):
         if entry is not None and self.on_evict is not None:
             self.on_evict(entry.state, reason)
 
-    def _live_entry(self, episode_id: str) -> _Entry:
+    def _live_entry(self, episode_id: str, owner: str | None = None) -> _Entry:
         entry = self._entries.get(episode_id)
         if entry is None:
             raise EpisodeNotFound(episode_id)
         if self._expired(entry.state, self.clock()) and not entry.lock.locked():
             self._evict(episode_id, "expired")
+            raise EpisodeNotFound(episode_id)
+        if not visible_to(entry.state, owner):  # another key's: the same answer as an unknown id
             raise EpisodeNotFound(episode_id)
         return entry
 
@@ -275,13 +296,13 @@ class InProcessEpisodeStore(EpisodeStore):
                 now = self.clock()
                 soonest = min(e.state.last_seen + self.ttl_s - now for e in mine)
                 raise StoreFull(self.max_per_owner, max(1, math.ceil(soonest)), per_owner=True)
-        if state.episode_id in self._entries:  # 128 random bits: only a caller bug gets here
-            raise ValueError(f"episode {state.episode_id} exists")
+        if state.episode_id in self._entries:  # 128 random bits, or one v2 sequence started twice at once
+            raise EpisodeExists(f"episode {state.episode_id} exists")
         self._entries[state.episode_id] = _Entry(state)
 
     @asynccontextmanager
-    async def _acquire(self, episode_id: str) -> AsyncIterator[EpisodeState]:
-        entry = self._live_entry(episode_id)
+    async def _acquire(self, episode_id: str, owner: str | None) -> AsyncIterator[EpisodeState]:
+        entry = self._live_entry(episode_id, owner)
         async with entry.lock:
             # while we waited, the episode may have been deleted or evicted (and its id reused never)
             if self._entries.get(episode_id) is not entry:
@@ -289,8 +310,8 @@ class InProcessEpisodeStore(EpisodeStore):
             entry.state.last_seen = self.clock()
             yield entry.state
 
-    def acquire(self, episode_id: str) -> AbstractAsyncContextManager[EpisodeState]:
-        return self._acquire(episode_id)
+    def acquire(self, episode_id: str, owner: str | None = None) -> AbstractAsyncContextManager[EpisodeState]:
+        return self._acquire(episode_id, owner)
 
     async def save(self, state: EpisodeState) -> None:
         # the entry holds the very object the caller changed; nothing to write back
@@ -298,11 +319,11 @@ class InProcessEpisodeStore(EpisodeStore):
         if entry is None or entry.state is not state:
             raise EpisodeNotFound(state.episode_id)
 
-    async def peek(self, episode_id: str) -> EpisodeState:
-        return self._live_entry(episode_id).state
+    async def peek(self, episode_id: str, owner: str | None = None) -> EpisodeState:
+        return self._live_entry(episode_id, owner).state
 
-    async def delete(self, episode_id: str) -> EpisodeState:
-        entry = self._live_entry(episode_id)
+    async def delete(self, episode_id: str, owner: str | None = None) -> EpisodeState:
+        entry = self._live_entry(episode_id, owner)
         async with entry.lock:
             if self._entries.get(episode_id) is not entry:
                 raise EpisodeNotFound(episode_id)

@@ -3,6 +3,12 @@
 Handlers, not ad-hoc responses: service code raises :class:`ApiError` (or lets FastAPI raise a
 validation / HTTP error) and :func:`install_error_handlers` turns each into the one JSON shape, counts
 it in the ``errors`` metric by code, and never lets an exception escape as a bare 500 page.
+
+Under ``/v2`` (the Open Inference Protocol, serving/v2_protocol.py) the same errors, with the same
+statuses and headers, take that protocol's shape ``{"error": "<code>: <message>"}``: KServe's spec
+and tritonclient read ``error`` as a string. The shape is chosen by the request path
+(:func:`is_v2_path`) wherever an error is answered: these handlers, the body limit, the HTTP
+protocol's own 400/431.
 """
 
 from __future__ import annotations
@@ -92,12 +98,23 @@ class StoreUnavailable(RuntimeError):
     """
 
 
-def error_body(code: ErrorCode | str, message: str) -> dict[str, Any]:
-    return {"error": {"code": ErrorCode(code).value, "message": message}}
+def is_v2_path(path: str | bytes) -> bool:
+    """Whether a request path (or raw request target) is under ``/v2``, whose errors take the v2 shape."""
+    p = path.decode("latin-1") if isinstance(path, bytes) else path
+    return p == "/v2" or p.startswith(("/v2/", "/v2?"))
 
 
-def error_response(code: ErrorCode, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse(error_body(code, message), status_code=STATUS[code], headers=headers)
+def error_body(code: ErrorCode | str, message: str, v2: bool = False) -> dict[str, Any]:
+    """The error body: ``{"error": {"code", "message"}}``, or with ``v2`` the protocol's ``{"error": "<code>: <message>"}``."""
+    value = ErrorCode(code).value
+    if v2:
+        # the code first, so that a v2 client can still tell e.g. store_unavailable from capacity_exhausted (both 503)
+        return {"error": f"{value}: {message}"}
+    return {"error": {"code": value, "message": message}}
+
+
+def error_response(code: ErrorCode, message: str, headers: dict[str, str] | None = None, v2: bool = False) -> JSONResponse:
+    return JSONResponse(error_body(code, message, v2), status_code=STATUS[code], headers=headers)
 
 
 def describe_validation(exc: RequestValidationError) -> str:
@@ -151,23 +168,23 @@ _METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> None:
     """Route every exception to the error shape; ``count_error(code)`` feeds the metrics."""
 
-    def respond(code: ErrorCode, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    def respond(request: Request, code: ErrorCode, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
         count_error(code.value)
-        return error_response(code, message, headers)
+        return error_response(code, message, headers, v2=is_v2_path(request.url.path))
 
     @app.exception_handler(ApiError)
-    async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
-        return respond(exc.code, exc.message, exc.headers)
+    async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+        return respond(request, exc.code, exc.message, exc.headers)
 
     @app.exception_handler(StoreUnavailable)
-    async def _store_unavailable(_: Request, exc: StoreUnavailable) -> JSONResponse:
+    async def _store_unavailable(request: Request, exc: StoreUnavailable) -> JSONResponse:
         # the cause (host, errno) goes to the log, not to the client
         log.warning("episode store unavailable: %s (cause: %r)", exc, exc.__cause__)
-        return respond(ErrorCode.store_unavailable, str(exc), {"Retry-After": "1"})
+        return respond(request, ErrorCode.store_unavailable, str(exc), {"Retry-After": "1"})
 
     @app.exception_handler(RequestValidationError)
-    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        return respond(ErrorCode.validation_error, describe_validation(exc))
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return respond(request, ErrorCode.validation_error, describe_validation(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -182,10 +199,10 @@ def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> 
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
             headers["Allow"] = _allowed_methods(request)
-        return JSONResponse(error_body(code, str(exc.detail)), status_code=status, headers=headers)
+        return JSONResponse(error_body(code, str(exc.detail), is_v2_path(request.url.path)), status_code=status, headers=headers)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         # a bug, not the client's fault: log the traceback, tell the client nothing internal
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return respond(ErrorCode.internal_error, "internal server error")
+        return respond(request, ErrorCode.internal_error, "internal server error")

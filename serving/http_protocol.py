@@ -33,7 +33,7 @@ from typing import Any
 import httptools
 from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
-from serving.errors import STATUS, ErrorCode, error_body
+from serving.errors import STATUS, ErrorCode, error_body, is_v2_path
 
 log = logging.getLogger("dtpro.serving")
 
@@ -62,6 +62,7 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         self._too_large: str | None = None
         self._refused = False
         self._drained = 0
+        self._v2 = False  # the current request's target is under /v2: its refusals take that protocol's error shape
 
     # ----------------------------------------------------------------------------- the socket
     def data_received(self, data: bytes) -> None:
@@ -104,7 +105,7 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         counter = getattr(getattr(self._asgi_app(), "state", None), "metrics", None)
         if counter is not None:
             counter.count_error(code.value)
-        body = json.dumps(error_body(code, message)).encode()
+        body = json.dumps(error_body(code, message, self._v2)).encode()
         head = [STATUS_LINE[STATUS[code]]]
         for name, value in self.server_state.default_headers:
             head += [name, b": ", value, b"\r\n"]
@@ -131,8 +132,11 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         super().on_message_begin()
         self._in_head, self._began = True, True
         self._head_bytes = self._head_count = self._streamed = 0
+        self._v2 = False
 
     def on_url(self, url: bytes) -> None:
+        if not self._head_bytes:  # the target's first bytes (llhttp may hand a long one over in pieces)
+            self._v2 = is_v2_path(url)
         self._head_bytes += len(url)
         if self._head_bytes > self.max_header_bytes:
             self._too_large = f"request line exceeds the limit of {self.max_header_bytes} bytes for request line + headers"

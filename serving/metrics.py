@@ -40,6 +40,9 @@ class Metrics:
             ["model", "version", "method", "env_id", "default"], registry=r,
         )
         self.ready = Gauge("dtpro_ready", "1 when models are loaded and warmed", registry=r)
+        # the Open Inference Protocol's share of the traffic (its steps, errors and latencies are in the series above)
+        self.v2_requests = Counter("dtpro_v2_requests", "Open Inference Protocol (/v2) requests by endpoint", ["endpoint"], registry=r)
+        self.v2_infer_requests = self.v2_requests.labels(endpoint="infer")  # looked up once: the hot path counts every step
 
     def count_error(self, code: str) -> None:
         self.errors.labels(code=code).inc()

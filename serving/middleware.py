@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from serving.errors import STATUS, ErrorCode, error_body
+from serving.errors import STATUS, ErrorCode, error_body, is_v2_path
 
 # Read and drop at most this much of an oversized body before answering (beyond it, just answer).
 _DRAIN_LIMIT = 1 << 20
@@ -32,7 +32,7 @@ class BodyLimitMiddleware:
         if declared is not None and declared > self.max_bytes:
             if declared <= self.max_bytes + _DRAIN_LIMIT:
                 await _drain(receive, _DRAIN_LIMIT)
-            await self._reject(send, f"request body of {declared} bytes exceeds the limit of {self.max_bytes}")
+            await self._reject(scope, send, f"request body of {declared} bytes exceeds the limit of {self.max_bytes}")
             return
 
         chunks: list[bytes] = []
@@ -46,7 +46,7 @@ class BodyLimitMiddleware:
             if total > self.max_bytes:
                 if msg.get("more_body", False):
                     await _drain(receive, _DRAIN_LIMIT)
-                await self._reject(send, f"request body exceeds the limit of {self.max_bytes} bytes")
+                await self._reject(scope, send, f"request body exceeds the limit of {self.max_bytes} bytes")
                 return
             chunks.append(body)
             if not msg.get("more_body", False):
@@ -64,11 +64,11 @@ class BodyLimitMiddleware:
 
         await self.app(scope, replay, send)
 
-    async def _reject(self, send: Send, message: str) -> None:
+    async def _reject(self, scope: Scope, send: Send, message: str) -> None:
         code = ErrorCode.payload_too_large
         if self.on_reject is not None:
             self.on_reject(code.value)
-        payload = json.dumps(error_body(code, message)).encode()
+        payload = json.dumps(error_body(code, message, is_v2_path(scope.get("path", "")))).encode()
         await send({
             "type": "http.response.start",
             "status": STATUS[code],

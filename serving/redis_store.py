@@ -47,6 +47,12 @@ answers with the same action (issue 17).
 Per-key cap (``max_per_owner`` > 0): ``P:owner:<key id>`` is a set of the episode ids that key
 created; the create script drops the ids whose state key is gone (ended or expired) and counts the
 rest, so the cap needs nothing on the step path.
+
+Tenancy (issue 25): the acquire script is given the caller's key id and answers "no such episode"
+for another key's episode before it locks anything or refreshes the TTL, so a foreign key's probe
+changes nothing and looks exactly like an unknown id. The owner is read from the state's own JSON
+header (``"owner":"<key id>"`` in ``extra``), found as a plain substring: inside a JSON string
+every ``"`` is escaped, so that byte sequence can only be the real field, and no new key is needed.
 """
 
 from __future__ import annotations
@@ -67,7 +73,15 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import ReadOnlyError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
-from serving.episode_store import Clock, EpisodeNotFound, EpisodeState, EpisodeStore, StoreFull, owner_of
+from serving.episode_store import (
+    Clock,
+    EpisodeNotFound,
+    EpisodeState,
+    EpisodeStore,
+    StoreFull,
+    owner_of,
+    visible_to,
+)
 from serving.errors import StoreUnavailable
 
 log = logging.getLogger("dtpro.serving")
@@ -117,19 +131,31 @@ redis.call('ZADD', KEYS[2], now + tonumber(ARGV[2]), ARGV[4])
 return {0, 0, trimmed}
 """
 
-# KEYS: state, lock, live, gone marker of this token. ARGV: token, lease_ms, ttl_ms, id.
-# -> {0} no such episode, {1, lock_pttl} locked by another request, {2, blob} acquired (idle timer reset),
-# {3} this token was abandoned (a late copy of a call its replica gave up on: it must not lock)
-_ACQUIRE = """
+# Whether the state blob (EpisodeState.to_bytes: "DTEP1", a little-endian uint32 header length, the
+# JSON header) was created by key id ``owner`` ('' = anyone: no API keys configured).
+_VISIBLE = """
+local function visible(blob, owner)
+  if owner == '' then return true end
+  local b1, b2, b3, b4 = string.byte(blob, 6, 9)
+  local hlen = b1 + b2 * 256 + b3 * 65536 + b4 * 16777216
+  return string.find(string.sub(blob, 10, 9 + hlen), '"owner":"' .. owner .. '"', 1, true) ~= nil
+end
+"""
+
+# KEYS: state, lock, live, gone marker of this token. ARGV: token, lease_ms, ttl_ms, id, owner ('' = any).
+# -> {0} no such episode (or another key's), {1, lock_pttl} locked by another request, {2, blob} acquired
+# (idle timer reset), {3} this token was abandoned (a late copy of a call its replica gave up on: it must not lock)
+_ACQUIRE = _VISIBLE + """
 if redis.call('EXISTS', KEYS[4]) == 1 then return {3} end
-if redis.call('EXISTS', KEYS[1]) == 0 then return {0} end
+local blob = redis.call('GET', KEYS[1])
+if not blob or not visible(blob, ARGV[5]) then return {0} end
 local holder = redis.call('GET', KEYS[2])
 if holder and holder ~= ARGV[1] then return {1, redis.call('PTTL', KEYS[2])} end
 redis.call('SET', KEYS[2], ARGV[1], 'PX', ARGV[2])
 """ + _NOW + """
 redis.call('PEXPIRE', KEYS[1], ARGV[3])
 redis.call('ZADD', KEYS[3], now + tonumber(ARGV[3]), ARGV[4])
-return {2, redis.call('GET', KEYS[1])}
+return {2, blob}
 """
 
 # KEYS: state, lock, live. ARGV: token, blob, ttl_ms, id. -> 1 saved (and unlocked), 0 the lock is no
@@ -306,7 +332,7 @@ class RedisEpisodeStore(EpisodeStore):
         # after its reply was lost, gets here; the episode is there, which is what was asked
 
     @asynccontextmanager
-    async def _acquire(self, episode_id: str) -> AsyncIterator[EpisodeState]:
+    async def _acquire(self, episode_id: str, owner: str | None = None) -> AsyncIterator[EpisodeState]:
         keys = self._keys(episode_id)
         token = secrets.token_hex(16)
         # wait a little longer than one lease: a holder that died frees the lock by then
@@ -314,7 +340,7 @@ class RedisEpisodeStore(EpisodeStore):
         delay = 0.001
         while True:
             res = await self._call("acquire", self._acquire_lua(keys=[*keys, self._gone_key(token)],
-                                                                args=[token, self.lock_ms, self.ttl_ms, episode_id]),
+                                                                args=[token, self.lock_ms, self.ttl_ms, episode_id, owner or ""]),
                                    token=token, lock_key=keys[1])
             if res[0] == 0:
                 raise EpisodeNotFound(episode_id)
@@ -343,8 +369,8 @@ class RedisEpisodeStore(EpisodeStore):
                 except StoreUnavailable:  # abandoned: freed as soon as Redis answers; the block's own outcome matters more
                     log.warning("could not release the lock of episode %s (Redis unreachable); freed once Redis answers", episode_id[:64])
 
-    def acquire(self, episode_id: str) -> AbstractAsyncContextManager[EpisodeState]:
-        return self._acquire(episode_id)
+    def acquire(self, episode_id: str, owner: str | None = None) -> AbstractAsyncContextManager[EpisodeState]:
+        return self._acquire(episode_id, owner)
 
     def _token_of(self, state: EpisodeState) -> str:
         token = self._tokens.get(id(state))
@@ -375,18 +401,20 @@ class RedisEpisodeStore(EpisodeStore):
                                    "ran out before the save, or an earlier attempt of the save was applied and its reply lost; "
                                    "the step may have been applied; resend the same body")
 
-    async def peek(self, episode_id: str) -> EpisodeState:
+    async def peek(self, episode_id: str, owner: str | None = None) -> EpisodeState:
         blob, pttl = await self._call("peek", self._peek(keys=self._keys(episode_id)[:1]))
         if not blob:
             raise EpisodeNotFound(episode_id)
         state = EpisodeState.from_bytes(blob)
+        if not visible_to(state, owner):  # a read changes nothing in Redis, so the check can be here
+            raise EpisodeNotFound(episode_id)
         if int(pttl) >= 0:  # idle time from the TTL: a retried step refreshes the TTL without a save
             state.last_seen = self.clock() - (self.ttl_ms - int(pttl)) / 1000
         return state
 
-    async def delete(self, episode_id: str) -> EpisodeState:
+    async def delete(self, episode_id: str, owner: str | None = None) -> EpisodeState:
         keys = self._keys(episode_id)
-        async with self._acquire(episode_id) as state:  # after any in-flight step on it
+        async with self._acquire(episode_id, owner) as state:  # after any in-flight step on it
             token = self._token_of(state)
             try:
                 ok = await self._call("delete", self._delete(keys=keys, args=[token, episode_id]), token=token, lock_key=keys[1])

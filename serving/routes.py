@@ -35,6 +35,8 @@ api = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)], responses
 probes = APIRouter()
 
 Service = Annotated[EpisodeService, Depends(get_service)]
+# the caller's key id (None on an open server); the router's auth dependency, cached per request: it owns episodes
+Owner = Annotated[str | None, Depends(require_api_key)]
 
 
 # schema-driven clients (schemathesis, generators) follow this link from a created episode to its steps
@@ -48,8 +50,7 @@ _CREATED_LINKS = {"links": {
 @api.post("/episodes", response_model=EpisodeCreated, status_code=201, responses={**_errors(404, 429), 201: _CREATED_LINKS},
           tags=["episodes"], operation_id="create_episode", dependencies=[Depends(require_json)],
           summary="Start an episode (503 + Retry-After when the live-episode cap is reached, 429 when the key's cap is)")
-async def create_episode(service: Service, owner: Annotated[str | None, Depends(require_api_key)],
-                         body: CreateEpisodeRequest) -> EpisodeCreated:
+async def create_episode(service: Service, owner: Owner, body: CreateEpisodeRequest) -> EpisodeCreated:
     # the body is required ({} for the defaults): a JSON body, not merely a JSON content type (issue 17)
     return await service.create(body, owner=owner)
 
@@ -66,14 +67,14 @@ api.add_api_route("/episodes/{episode_id}/step", step_episode, methods=["POST"],
 
 @api.get("/episodes/{episode_id}", response_model=EpisodeStatus, responses=_errors(404), tags=["episodes"], operation_id="get_episode",
          summary="An episode's progress (does not refresh its idle timer)")
-async def get_episode(episode_id: str, service: Service) -> EpisodeStatus:
-    return await service.status(episode_id)
+async def get_episode(episode_id: str, service: Service, owner: Owner) -> EpisodeStatus:
+    return await service.status(episode_id, owner)
 
 
 @api.delete("/episodes/{episode_id}", response_model=EpisodeSummary, responses=_errors(404), tags=["episodes"], operation_id="end_episode",
             summary="End an episode and get its summary")
-async def end_episode(episode_id: str, service: Service) -> EpisodeSummary:
-    return await service.end(episode_id)
+async def end_episode(episode_id: str, service: Service, owner: Owner) -> EpisodeSummary:
+    return await service.end(episode_id, owner)
 
 
 @api.get("/models", response_model=ModelList, tags=["models"], summary="The loaded models")

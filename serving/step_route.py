@@ -7,7 +7,7 @@ model against ``response_model``. This route class keeps everything FastAPI deri
 declaration (OpenAPI: path parameter, body schema, responses, security schemes) and replaces only the
 handler, which does the same work by hand:
 
-1. the API-key check of :func:`serving.dependencies.require_api_key` (401);
+1. the API-key check of :func:`serving.dependencies.require_api_key` (401), whose key id owns the episode;
 2. the runtime of :func:`serving.dependencies.get_runtime` (503 ``not_ready``);
 3. early shedding: when no model could queue another step, 503 ``capacity_exhausted`` before the body
    is parsed, so that refusing a step costs little of the CPU a server past capacity is short of;
@@ -71,11 +71,11 @@ class StepRoute(APIRoute):
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         async def handle_step(request: Request) -> Response:
-            check_api_key_headers(request.app.state.settings.api_keys, request.headers)
+            owner = check_api_key_headers(request.app.state.settings.api_keys, request.headers)
             service = runtime_of(request).service
             service.check_admission()
             req = parse_step_request(await request.body(), request.headers.get("content-type"))
-            resp = await service.step(request.path_params["episode_id"], req)
+            resp = await service.step(request.path_params["episode_id"], req, owner)
             return Response(resp.__pydantic_serializer__.to_json(resp), media_type="application/json")
 
         return handle_step

@@ -9,7 +9,7 @@ dropped reconnects and resends its last step.
 Protocol:
 
 * Handshake: the same API key headers as HTTP. Refusals before the stream opens are HTTP responses
-  with the usual error body (401, 404 unknown episode, 503 not ready) when the server supports the
+  with the usual error body (401, 404 unknown episode or another key's, 503 not ready) when the server supports the
   WebSocket denial extension (uvicorn does); otherwise the socket is closed with code 1008.
 * Client → server: a text frame with a :class:`StepRequest` JSON object.
 * Server → client, one frame per request and in order: the :class:`StepResponse` JSON, or an error
@@ -60,9 +60,9 @@ async def step_stream(websocket: WebSocket) -> None:
     count_error = app.state.metrics.count_error
     episode_id = websocket.path_params["episode_id"]
     try:
-        check_api_key_headers(app.state.settings.api_keys, websocket.headers)
+        owner = check_api_key_headers(app.state.settings.api_keys, websocket.headers)
         service = runtime_of(websocket).service
-        await service.status(episode_id)  # 404 now rather than on the first frame
+        await service.status(episode_id, owner)  # 404 now rather than on the first frame (another key's episode too)
     except ApiError as exc:
         count_error(exc.code.value)
         await _deny(websocket, exc)
@@ -88,7 +88,7 @@ async def step_stream(websocket: WebSocket) -> None:
             if len(text) > max_chars:
                 raise ApiError(ErrorCode.payload_too_large, f"frame of {len(text)} characters exceeds the limit of {max_chars} bytes")
             service.check_admission()
-            resp = await service.step(episode_id, parse_step_request(text, _JSON))
+            resp = await service.step(episode_id, parse_step_request(text, _JSON), owner)
             out = resp.__pydantic_serializer__.to_json(resp).decode()
         except ApiError as exc:
             count_error(exc.code.value)

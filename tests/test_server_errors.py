@@ -73,7 +73,8 @@ def test_the_step_route_checks_the_key_too(keyed, http):
         assert r.headers["www-authenticate"] == "Bearer"
     # refused before anything else: an unknown episode and a malformed body are still a 401
     assert_error(httpx.post(f"{keyed.url}/v1/episodes/nope/step", content=b"{not json"), 401, "unauthorized")
-    for headers in ({"Authorization": f"bearer {KEYS[1]}"}, {"X-API-Key": KEYS[0]}):
+    # both ways of sending the key that created the episode (another key's is a 404: tests/test_tenancy.py)
+    for headers in ({"Authorization": f"bearer {KEYS[0]}"}, {"X-API-Key": KEYS[0]}):
         assert httpx.post(f"{keyed.url}/v1/episodes/{eid}/step", json=body, headers=headers).status_code == 200
         body["step"] += 1
 

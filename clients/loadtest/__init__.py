@@ -23,15 +23,20 @@ several times more CPU per request, which on a 2-core machine would be taken fro
 measuring. ``client="httpx"`` runs the same loop through :class:`serving.client.AsyncDTProClient`
 to show that cost.
 
+``protocol="v2"`` (``dtpro loadtest --protocol v2``, or ``v1,v2`` for both, point by point) sends
+the steps over the Open Inference Protocol instead, as tritonclient lays them out by default
+(binary tensors), on the same lean client.
+
 Modules: :mod:`~clients.loadtest.lean_http` (the HTTP/1.1 client), :mod:`~clients.loadtest.api`
-(create/step/end over lean HTTP, httpx or a WebSocket), :mod:`~clients.loadtest.loops` (closed and
+(create/step/end over lean HTTP, httpx or a WebSocket, /v1 or /v2), :mod:`~clients.loadtest.v2_wire`
+(one step as a v2 request and its answer), :mod:`~clients.loadtest.loops` (closed and
 open loop), :mod:`~clients.loadtest.stats` (percentiles, CPU, the run record),
 :mod:`~clients.loadtest.plot`, :mod:`~clients.loadtest.spawn` (a server in a subprocess) and
 :mod:`~clients.loadtest.cli` (``dtpro loadtest``). The names below are the public API, importable
 from here.
 """
 
-from clients.loadtest.api import ApiCallError, ClientKind, EpisodeApi, episode_apis
+from clients.loadtest.api import ApiCallError, ClientKind, EpisodeApi, Protocol, episode_apis
 from clients.loadtest.cli import run_cli
 from clients.loadtest.lean_http import (
     ClientCounters,
@@ -63,7 +68,7 @@ from clients.loadtest.stats import (
 
 __all__ = [
     "PERCENTILES", "ApiCallError", "ClientCounters", "ClientKind", "ConnectionLost", "CpuWindow", "EpisodeApi", "LeanHttp",
-    "PlainHttpOnly", "Response", "RunResult", "SpawnedServer", "closed_loop", "episode_apis", "format_run", "free_port",
+    "PlainHttpOnly", "Protocol", "Response", "RunResult", "SpawnedServer", "closed_loop", "episode_apis", "format_run", "free_port",
     "intended_send_times", "latency_summary", "maybe_spawn", "open_loop", "own_cpu_s", "plot_sweep", "proc_cpu_s",
     "record_trajectories", "require_plain_http", "run_cli", "run_sync", "slot_schedule",
 ]

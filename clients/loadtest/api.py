@@ -1,16 +1,29 @@
-"""The four calls a simulation makes (create, step, end; steps over HTTP or a WebSocket), as the loops use them."""
+"""The four calls a simulation makes (create, step, end; steps over HTTP or a WebSocket), as the loops use them.
+
+Over /v1 (``protocol="v1"``), or over the Open Inference Protocol (``"v2"``, lean client only): there
+create sends nothing (the episode is a sequence id chosen here), step 0 carries ``sequence_start``,
+and end sends the last observation again with the next index and ``sequence_end`` (its action is
+not used), which is how a Triton client closes a sequence whose last step it learns only afterwards.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
+import secrets
 from typing import Any, Literal
-from urllib.parse import urlsplit
+from urllib.parse import quote, urlsplit
 
+from clients.loadtest import v2_wire
 from clients.loadtest.lean_http import ClientCounters, ConnectionLost, LeanHttp
 
 ClientKind = Literal["lean", "httpx", "ws"]
+Protocol = Literal["v1", "v2"]
+
+# v2 sequence ids: a random 48-bit base per process, then a counter (unique across generator processes by chance only)
+_SEQUENCE_IDS = itertools.count(secrets.randbits(48) + 1)
 
 
 # ------------------------------------------------------------------------------------ API calls
@@ -27,8 +40,14 @@ class EpisodeApi:
     ``ws``: create and end on a lean connection, the steps over the episode's WebSocket stream."""
 
     def __init__(self, url: str, api_key: str | None, timeout_s: float, counters: ClientCounters,
-                 kind: ClientKind = "lean", shared_httpx: Any = None) -> None:
-        self.kind, self.timeout_s, self.counters = kind, timeout_s, counters
+                 kind: ClientKind = "lean", shared_httpx: Any = None, protocol: Protocol = "v1") -> None:
+        if protocol == "v2" and kind != "lean":
+            raise ValueError(f"protocol v2 runs on the lean client, not {kind!r}")
+        self.kind, self.timeout_s, self.counters, self.protocol = kind, timeout_s, counters, protocol
+        # v2: the model of every request (the path names it), the last step sent per sequence (its end resends it)
+        self._v2_model: str | None = None
+        self._v2_target: float | None = None
+        self._v2_last: dict[str, tuple[list[float], int]] = {}
         self.http = LeanHttp(url, api_key, timeout_s, counters=counters) if kind in ("lean", "ws") else None
         self.httpx = shared_httpx
         u = urlsplit(url)
@@ -127,25 +146,57 @@ class EpisodeApi:
         except httpx.TransportError:
             raise ApiCallError("reset") from None
 
+    async def _infer_v2(self, sequence_id: str, observation: list[float], reward: float, step: int, start: bool = False,
+                        end: bool = False) -> dict[str, Any]:
+        assert self.http is not None and self._v2_model is not None
+        body, head_len = v2_wire.step_request(int(sequence_id), observation, reward, step, start=start, end=end,
+                                              target_return=self._v2_target if start else None)
+        try:
+            r = await self.http.request("POST", f"/v2/models/{quote(self._v2_model)}/infer", body, idempotent=True,
+                                        content_type=b"application/octet-stream",
+                                        extra_headers=b"%s: %d\r\n" % (v2_wire.HEADER_LENGTH.encode(), head_len))
+        except TimeoutError:
+            raise ApiCallError("timeout") from None
+        except (ConnectionLost, ConnectionError, OSError):
+            raise ApiCallError("reset") from None
+        if r.status != 200:
+            raise ApiCallError(str(r.status), v2_wire.error_code(r.body), r.retry_after_s())
+        n = r.header(v2_wire.HEADER_LENGTH.lower().encode())
+        return v2_wire.parse_step_response(r.body, int(n) if n is not None else None)
+
     async def create(self, model: str | None, target_return: float | None) -> dict[str, Any]:
+        if self.protocol == "v2":
+            # nothing to send: step 0 (sequence_start) creates the episode; v2 names the model in every path
+            if model is None:
+                raise ValueError("protocol v2 needs the model's name")
+            self._v2_model, self._v2_target = model, target_return
+            return {"episode_id": str(next(_SEQUENCE_IDS))}
         body = {k: v for k, v in {"model": model, "target_return": target_return}.items() if v is not None}
         # not idempotent: resent only when the request provably never left (a dead idle connection)
         return await self._call("POST", "/v1/episodes", body, 201, idempotent=False)
 
     async def step(self, episode_id: str, observation: list[float], reward: float, step: int) -> dict[str, Any]:
+        if self.protocol == "v2":
+            self._v2_last[episode_id] = (observation, step)
+            return await self._infer_v2(episode_id, observation, reward, step, start=step == 0)
         body = {"observation": observation, "reward": reward, "step": step}
         if self.kind == "ws":
             return await self._step_ws(episode_id, body)
         return await self._call("POST", f"/v1/episodes/{episode_id}/step", body, 200, idempotent=True)
 
     async def end(self, episode_id: str) -> dict[str, Any]:
+        if self.protocol == "v2":
+            last = self._v2_last.pop(episode_id, None)
+            if last is None:  # no step was answered: there is no episode to end
+                return {}
+            return await self._infer_v2(episode_id, last[0], 0.0, last[1] + 1, end=True)
         if self._ws_episode == episode_id:
             await self._close_stream()
         return await self._call("DELETE", f"/v1/episodes/{episode_id}", None, 200, idempotent=False)
 
 
 @contextlib.asynccontextmanager
-async def episode_apis(url: str, n: int, api_key: str | None, timeout_s: float, client: ClientKind):
+async def episode_apis(url: str, n: int, api_key: str | None, timeout_s: float, client: ClientKind, protocol: Protocol = "v1"):
     """``n`` :class:`EpisodeApi` (one connection each; ``httpx``: one shared pooled client) and their counters."""
     counters = ClientCounters()
     shared = None
@@ -157,7 +208,7 @@ async def episode_apis(url: str, n: int, api_key: str | None, timeout_s: float, 
         # one pooled connection per episode kept alive (httpx keeps only 20 by default)
         limits = httpx.Limits(max_connections=n + 8, max_keepalive_connections=n + 8)
         shared = AsyncDTProClient(url, api_key=api_key, timeout=timeout_s, transport=httpx.AsyncHTTPTransport(limits=limits))
-    apis = [EpisodeApi(url, api_key, timeout_s, counters, client, shared) for _ in range(n)]
+    apis = [EpisodeApi(url, api_key, timeout_s, counters, client, shared, protocol) for _ in range(n)]
     try:
         yield apis, counters
     finally:

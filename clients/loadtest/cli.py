@@ -25,6 +25,10 @@ def run_cli(args: Any) -> int:
     if not args.spawn_server and not args.url:
         print("error: give --url of a running server, or --spawn-server", file=sys.stderr)
         return 2
+    protocols = list(dict.fromkeys(getattr(args, "protocol", None) or ["v1"]))
+    if "v2" in protocols and args.client != "lean":
+        print(f"error: --protocol v2 runs with the lean client only, not --client {args.client}", file=sys.stderr)
+        return 2
     if args.url and args.client in ("lean", "ws"):
         require_plain_http(args.url)  # a UserError: one line, exit 2
     env: dict[str, str] = {}
@@ -52,19 +56,28 @@ def run_cli(args: Any) -> int:
             def env_factory() -> Any:
                 return make_env(env_id)
 
+            def label(protocol: str) -> str:
+                # one protocol of /v1 keeps the plain label (older records); otherwise each protocol is its own line in the plot
+                return args.label if protocols == ["v1"] else f"{args.label} {protocol}"
+
+            # the protocols of one load point run back to back, so that each pair meets the same outside load
             if args.mode == "closed":
                 for c in args.concurrency:
-                    r = run_sync(closed_loop(url, c, args.duration, args.warmup, env_factory, model=name, api_key=api_key,
-                                             seed=args.seed, timeout_s=args.timeout, client=args.client, server_pid=pid))
-                    runs.append({"label": args.label, **r.to_dict()})
-                    print(format_run(runs[-1]), flush=True)
+                    for proto in protocols:
+                        r = run_sync(closed_loop(url, c, args.duration, args.warmup, env_factory, model=name, api_key=api_key,
+                                                 seed=args.seed, timeout_s=args.timeout, client=args.client, server_pid=pid,
+                                                 protocol=proto))
+                        runs.append({"label": label(proto), **r.to_dict()})
+                        print(format_run(runs[-1]), flush=True)
             else:
                 trajs = record_trajectories(env_factory, 8, int(info["max_episode_steps"]), seed=args.seed)
                 for rate in args.rate:
-                    r = run_sync(open_loop(url, rate, args.duration, args.warmup, trajs, slots=args.slots, model=name,
-                                           api_key=api_key, timeout_s=args.timeout, client=args.client, server_pid=pid))
-                    runs.append({"label": args.label, **r.to_dict()})
-                    print(format_run(runs[-1]), flush=True)
+                    for proto in protocols:
+                        r = run_sync(open_loop(url, rate, args.duration, args.warmup, trajs, slots=args.slots, model=name,
+                                               api_key=api_key, timeout_s=args.timeout, client=args.client, server_pid=pid,
+                                               protocol=proto))
+                        runs.append({"label": label(proto), **r.to_dict()})
+                        print(format_run(runs[-1]), flush=True)
     except (httpx.TransportError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -95,13 +95,21 @@ class Response:
     def json(self) -> Any:
         return json.loads(self.body)
 
-    def retry_after_s(self, default: float = 1.0) -> float:
-        i = self.headers.find(b"\r\nretry-after:")
+    def header(self, name: bytes) -> bytes | None:
+        """A response header's value (``name`` lower-case), or None."""
+        key = b"\r\n" + name + b":"
+        i = self.headers.find(key)
         if i < 0:
-            return default
+            return None
         j = self.headers.find(b"\r\n", i + 2)
+        return self.headers[i + len(key) : j if j >= 0 else len(self.headers)].strip()
+
+    def retry_after_s(self, default: float = 1.0) -> float:
+        value = self.header(b"retry-after")
+        if value is None:
+            return default
         try:
-            return float(self.headers[i + 14 : j if j >= 0 else len(self.headers)])
+            return float(value)
         except ValueError:
             return default
 
@@ -146,14 +154,16 @@ class LeanHttp:
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         return proto
 
-    def _encode(self, method: str, path: str, body: bytes | None) -> bytes:
+    def _encode(self, method: str, path: str, body: bytes | None, content_type: bytes, extra: bytes) -> bytes:
         if body is None:
-            return b"%s %s %s\r\n" % (method.encode(), path.encode(), self._prefix)
-        return b"%s %s %sContent-Type: application/json\r\nContent-Length: %d\r\n\r\n%s" % (
-            method.encode(), path.encode(), self._prefix, len(body), body)
+            return b"%s %s %s%s\r\n" % (method.encode(), path.encode(), self._prefix, extra)
+        return b"%s %s %s%sContent-Type: %s\r\nContent-Length: %d\r\n\r\n%s" % (
+            method.encode(), path.encode(), self._prefix, extra, content_type, len(body), body)
 
-    async def request(self, method: str, path: str, body: bytes | None = None, idempotent: bool = True) -> Response:
-        data = self._encode(method, path, body)
+    async def request(self, method: str, path: str, body: bytes | None = None, idempotent: bool = True,
+                      content_type: bytes = b"application/json", extra_headers: bytes = b"") -> Response:
+        """``extra_headers``: whole header lines, each ending in CRLF (e.g. v2's Inference-Header-Content-Length)."""
+        data = self._encode(method, path, body, content_type, extra_headers)
         loop = asyncio.get_running_loop()
         for attempt in range(self.retries + 1):
             proto = self._proto

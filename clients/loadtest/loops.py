@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.loadtest.api import ApiCallError, ClientKind, EpisodeApi, episode_apis
+from clients.loadtest.api import ApiCallError, ClientKind, EpisodeApi, Protocol, episode_apis
 from clients.loadtest.stats import CpuWindow, RunResult, latency_summary
 
 
@@ -56,6 +56,7 @@ async def closed_loop(
     server_pid: int | None = None,
     max_steps: int = 2_000_000,
     envs: Sequence[Any] | None = None,
+    protocol: Protocol = "v1",
 ) -> RunResult:
     """N episodes, each a real env stepping through the API; stops issuing at warm-up + duration.
 
@@ -63,6 +64,8 @@ async def closed_loop(
     503 is resent after its Retry-After (capped at 1 s; counted as an error); any other failed step
     abandons that episode and starts a new one (counted). ``envs`` (at least ``concurrency``, reused
     across runs and left open) saves building them again; otherwise ``env_factory`` makes one each.
+    ``protocol="v2"``: the steps go over the Open Inference Protocol (``model`` needed), see
+    :mod:`clients.loadtest.api`.
     """
     own_envs = envs is None
     if envs is None:
@@ -70,7 +73,7 @@ async def closed_loop(
         envs = [env_factory() for _ in range(concurrency)]
     elif len(envs) < concurrency:
         raise ValueError(f"{len(envs)} envs for {concurrency} episodes")
-    res = RunResult("closed", url, client, concurrency, None, warmup_s, duration_s)
+    res = RunResult("closed", url, client, concurrency, None, warmup_s, duration_s, protocol=protocol)
     errors: Counter[str] = Counter()
     lat: list[float] = []
     state = {"issued": 0, "started": 0, "finished": 0}
@@ -125,7 +128,7 @@ async def closed_loop(
         await asyncio.sleep(max(0.0, t_measure - time.perf_counter()))
         cpu.start()
 
-    async with episode_apis(url, concurrency, api_key, timeout_s, client) as (apis, counters):
+    async with episode_apis(url, concurrency, api_key, timeout_s, client, protocol) as (apis, counters):
         cpu_task = asyncio.create_task(start_cpu_at_measure())
         await asyncio.gather(*(one(i, a) for i, a in enumerate(apis)))
         await cpu_task
@@ -170,6 +173,7 @@ async def open_loop(
     server_pid: int | None = None,
     start_delay_s: float = 0.0,
     keep_samples: bool = False,
+    protocol: Protocol = "v1",
 ) -> RunResult:
     """Send step requests at ``rate``/s for warm-up + duration over ``slots`` episodes.
 
@@ -180,14 +184,14 @@ async def open_loop(
     its intended time. The total count is fixed by the schedule: ``rate * (warmup + duration)``.
     """
     n_total = int(math.ceil(rate * (warmup_s + duration_s)))
-    res = RunResult("open", url, client, slots, rate, warmup_s, duration_s)
+    res = RunResult("open", url, client, slots, rate, warmup_s, duration_s, protocol=protocol)
     errors: Counter[str] = Counter()
     measured_lat: list[float] = []
     done_times: list[float] = []
     state = {"started": 0}
     samples: list[tuple[int, float, float, float, bool]] = []
 
-    async with episode_apis(url, slots, api_key, timeout_s, client) as (apis, counters):
+    async with episode_apis(url, slots, api_key, timeout_s, client, protocol) as (apis, counters):
         # episodes first (not part of the schedule): one per slot
         eids: list[str | None] = [None] * slots
 

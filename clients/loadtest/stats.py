@@ -98,6 +98,7 @@ class RunResult:
     notes: list[str] = field(default_factory=list)
     # open loop with keep_samples: (request index, intended, sent, done, ok) of every measured request
     samples: list[tuple[int, float, float, float, bool]] | None = None
+    protocol: str = "v1"  # "v1" (/v1 steps) or "v2" (the Open Inference Protocol's infer)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -110,10 +111,10 @@ def format_run(r: dict[str, Any]) -> str:
     """One line per run: load, rate, percentiles, errors, retried resets, CPU shares."""
     lat, cpu = r["latency"], r["cpu"]
     load = f"{r['concurrency']:>4} episodes" if r["mode"] == "closed" else f"{r['offered_rate']:>6.0f}/s offered"
-    line = (f"{r.get('label', ''):>10} {r['mode']:>6} {load}: {r['achieved_rate']:7.1f} steps/s  p50 {lat['p50_ms']:6.2f}  "
+    line = (f"{r.get('label', ''):>10} {r.get('protocol', 'v1')} {r['mode']:>6} {load}: {r['achieved_rate']:7.1f} steps/s  p50 {lat['p50_ms']:6.2f}  "
             f"p90 {lat['p90_ms']:6.2f}  p99 {lat['p99_ms']:7.2f}  p99.9 {lat['p99.9_ms']:7.2f}  max {lat['max_ms']:7.2f} ms  "
             f"errors {r['error_count']} (resets retried {r['transport'].get('resets_retried', 0)})  "
             f"client CPU {100 * cpu.get('client_share_of_machine', 0):.0f}%")
     if "server_share_of_machine" in cpu:
-        line += f", server {100 * cpu['server_share_of_machine']:.0f}% of the machine"
+        line += f", server {100 * cpu['server_share_of_machine']:.0f}% of the machine ({cpu['server_cpu_us_per_step']:.0f} us/step)"
     return line
