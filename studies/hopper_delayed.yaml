@@ -1,0 +1,15 @@
+# Issue 23, item 8: the sparse-reward path with today's design. hopper-medium-delayed (DT's delayed-return
+# variant: every reward moved to the episode's last step), DT vs DT-Pro whose plan search runs on the
+# return-decomposition critic's relabelled returns-to-go (rtg_source: critic, this dataset's own config),
+# fused layout, standardized z. Its old rows are from the first (separate, linear z) design and dirty trees.
+# Needs the dataset: `dtpro data make hopper-medium-delayed` (from behaviour_policies/hopper; or --make-data).
+# fp32 so that rows from any machine are one variant. Seeds fixed before the first run.
+#   dtpro sweep studies/hopper_delayed.yaml --make-data
+name: hopper_delayed
+preset: cpu
+set: {bf16: false, num_threads: 1}
+grid:
+  - datasets: [hopper-medium-delayed]
+    methods: [dtpro, dt]
+    variants: [{}]
+    seeds: [0, 1, 2]
