@@ -108,3 +108,33 @@ def test_no_private_names_cross_a_package_boundary():
                 if top in PACKAGES and top != module.split(".")[0]:
                     wrong += [f"{module}:{line} imports {n} from {target}" for n in names if n.startswith("_")]
     assert not wrong, "make the name public where it is defined, or keep the caller inside its package:\n" + "\n".join(wrong)
+
+
+# Third-party packages a layer must not import, lazily or not: the serving image has none of them
+# (onnxruntime runs the bundles; torch, onnx and the envs belong to training and the clients), and
+# dtpro_core is shared by both halves, so it may use the envs it defines but not the training stack.
+FORBIDDEN_THIRD_PARTY: dict[str, set[str]] = {
+    "serving": {"torch", "onnx", "onnxscript", "gymnasium", "gymnasium_robotics", "mujoco", "h5py", "ray",
+                "matplotlib", "scipy", "rliable", "stable_baselines3", "tritonclient"},
+    "dtpro_core": {"torch", "onnx", "onnxscript", "ray", "matplotlib", "scipy", "rliable", "stable_baselines3"},
+}
+
+
+@pytest.mark.parametrize("package", sorted(FORBIDDEN_THIRD_PARTY))
+def test_a_layer_imports_none_of_the_heavy_stacks_it_must_not_need(package: str):
+    wrong = [
+        f"{module}:{line} imports {target}"
+        for pkg, module, target, line, _, _ in _graph()
+        if pkg == package and target.split(".")[0] in FORBIDDEN_THIRD_PARTY[package]
+    ]
+    assert not wrong, f"{package} must not import {sorted(FORBIDDEN_THIRD_PARTY[package])}:\n" + "\n".join(wrong)
+
+
+def test_the_third_party_rule_sees_a_lazy_import(tmp_path, monkeypatch):
+    # not vacuous: a lazy `import torch` inside a serving function is caught
+    fake = tmp_path / "serving"
+    fake.mkdir()
+    (fake / "probe.py").write_text("def f():\n    import torch.nn\n    return torch\n")
+    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path)
+    edges = [(m, t) for pkg, m, t, _, _, _ in _graph() if pkg == "serving"]
+    assert ("serving.probe", "torch.nn") in edges
