@@ -95,19 +95,25 @@ def _pick_model(client: DTProClient, model: str | None) -> ModelInfo:
 def run_episode(client: DTProClient, env: Any, info: ModelInfo, seed: int, target_return: float | None, record_actions: bool = False,
                 stream: bool = False) -> EpisodeReport:
     """One full episode: reset(seed), then step until the env terminates or truncates (``stream``: over a WebSocket)."""
-    obs, _ = env.reset(seed=seed)
     with client.episode(info.name, target_return, stream=stream) as ep:
-        total, length, reward, actions = 0.0, 0, 0.0, []
-        while True:
-            action = ep.step(obs, reward)
-            if record_actions:
-                actions.append(action.tolist())
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            length += 1
-            if terminated or truncated:
-                break
+        total, length, _, _, actions = _play(env, seed, lambda obs, reward, t: ep.step(obs, reward), record_actions)
     return EpisodeReport(seed, ep.id, total, length, _score(info, total), actions)
+
+
+def _play(env: Any, seed: int, act: Any, record_actions: bool) -> tuple[float, int, float, Any, list[list[float]]]:
+    """reset(seed), then ``act(obs, reward_of_the_last_action, t)`` until the env ends the episode:
+    (return, length, last reward, last observation, actions if recorded)."""
+    obs, _ = env.reset(seed=seed)
+    total, length, reward, actions = 0.0, 0, 0.0, []
+    while True:
+        action = act(obs, reward, length)
+        if record_actions:
+            actions.append(action.tolist())
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total += float(reward)
+        length += 1
+        if terminated or truncated:
+            return total, length, float(reward), obs, actions
 
 
 def _score(info: ModelInfo, total: float) -> float | None:
@@ -165,18 +171,9 @@ def run_episode_v2(triton: Any, env: Any, info: ModelInfo, seed: int, target_ret
         episode_id = res.get_response().get("parameters", {}).get("episode_id", episode_id)
         return res.as_numpy("action")
 
-    obs, _ = env.reset(seed=seed)
-    total, length, reward, actions = 0.0, 0, 0.0, []
-    while True:
-        action = infer(obs, reward, length, start=length == 0)
-        if record_actions:
-            actions.append(action.tolist())
-        obs, reward, terminated, truncated, _ = env.step(action)
-        total += float(reward)
-        length += 1
-        if terminated or truncated:
-            break
-    infer(obs, float(reward), length, end=True)  # closes the sequence (and reports the last reward)
+    total, length, reward, obs, actions = _play(
+        env, seed, lambda obs, reward, t: infer(obs, reward, t, start=t == 0), record_actions)
+    infer(obs, reward, length, end=True)  # closes the sequence (and reports the last reward)
     return EpisodeReport(seed, episode_id, total, length, _score(info, total), actions)
 
 
