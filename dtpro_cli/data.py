@@ -82,9 +82,16 @@ def _cmd_data_info(args: argparse.Namespace) -> int:
 
     ds = load_dataset(args.path, data_dir=args.data_dir)
     info = {"source": ds.source, **ds.stats().to_dict(), "trailing_steps": ds.trailing_steps}
-    for key in ("dataset_id", "env_id", "seed", "ref_min_score", "ref_max_score"):
+    for key in ("dataset_id", "env_id", "seed", "ref_min_score", "ref_max_score", "frame_conversion"):
         if key in ds.metadata:
             info[key] = ds.metadata[key]
+    from dtpro_core.errors import UserError
+    from training.data.env_resolution import resolve_eval_env
+
+    try:  # the env `dtpro train` would evaluate on (or why it would refuse: info still prints the rest)
+        info["eval_env"] = resolve_eval_env(ds).to_dict()
+    except UserError as exc:
+        info["eval_env_error"] = str(exc)
     print(json.dumps(info, indent=2))
     return 0
 

@@ -17,6 +17,9 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     # user never typed; the effective defaults (maze2d-umaze-dense, dtpro, seed 0) are TrainConfig's.
     p.add_argument("--dataset", default=None, help="dataset id in --data-dir, or a path (default maze2d-umaze-dense)")
     p.add_argument("--data-dir", default=None, help=f"where dataset ids are looked up (default {DEFAULT_DATA_DIR})")
+    p.add_argument("--env", default=None,
+                   help="evaluation env id, e.g. maze2d-umaze-dense or hopper (default: the one the data names: "
+                        "its sidecar, Minari env_spec, or D4RL/Minari name; docs/datasets.md)")
     p.add_argument("--method", choices=("dtpro", "dt"), default=None,
                    help="DT-Pro or the plain-DT baseline (default dtpro)")
     p.add_argument("--seed", type=int, default=None, help="default 0")
@@ -41,6 +44,7 @@ def _resolve_config(args: argparse.Namespace):
         config_file=args.config,
         overrides=args.overrides,
         data_dir=data_dir,
+        env=getattr(args, "env", None),
         method=args.method,
         seed=args.seed,
         device=getattr(args, "device", None),
@@ -85,7 +89,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from training.evaluate import env_id_of, evaluate_actor, reference_scores
+    from training.evaluate import env_id_of, evaluate_actor, reference_scores, suite_reference
     from training.torch_actor import TorchActor
     from training.trainer import load_run
 
@@ -94,8 +98,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     target = args.target_return if args.target_return is not None else art.target_return
     out, _ = evaluate_actor(
         actor, art.normalizer, env_id_of(art.dataset, art.cfg), args.episodes or art.cfg.eval_episodes,
-        args.seed if args.seed is not None else art.cfg.eval_seed, target, reference_scores(art.dataset),
-        progress_label="eval",
+        args.seed if args.seed is not None else art.cfg.eval_seed, target, reference_scores(art.dataset, art.cfg),
+        progress_label="eval", suite=suite_reference(art.dataset, art.cfg),
     )
     print(json.dumps(out, indent=2))
     return 0
@@ -209,7 +213,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if args.int8:
         from training.quantize import quantize_bundle, record_bundle_score
 
-        q = quantize_bundle(out, out.with_name(out.name + "-int8"))
+        q = quantize_bundle(out, out.with_name(out.name + "-int8"), method=args.int8_method)
         qev = record_bundle_score(q, args.episodes, command=command)
         print(f"wrote {q}: normalized score (int8) {qev.get('normalized_score_mean', float('nan')):.1f} "
               f"± {qev.get('normalized_score_std', float('nan')):.1f}")
@@ -224,7 +228,10 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("--episodes", type=int, default=100, help="evaluation episodes for the manifest's score")
     ex.add_argument("--decoder", action="store_true", help="also export the plan decoder (plan visualisation)")
     ex.add_argument("--int8", action="store_true",
-                    help="also write <out>-int8: dynamic int8 quantization of the policy, scored the same way")
+                    help="also write <out>-int8: an int8 copy of the policy (see --int8-method), scored the same way")
+    ex.add_argument("--int8-method", choices=("static", "dynamic"), default="static",
+                    help="static (default): activation scales calibrated on the dataset and fixed at export, so an "
+                         "episode's action does not depend on its batch; dynamic: per-call scales (batch-dependent)")
 
 
 

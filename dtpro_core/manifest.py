@@ -1,4 +1,4 @@
-"""The policy-bundle manifest (SPEC §4): everything needed to act, nothing implicit.
+"""The policy-bundle manifest (docs/design.md, "The policy bundle"): everything needed to act, nothing implicit.
 
 A bundle is a folder ``exported_models/<name>/`` with ``plan_encoder.onnx`` (DT-Pro only),
 ``policy.onnx``, optionally ``plan_decoder.onnx``, and ``manifest.json`` validated by
@@ -29,7 +29,8 @@ class OnnxFile(BaseModel):
     inputs: list[TensorSpec]
     outputs: list[TensorSpec]
     opset: int
-    quantization: Literal["none", "int8-dynamic"] = "none"
+    # int8-static: activation scales fixed at export, batch-invariant; int8-dynamic: per-call scales over the batch
+    quantization: Literal["none", "int8-static", "int8-dynamic"] = "none"
 
 
 class Manifest(BaseModel):
@@ -41,7 +42,12 @@ class Manifest(BaseModel):
     name: str
     version: str
     method: Literal["dtpro", "dt"]
-    env_id: str  # the evaluation env (a dataset id of dtpro_core.envs, e.g. maze2d-umaze-dense)
+    env_id: str  # the evaluation env (an env id of dtpro_core.envs.registry, e.g. maze2d-umaze-dense, hopper)
+    # What the observations' coordinates mean (dtpro_core.envs.registry.FRAME_*): the env's frame the
+    # policy was trained in (D4RL maze2d data is converted into it). None in bundles from before it:
+    # the env's own frame, as those were all trained on data made on that env.
+    # Only the frames of dtpro's evaluation envs: a bundle in D4RL's maze2d frame cannot be written.
+    env_frame: Literal["gymnasium-robotics-pointmaze", "gymnasium-mujoco-v5"] | None = None
     dataset_id: str
     obs_dim: int = Field(gt=0)
     act_dim: int = Field(gt=0)

@@ -1,4 +1,4 @@
-"""Normalized score (SPEC §2), shared by evaluation, the ledger and the reports. No torch here."""
+"""Normalized score (docs/design.md, "Data and the normalized score"), shared by evaluation, the ledger and the reports. No torch here."""
 
 from __future__ import annotations
 

@@ -4,6 +4,11 @@ Defaults are the paper's (Tables 4–5); per-dataset overrides live as small JSO
 ``training/configs/<dataset-id>.json`` and a preset (``--preset cpu``) scales the step budgets so a
 meaningful run fits this project's 2-core machines. Precedence, lowest to highest:
 defaults < dataset file < preset < ``--config FILE`` < ``--set key=value`` flags.
+
+:class:`TrainConfig` is a strict pydantic dataclass: each field's type, choices and bounds are its
+annotation, and pydantic checks them when a config is made (from defaults, a file, a ledger row or
+``dataclasses.replace``). Strict: no "3" for an int, no true for a number. ``--set`` strings are the
+one place text becomes values, by pydantic's string parsing against the same annotation.
 """
 
 from __future__ import annotations
@@ -12,35 +17,35 @@ import dataclasses
 import functools
 import hashlib
 import json
-import re
-import typing
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, get_origin
 
-from pydantic import TypeAdapter, ValidationError
+from pydantic import AfterValidator, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic.dataclasses import dataclass
 
-from dtpro_core.errors import UserError
+from training.errors import ConfigError, RunNotFoundError  # noqa: F401 (re-exported: callers import both from here)
+from training.models.choices import DEFAULT_ATTN_IMPL, AttnImpl, DecoderQueries, PlanEmbed, PlanTokenLayout
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
-# The choice fields, as types: pydantic checks them (and every other field's type) in validate().
+# The run-level choice fields (the model's own choices are training/models/choices.py's).
 Method = Literal["dtpro", "dt"]
 SubgoalMethod = Literal["rtg", "random", "fixed"]
 RtgSource = Literal["dataset", "critic", "uniform"]
-DecoderQueries = Literal["rtg", "teacher"]
-PlanTokenLayout = Literal["fused", "before_state", "separate"]
-PlanEmbedKind = Literal["mlp", "linear"]
-AttnImplName = Literal["matmul", "sdpa"]
 Bf16Setting = bool | Literal["auto"]
 
 
-class ConfigError(UserError, ValueError):
-    """A config the user wrote is wrong (unknown key or preset, bad value, run dir of another run)."""
+def _rate_or_same(value: float) -> float:
+    if not (0.0 <= value < 1.0 or value == -1.0):
+        raise ValueError("must be in [0, 1), or -1 (= dropout)")
+    return value
 
 
-class RunNotFoundError(UserError, FileNotFoundError):
-    """A run folder that holds no trained run."""
+# Bounds, named once: a field's annotation says what it allows, and pydantic's message says it back.
+Positive = Annotated[int, Field(ge=1)]
+Rate = Annotated[float, Field(ge=0.0, lt=1.0)]  # a probability that must leave something: [0, 1)
+RateOrSame = Annotated[float, AfterValidator(_rate_or_same)]
 
 
 # Switches added after rows were recorded: at these values they change nothing, and they are left out
@@ -48,6 +53,7 @@ class RunNotFoundError(UserError, FileNotFoundError):
 HASH_NEUTRAL: dict[str, Any] = {
     "plan_drop_prob": 0.0, "subgoal_noise_share": 0.0, "subgoal_noise_std": 1.0, "stage1_seed": -1,
     "attn_dropout": -1.0, "resid_dropout": -1.0,
+    "env": None,  # the evaluation env taken from the data: rows before it keep their hash
 }
 
 
@@ -60,11 +66,12 @@ NOT_HASHED = ("run_dir", "data_dir", "num_threads", "device", "compile", "log_ev
               "eval_every", "extra")
 
 
-@dataclass
+@dataclass(config=ConfigDict(strict=True, extra="forbid"))
 class TrainConfig:
     # ---- run
     dataset: str = "maze2d-umaze-dense"  # dataset id (in data_dir) or a path to a .hdf5 / Minari folder
     data_dir: str = "datasets"  # where dataset ids are looked up (env DTPRO_DATA_DIR)
+    env: str | None = None  # evaluation env id (dtpro_core.envs.registry); None = from the data (training/data/env_resolution.py)
     method: Method = "dtpro"  # "dtpro" (plan token) or "dt" (the same policy with the plan token off)
     seed: int = 0  # seeds torch, numpy sampling and evaluation resets
     stage1_seed: int = -1  # seed of plan search + plan coding alone; -1 = `seed` (a study of which stage
@@ -75,17 +82,17 @@ class TrainConfig:
     #                      hash (where a run ran, not what it learned); the ledger row records it
 
     # ---- returns and normalisation
-    rtg_scale: float = 1000.0  # R̂ is divided by this before it enters a network (DT: 1000 for MuJoCo)
+    rtg_scale: Annotated[float, Field(gt=0.0)] = 1000.0  # R̂ is divided by this before it enters a network (DT: 1000 for MuJoCo)
     max_timestep: int = 1000  # size of the timestep embedding; timesteps are clamped below it
 
     # ---- plan search (stage 0)
     subgoal_method: SubgoalMethod = "rtg"  # "rtg" (Alg. 1 RTG decay), "random" or "fixed" (ablations §5.3.1)
-    n_subgoals: int = 5  # n in Alg. 1; the paper uses 5–10
+    n_subgoals: Positive = 5  # n in Alg. 1; the paper uses 5–10
     fixed_interval: int = 0  # steps between subgoals for "fixed"; 0 = spread over the rest of the episode
-    subgoal_noise_share: float = 0.0  # robustness study (App. D.3): share of subgoal labels given noise
-    subgoal_noise_std: float = 1.0  # that noise's std in dataset state stds (training/subgoal_noise.py)
+    subgoal_noise_share: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0  # robustness study (App. D.3): share of subgoal labels given noise
+    subgoal_noise_std: Annotated[float, Field(ge=0.0)] = 1.0  # that noise's std in dataset state stds (training/subgoal_noise.py)
 
-    # ---- sparse rewards (SPEC §3, paper §4.4): which returns-to-go plan search runs on
+    # ---- sparse rewards (paper §4.4; docs/design.md, "Sparse and delayed rewards"): which returns-to-go plan search runs on
     rtg_source: RtgSource = "dataset"  # "dataset" (the data's own), "critic" (a return-predicting DT relabels
     #                               them: delayed/sparse rewards) or "uniform" (G spread evenly; ablation)
     critic_steps: int = 2_000  # optimiser steps of the return-decomposition critic
@@ -95,38 +102,38 @@ class TrainConfig:
     critic_lr: float = 3e-4
 
     # ---- plan coding (stage 1)
-    plan_dim: int = 16  # z dimension: 16 for MuJoCo, 4 for Maze2d (App. C.4)
+    plan_dim: Positive = 16  # z dimension: 16 for MuJoCo, 4 for Maze2d (App. C.4)
     encoder_hidden: int = 128  # plan-encoder MLP width
     encoder_layers: int = 2  # hidden layers of the plan-encoder MLP
     decoder_embed: int = 128  # plan-decoder width (Table 5)
     decoder_layers: int = 2  # plan-decoder Transformer layers (Table 5)
-    decoder_heads: int = 16  # plan-decoder heads (Table 5)
+    decoder_heads: Positive = 16  # plan-decoder heads (Table 5)
     plan_dropout: float = 0.1  # dropout in encoder and decoder (Table 5)
     decoder_queries: DecoderQueries = "rtg"  # "rtg": queries from R̂^{g_i} + index, z carries the whole plan;
     #                                "teacher": the true previous subgoal in each query (ablation)
     contrastive_weight: float = 0.1  # η in L_PC = L_Pre + η·L_Reg; 0 turns the regularizer off
     temperature: float = 0.1  # τ of the InfoNCE regularizer (paper: 0.05 / 0.1 / 0.2)
     stage1_steps: int = 20_000  # optimizer steps of plan coding
-    stage1_batch_size: int = 128  # Table 5
+    stage1_batch_size: Positive = 128  # Table 5
     stage1_lr: float = 1e-4  # Table 5
     stage1_weight_decay: float = 1e-4
     stage1_warmup_steps: int = 1_000  # linear LR warm-up
 
     # ---- policy (stage 2)
-    context_length: int = 20  # K, steps in the window (Table 4)
+    context_length: Positive = 20  # K, steps in the window (Table 4)
     embed_dim: int = 128  # Table 4
     n_layers: int = 4  # Table 4
-    n_heads: int = 4  # Table 4
-    dropout: float = 0.1  # embedding dropout (Table 4), and attention/residual dropout unless set below
-    attn_dropout: float = -1.0  # dropout on the attention weights; -1 = `dropout`
-    resid_dropout: float = -1.0  # dropout on each block's attention and MLP output; -1 = `dropout`
+    n_heads: Positive = 4  # Table 4
+    dropout: Rate = 0.1  # embedding dropout (Table 4), and attention/residual dropout unless set below
+    attn_dropout: RateOrSame = -1.0  # dropout on the attention weights; -1 = `dropout`
+    resid_dropout: RateOrSame = -1.0  # dropout on each block's attention and MLP output; -1 = `dropout`
     plan_token_mode: PlanTokenLayout = "fused"  # "fused" (z added to the S token, a read there; 3 tokens/step),
     #                    "before_state" ((R̂, z, S, a), read at S) or "separate" ((R̂, S, z, a), read at z)
-    plan_embed: PlanEmbedKind = "mlp"  # how z is embedded: "mlp" (Linear-ReLU-Linear, paper D.1) or "linear"
+    plan_embed: PlanEmbed = "mlp"  # how z is embedded: "mlp" (Linear-ReLU-Linear, paper D.1) or "linear"
     standardize_plans: bool = True  # z -> (z - mean)/std over the dataset before the policy sees it
-    plan_drop_prob: float = 0.0  # stage 2: each step's z replaced by 0 (the mean) with this probability
-    stage2_steps: int = 100_000  # optimizer steps of the policy
-    batch_size: int = 256  # Table 4
+    plan_drop_prob: Rate = 0.0  # stage 2: each step's z replaced by 0 (the mean) with this probability
+    stage2_steps: Positive = 100_000  # optimizer steps of the policy
+    batch_size: Positive = 256  # Table 4
     lr: float = 1e-4  # Table 4
     weight_decay: float = 1e-4  # Table 4
     warmup_steps: int = 10_000  # Table 4 prints 1e5, as long as the whole run; DT's own 1e4 is used
@@ -138,10 +145,10 @@ class TrainConfig:
     bf16: Bf16Setting = "auto"
     compile: bool = False  # torch.compile the policy's training step; off: not measured faster here
     #                        (docs/training.md, "Devices and numerics"); not in the hash
-    attn_impl: AttnImplName = "matmul"  # "matmul" (fastest under bf16) or "sdpa" (fastest in fp32)
+    attn_impl: AttnImpl = DEFAULT_ATTN_IMPL  # "matmul" (fastest under bf16) or "sdpa" (fastest in fp32)
 
     # ---- evaluation
-    target_return: float = 0.0  # in reward units; 0 = the dataset's best episode return (SPEC §3)
+    target_return: float = 0.0  # in reward units; 0 = the dataset's best episode return (docs/design.md, "Evaluation")
     eval_episodes: int = 20  # episodes per evaluation (run as one vectorised batch)
     eval_seed: int = 1_000  # evaluation env seeds are eval_seed + episode index, fixed across runs
     eval_every: int = 0  # policy steps between evaluations during training; 0 = only at the end
@@ -150,32 +157,19 @@ class TrainConfig:
 
     extra: dict[str, Any] = field(default_factory=dict)  # free-form notes carried into the ledger
 
+
+    @model_validator(mode="after")
+    def _heads_divide_widths(self) -> TrainConfig:
+        for width, heads in (("embed_dim", "n_heads"), ("decoder_embed", "decoder_heads")):
+            if getattr(self, width) % getattr(self, heads):
+                raise ValueError(f"{width}={getattr(self, width)} must be divisible by {heads}={getattr(self, heads)}")
+        return self
+
     # ------------------------------------------------------------------ helpers
     def validate(self) -> None:
-        """Raise :class:`ConfigError` naming the first wrong field: type (pydantic, strict: no "3" for
-        an int, no true for a number), choice (the Literal fields), then the ranges below."""
-        for f in dataclasses.fields(self):
-            try:
-                _adapter(f.name).validate_python(getattr(self, f.name), strict=True)
-            except ValidationError as exc:
-                raise ConfigError(f"config {f.name}={getattr(self, f.name)!r}: {_first_error(exc)}") from None
-        for key in ("n_subgoals", "plan_dim", "context_length", "stage2_steps", "batch_size", "stage1_batch_size"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"config {key}={getattr(self, key)}: must be >= 1")
-        if self.embed_dim % self.n_heads or self.decoder_embed % self.decoder_heads:
-            raise ConfigError("config: embed_dim must be divisible by n_heads (and decoder_embed by decoder_heads)")
-        for key in ("dropout", "attn_dropout", "resid_dropout"):
-            value = getattr(self, key)
-            if not (0.0 <= value < 1.0 or (key != "dropout" and value == -1.0)):
-                raise ConfigError(f"config {key}={value}: must be in [0, 1)" + (" or -1 (= dropout)" if key != "dropout" else ""))
-        if not 0.0 <= self.plan_drop_prob < 1.0:
-            raise ConfigError(f"config plan_drop_prob={self.plan_drop_prob}: must be in [0, 1)")
-        if not 0.0 <= self.subgoal_noise_share <= 1.0:
-            raise ConfigError(f"config subgoal_noise_share={self.subgoal_noise_share}: must be in [0, 1]")
-        if not self.subgoal_noise_std >= 0.0:
-            raise ConfigError(f"config subgoal_noise_std={self.subgoal_noise_std}: must be >= 0")
-        if self.rtg_scale <= 0:
-            raise ConfigError("config rtg_scale must be > 0")
+        """Check the config as it is now (a field may have been assigned since it was made): raise
+        :class:`ConfigError` naming the first wrong field, its value and what it allows."""
+        TrainConfig.from_dict(self.to_dict())
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -205,11 +199,14 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - set(known))
+        """A config from plain values (strict types); :class:`ConfigError` names the first wrong one."""
+        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
         if unknown:
             raise ConfigError(f"unknown config keys: {unknown}")
-        return cls(**d)
+        try:
+            return cls(**d)
+        except ValidationError as exc:
+            raise ConfigError(f"config {describe_error(exc)}") from None
 
     @classmethod
     def from_saved(cls, d: dict[str, Any]) -> TrainConfig:
@@ -219,6 +216,26 @@ class TrainConfig:
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
         return cls.from_saved(json.loads(Path(path).read_text()))
+
+
+def describe_error(exc: ValidationError, field: str | None = None) -> str:
+    """pydantic's error as one line: ``key=value: what is allowed``.
+
+    ``field``: the error is of that one field's validator (``--set``), so the value is the caller's to
+    name. The errors of one field are joined (a union such as bf16's says both what it takes), other
+    fields' are counted; a whole-config check (heads dividing a width) names its keys itself.
+    """
+    errs = exc.errors()
+    key = field if field is not None else (str(errs[0]["loc"][0]) if errs[0]["loc"] else "")
+    mine = errs if field is not None else [e for e in errs if e["loc"][:1] == errs[0]["loc"][:1]]
+    # our own validators raise ValueError: their text is the message, without pydantic's "Value error, "
+    msgs = [str(e["ctx"]["error"]) if e["type"] == "value_error" and "error" in e.get("ctx", {}) else e["msg"]
+            for e in mine]
+    msg = "; or ".join(dict.fromkeys(msgs))
+    more = f" (and {len(errs) - len(mine)} more)" if len(errs) > len(mine) else ""
+    if field is not None:
+        return f"{msg}{more}"
+    return f"{key}={errs[0]['input']!r}: {msg}{more}" if key else f"(as a whole): {msg}{more}"
 
 
 # Presets scale budgets. "cpu" also halves the widths: the paper's 128-wide, 4-layer policy costs
@@ -268,41 +285,27 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 @functools.cache
-def _field_types() -> dict[str, Any]:
-    return typing.get_type_hints(TrainConfig)
+def _field_adapter(key: str) -> TypeAdapter:
+    """One field's annotation (type, choices, bounds) as a validator of its own, for ``--set`` text."""
+    info = TrainConfig.__pydantic_fields__[key]
+    return TypeAdapter(Annotated[(info.annotation, *info.metadata)] if info.metadata else info.annotation)
 
 
-@functools.cache
-def _adapter(name: str) -> TypeAdapter:
-    return TypeAdapter(_field_types()[name])
-
-
-def _first_error(exc: ValidationError) -> str:
-    errs = exc.errors()
-    more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
-    return f"{errs[0]['msg']}{more}"
-
-
-def parse_value(key: str, text: str) -> Any:
-    """A ``--set key=value`` string as the field's type (pydantic's string parsing).
-
-    Ints may be written as 1e5; ``extra`` takes JSON. Raises :class:`ConfigError`.
-    """
-    types = _field_types()
-    if key not in types:
+def parse_set(item: str) -> tuple[str, Any]:
+    """A ``--set key=value`` flag as (key, value of the field's type), by pydantic's string parsing
+    ("3" for an int, "true" for a bool, JSON for ``extra``). Raises :class:`ConfigError`."""
+    if "=" not in item:
+        raise ConfigError(f"--set expects key=value, got {item!r}")
+    key, text = item.split("=", 1)
+    if key not in TrainConfig.__dataclass_fields__:
         raise ConfigError(f"--set {key}: unknown config key (see `dtpro train --help` or training/config.py)")
-    if types[key] is int and re.fullmatch(r"\d+(\.\d*)?e\d+", text.strip().lower()):
-        value = float(text)
-        if value != int(value):
-            raise ConfigError(f"--set {key}={text}: expected an integer")
-        text = str(int(value))
+    annotation = TrainConfig.__pydantic_fields__[key].annotation
     try:
-        if key == "extra":
-            return json.loads(text)
-        return _adapter(key).validate_strings(text)
-    except (ValidationError, json.JSONDecodeError) as exc:
-        msg = _first_error(exc) if isinstance(exc, ValidationError) else f"not JSON ({exc})"
-        raise ConfigError(f"--set {key}={text}: {msg}") from None
+        if get_origin(annotation) is dict:  # a mapping has no string form but JSON
+            return key, _field_adapter(key).validate_json(text)
+        return key, _field_adapter(key).validate_strings(text)
+    except ValidationError as exc:
+        raise ConfigError(f"--set {key}={text}: {describe_error(exc, key)}") from None
 
 
 def build_config(
@@ -330,10 +333,6 @@ def build_config(
     # keyword values (the CLI's flags) override the file only where given: None = not given
     d.update({k: v for k, v in kwargs.items() if v is not None})
     for item in overrides or []:
-        if "=" not in item:
-            raise ConfigError(f"--set expects key=value, got {item!r}")
-        key, value = item.split("=", 1)
-        d[key] = parse_value(key, value)
-    cfg = TrainConfig.from_dict(d)
-    cfg.validate()
-    return cfg
+        key, value = parse_set(item)
+        d[key] = value
+    return TrainConfig.from_dict(d)

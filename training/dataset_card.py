@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from dtpro_core.errors import UserError
 from dtpro_core.scoring import normalized_score
 from training.data.loading import load_dataset
 
@@ -37,6 +38,15 @@ def card_summary(dataset_id: str, data_dir: str | Path, behaviour_dir: str | Pat
         "ref_max_score": hi,
         "generation_wall_s": meta.get("generation_wall_s"),
     }
+    try:  # where the data is evaluated, and in which frame; a card of odd data still gets written
+        from training.data.env_resolution import resolve_eval_env
+
+        ev = resolve_eval_env(ds)
+        out.update(eval_env=ev.env_id, frame=ev.frame, eval_env_from=ev.how)
+    except UserError as exc:
+        out["eval_env_error"] = str(exc)
+    if "frame_conversion" in meta:
+        out["frame_conversion"] = meta["frame_conversion"]
     if lo is not None and hi is not None:
         norm = np.asarray(normalized_score(ret, lo, hi))
         out.update(normalized_mean=float(norm.mean()), normalized_std=float(norm.std()),
@@ -86,8 +96,9 @@ def write_card(dataset_id: str, data_dir: str | Path, out_dir: str | Path = "doc
     _plot(dataset_id, ds.episode_returns(), ends - starts, refs, out / f"{dataset_id}.png")
     (out / f"{dataset_id}.json").write_text(json.dumps(s, indent=2) + "\n")
     lines = [f"# Dataset card: `{dataset_id}`", "",
-             f"Generated with `dtpro data make {dataset_id}` (seed {s['seed']}); {s['generator']}; env `{s['env_id']}`; "
-             f"rewards: {s['reward_type']}.", ""]
+             (f"Generated with `dtpro data make {dataset_id}` (seed {s['seed']}); {s['generator']}; env `{s['env_id']}`; "
+              f"rewards: {s['reward_type']}." if s["generator"] else
+              f"Not made here: read from `{ds.source}` ({ds.metadata.get('format')})."), ""]
     if "behaviour" in s:
         b = s["behaviour"]
         fe = b.get("final_eval") or {}
@@ -107,6 +118,12 @@ def write_card(dataset_id: str, data_dir: str | Path, out_dir: str | Path = "doc
                   f"| normalised return | {s['normalized_mean']:.1f} ± {s['normalized_std']:.1f} (max {s['normalized_max']:.1f}) |"]
     if s.get("generation_wall_s") is not None:
         lines.append(f"| generation time | {s['generation_wall_s']:.1f} s |")
+    if s.get("eval_env"):
+        lines.append(f"| evaluation env | `{s['eval_env']}` ({s['eval_env_from']}), frame `{s['frame']}` |")
+    if s.get("frame_conversion"):
+        c = s["frame_conversion"]
+        lines.append(f"| frame conversion | {', '.join(c['converted'])} from `{c['from']}` to `{c['to']}`: {c['formula']}; "
+                     f"D4RL's goal {c['d4rl_goal']} → {c['goal_after_conversion']}; not converted: {c['not_converted']} |")
     lines += ["", f"![returns and lengths]({dataset_id}.png)", ""]
     (out / f"{dataset_id}.md").write_text("\n".join(lines))
     write_index(out)

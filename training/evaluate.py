@@ -14,17 +14,24 @@ from typing import Any
 import numpy as np
 
 from dtpro_core.features import Normalizer, PlanStandardizer
+from dtpro_core.reference_scores import SuiteReference
 from dtpro_core.rollout import Actor, EpisodeResults, ReplacedPlans, run_episodes
 from dtpro_core.scoring import normalized_score
 from training.config import TrainConfig
 from training.data.dataset import OfflineDataset
 
 
-def env_id_of(ds: OfflineDataset, cfg: TrainConfig | None = None) -> str:
-    """The dataset id whose evaluation env scores this dataset (from its sidecar, else its name)."""
-    from pathlib import Path
+def eval_env_of(ds: OfflineDataset, cfg: TrainConfig | None = None):
+    """Where this dataset is evaluated (:func:`training.data.env_resolution.resolve_eval_env`; ``cfg.env``
+    overrides)."""
+    from training.data.env_resolution import resolve_eval_env
 
-    return str(ds.metadata.get("dataset_id") or Path(cfg.dataset if cfg else ds.source).stem)
+    return resolve_eval_env(ds, getattr(cfg, "env", None) if cfg is not None else None)
+
+
+def env_id_of(ds: OfflineDataset, cfg: TrainConfig | None = None) -> str:
+    """The env id whose evaluation env scores this dataset."""
+    return eval_env_of(ds, cfg).env_id
 
 
 def make_envs(dataset_id: str, n: int) -> list[Any]:
@@ -33,11 +40,29 @@ def make_envs(dataset_id: str, n: int) -> list[Any]:
     return [make_eval_env(dataset_id) for _ in range(n)]
 
 
-def reference_scores(ds: OfflineDataset) -> tuple[float, float] | None:
+def reference_scores(ds: OfflineDataset, cfg: TrainConfig | None = None) -> tuple[float, float] | None:
+    """dtpro's own references for this dataset's evaluation env (docs/design.md, "Data and the normalized score"): those in our own sidecar,
+    else the committed / generated ones of the env (never a suite's: see :func:`suite_reference`)."""
+    from training.data.env_resolution import dtpro_refs
+
     lo, hi = ds.metadata.get("ref_min_score"), ds.metadata.get("ref_max_score")
-    if lo is None or hi is None:
-        return None
-    return float(lo), float(hi)
+    if ds.metadata.get("format") == "d4rl-hdf5" and lo is not None and hi is not None:
+        return float(lo), float(hi)
+    return dtpro_refs(env_id_of(ds, cfg), cfg.data_dir if cfg is not None else "datasets")
+
+
+def suite_reference(ds: OfflineDataset, cfg: TrainConfig | None = None) -> SuiteReference | None:
+    """D4RL's or Minari's own references for this data, when it is named as theirs."""
+    return eval_env_of(ds, cfg).suite
+
+
+def add_suite_score(out: dict[str, Any], returns: np.ndarray, suite: SuiteReference | None) -> None:
+    """``out["suite_score"]``: the normalized score with the suite's references, labelled."""
+    if suite is None:
+        return
+    scores = np.asarray(normalized_score(returns, suite.ref_min, suite.ref_max))
+    out["suite_score"] = {**suite.to_dict(), "normalized_score_mean": float(scores.mean()),
+                          "normalized_score_std": float(scores.std())}
 
 
 def progress_printer(label: str, max_steps: int | None, every_s: float = 10.0) -> Callable[[int, int, int], None]:
@@ -69,8 +94,10 @@ def evaluate_actor(
     refs: tuple[float, float] | None,
     record_actions: bool = False,
     progress_label: str | None = None,
+    suite: SuiteReference | None = None,
 ) -> tuple[dict[str, Any], EpisodeResults]:
-    """Score ``actor`` on seeds eval_seed + i. ``progress_label`` prints a progress line every 10 s."""
+    """Score ``actor`` on seeds eval_seed + i. ``progress_label`` prints a progress line every 10 s.
+    ``refs`` are dtpro's own references (``normalized_score_*``); ``suite``'s go to ``suite_score``."""
     envs = make_envs(dataset_id, n_episodes)
     space = envs[0].action_space
     seeds = [eval_seed + i for i in range(n_episodes)]
@@ -92,6 +119,8 @@ def evaluate_actor(
         out["normalized_score_mean"] = float(scores.mean())
         out["normalized_score_std"] = float(scores.std())
         out["ref_min_score"], out["ref_max_score"] = refs
+        out["reference_scores"] = "dtpro (measured on this env)"
+    add_suite_score(out, res.returns, suite)
     return out, res
 
 
@@ -115,7 +144,8 @@ def evaluate_run(
     if plan_source != "real":
         actor = ReplacedPlans(actor, plan_source, plan_pool, seed=cfg.seed)
     out, _ = evaluate_actor(
-        actor, norm, env_id_of(ds, cfg), cfg.eval_episodes, cfg.eval_seed, target, reference_scores(ds),
+        actor, norm, env_id_of(ds, cfg), cfg.eval_episodes, cfg.eval_seed, target, reference_scores(ds, cfg),
+        suite=suite_reference(ds, cfg),
         progress_label=f"eval, {plan_source} z" if progress and coder is not None else ("eval" if progress else None),
     )
     return out

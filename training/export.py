@@ -1,4 +1,4 @@
-"""`dtpro export`: a trained run → a policy bundle (SPEC §4) that serving loads with onnxruntime.
+"""`dtpro export`: a trained run → a policy bundle (docs/design.md, "The policy bundle") that serving loads with onnxruntime.
 
 ``policy.onnx`` is :class:`LastActionPolicy`: a full left-padded window of K steps with its
 attention mask in, the last step's action out, the final layer computing only the position that is
@@ -95,7 +95,10 @@ def export_bundle(
     skip_final_layer: bool = True,
 ) -> Path:
     """Write ``out_dir`` (replacing it) with the ONNX files and a manifest, then verify it loads."""
+    from training.evaluate import eval_env_of
+
     cfg, policy = art.cfg, art.policy.eval()
+    eval_env = eval_env_of(art.dataset, cfg)
     out = Path(out_dir)
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -169,8 +172,10 @@ def export_bundle(
         "name": name,
         "version": cfg.hash(),
         "method": cfg.method,
-        "env_id": str(art.dataset.metadata.get("dataset_id") or Path(cfg.dataset).stem),
-        "dataset_id": str(art.dataset.metadata.get("dataset_id") or Path(cfg.dataset).stem),
+        # the env and frame the policy was trained for (from the data: training/data/env_resolution.py)
+        "env_id": eval_env.env_id,
+        "env_frame": eval_env.frame,
+        "dataset_id": eval_env.data_name,
         "obs_dim": obs_dim,
         "act_dim": act_dim,
         "plan_dim": plan_dim,
@@ -213,7 +218,7 @@ def export_and_evaluate(
     """Export a run, then score the *bundle* (onnxruntime) and record that in its manifest."""
     from dtpro_core.envs.registry import make_eval_env, max_episode_steps
     from dtpro_core.features import Normalizer
-    from training.evaluate import env_id_of, evaluate_actor, reference_scores
+    from training.evaluate import env_id_of, evaluate_actor, reference_scores, suite_reference
     from training.trainer import load_run
 
     art = load_run(run_dir)
@@ -227,8 +232,8 @@ def export_and_evaluate(
     bundle = load_bundle(out)
     norm = Normalizer.from_dict(bundle.manifest.model_dump())
     ev, _ = evaluate_actor(
-        bundle, norm, env_id, eval_episodes, art.cfg.eval_seed, art.target_return, reference_scores(art.dataset),
-        progress_label="export: scoring the bundle (onnxruntime)",
+        bundle, norm, env_id, eval_episodes, art.cfg.eval_seed, art.target_return, reference_scores(art.dataset, art.cfg),
+        progress_label="export: scoring the bundle (onnxruntime)", suite=suite_reference(art.dataset, art.cfg),
     )
     ev.pop("returns", None)
     ev["seeds"] = f"{ev['seeds'][0]}..{ev['seeds'][-1]}"  # eval_seed + i, i < n_episodes

@@ -13,6 +13,29 @@ from training.device import device_info
 from training.evaluate import evaluate_run
 
 
+def preflight(cfg: TrainConfig, quiet: bool = False) -> dict[str, Any]:
+    """Open the dataset, decide its evaluation env and check the data against it, before training:
+    every problem is a one-line error here, not a traceback after an hour of training. Measures
+    dtpro's own references for a maze env that has none yet (seconds; cached in the data folder)."""
+    from training.data.env_resolution import check_against_env, dtpro_refs, resolve_eval_env
+    from training.data.loading import load_dataset
+
+    ds = load_dataset(cfg.dataset, cfg.data_dir)
+    ev = resolve_eval_env(ds, cfg.env)
+    checked = check_against_env(ds, ev)
+    if ds.metadata.get("ref_min_score") is None or ds.metadata.get("format") != "d4rl-hdf5":
+        dtpro_refs(ev.env_id, cfg.data_dir, compute=True)
+    out = {**ev.to_dict(), "checked": checked}
+    if "frame_conversion" in ds.metadata:
+        out["frame_conversion"] = ds.metadata["frame_conversion"]
+    if not quiet:
+        conv = ", converted from D4RL's maze2d frame" if "frame_conversion" in ds.metadata else ""
+        print(f"[data] evaluation env {ev.env_id} ({ev.how}; frame {ev.frame}{conv})", flush=True)
+        for note in ev.notes:
+            print(f"[data] note: {note}", flush=True)
+    return out
+
+
 def train_and_record(
     cfg: TrainConfig,
     write_ledger: bool = True,
@@ -37,6 +60,7 @@ def train_and_record(
             f"the working tree has uncommitted changes ({rev}): a row in {path} must name the commit it was "
             "trained at. Commit first, write to a scratch ledger (the default), or pass --allow-dirty"
         )
+    eval_env = preflight(cfg, quiet=quiet)  # an env the data cannot be scored on is refused before training
     t0 = time.perf_counter()
     art = train(cfg, quiet=quiet)
     cfg = art.cfg  # with bf16 resolved for the device it trained on: the hash names the numerics
@@ -68,7 +92,7 @@ def train_and_record(
     if cfg.method == "dtpro" and cfg.rtg_source != "dataset":
         method += f"-{cfg.rtg_source}-rtg"
     result: dict[str, Any] = {
-        "dataset": str(ev["dataset_id"]),
+        "dataset": eval_env["data_name"],
         "method": method,
         "seed": cfg.seed,
         "normalized_score": score,
@@ -84,6 +108,11 @@ def train_and_record(
         **({"success_rate_zeroed_z": plan_ablation["zeroed"]["success_rate"],
             "success_rate_shuffled_z": plan_ablation["shuffled"]["success_rate"]}
            if plan_ablation and "success_rate" in ev else {}),
+        # the data's own suite (D4RL's REF_MIN/REF_MAX, or Minari's metadata), beside our own score above
+        **({"suite_score": {k: ev["suite_score"][k] for k in ("suite", "name", "ref_min_score", "ref_max_score",
+                                                              "normalized_score_mean", "source")}}
+           if "suite_score" in ev else {}),
+        **({"env_id": eval_env["env_id"], "eval_env": eval_env} if eval_env["data_name"] != eval_env["env_id"] else {}),
         "eval_episodes": ev["n_episodes"],
         "target_return": ev["target_return"],
         "train_steps": {"stage1": cfg.stage1_steps if cfg.method == "dtpro" else 0, "stage2": cfg.stage2_steps,

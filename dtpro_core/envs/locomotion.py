@@ -4,7 +4,7 @@ Torch-free (the driver, ``dtpro drive``, imports it). D4RL's locomotion datasets
 ``*-v2`` envs with mujoco-py, which no longer installs; ours are made on gymnasium's ``*-v5`` with the
 D4RL recipe (a SAC behaviour policy stopped at the "medium" level, see
 :mod:`training.datagen.locomotion`). Scores are normalised with D4RL's ``REF_MAX`` (the expert level)
-and a random-policy ``ref_min`` measured on our own env (SPEC §2).
+and a random-policy ``ref_min`` measured on our own env (docs/design.md, "Data and the normalized score").
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 # halfcheetah 17 dims: positions without x, then velocities) and its 1000-step time limit.
 LOCOMOTION_ENVS: dict[str, str] = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5"}
 
-# D4RL's normalisation constants (d4rl/infos.py). REF_MAX is what SPEC §2 tells us to use; D4RL's
+# D4RL's normalisation constants (d4rl/infos.py). REF_MAX is what the design (docs/design.md) uses; D4RL's
 # REF_MIN (a random policy on v2) is kept for comparison only: our ref_min is measured on v5.
 D4RL_REF_MAX: dict[str, float] = {"hopper": 3234.3, "walker2d": 4592.3, "halfcheetah": 12135.0}
 D4RL_REF_MIN: dict[str, float] = {"hopper": -20.272305, "walker2d": 1.629008, "halfcheetah": -280.178953}

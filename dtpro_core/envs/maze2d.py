@@ -26,7 +26,7 @@ Where today's environment differs from D4RL's (details in the docstrings below):
 - Reset. D4RL started in any free cell (goal cell included) with ±0.1 uniform position noise and
   N(0, 0.1²) velocity noise. We keep gymnasium-robotics' reset: a uniformly random free cell other
   than the goal cell, ±0.25 uniform position noise, zero velocity.
-- Reward. gymnasium-robotics' sparse radius is 0.45; D4RL's (and SPEC §2's) is 0.5. We compute the
+- Reward. gymnasium-robotics' sparse radius is 0.45; D4RL's (and docs/design.md's) is 0.5. We compute the
   reward ourselves with 0.5 and ignore the inner env's reward.
 """
 

@@ -1,4 +1,4 @@
-"""The one in-memory dataset form used by every part of dtpro (SPEC §2).
+"""The one in-memory dataset form used by every part of dtpro (docs/design.md, "Data and the normalized score").
 
 Flat arrays, D4RL style: ``observations (N, obs_dim)``, ``actions (N, act_dim)``, ``rewards (N,)``,
 ``terminals (N,)`` and ``timeouts (N,)``. Episode boundaries are derived, never stored separately, so

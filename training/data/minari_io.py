@@ -1,6 +1,10 @@
 """Minari dataset folders, read from local files only (nothing is downloaded).
 
-A Minari dataset folder holds ``metadata.json`` and ``data/main_data.hdf5``; the HDF5 file has one
+A Minari dataset folder holds ``data/main_data.hdf5`` and ``data/metadata.json`` (where minari 0.5
+writes it: ``minari/dataset/minari_storage.py``; older folders, and the ones :func:`write_minari_folder`
+writes, have ``metadata.json`` beside ``data/``: both are read). The metadata names the env the data was
+recorded on (``env_spec``, ``eval_env_spec``: gymnasium ``EnvSpec`` JSON strings) and may carry
+``ref_min_score`` / ``ref_max_score``; :mod:`training.data.env_resolution` uses them. The HDF5 file has one
 group per episode, ``episode_<id>``, each with ``observations (T+1, obs_dim)`` (the final
 observation included), ``actions (T, act_dim)``, ``rewards (T,)``, ``terminations (T,)`` and
 ``truncations (T,)``. Dict observation spaces are stored as a sub-group of arrays; we read the key
@@ -49,22 +53,36 @@ def _array(group: h5py.Group, key: str, src: str, obs_key: str | None = None) ->
     return arr
 
 
+def metadata_file(root: Path) -> Path | None:
+    """The folder's ``metadata.json``: ``data/metadata.json`` (minari >= 0.5) or ``metadata.json``."""
+    for candidate in (root / "data" / "metadata.json", root / "metadata.json"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
 def read_minari_folder(folder: str | Path, *, obs_key: str = "observation") -> OfflineDataset:
-    """Read a local Minari dataset folder into an :class:`OfflineDataset`."""
+    """Read a local Minari dataset folder into an :class:`OfflineDataset`.
+
+    ``metadata`` holds the folder's ``metadata.json`` (none: only ``format``, and the env must then be
+    named with ``--env``)."""
     root = Path(folder)
     src = str(root)
-    meta_file = root / "metadata.json"
     main = _main_file(root)
     if not root.is_dir():
         raise DatasetError(src, "<folder>", "no such folder")
     if not main.is_file():
+        if (root / "main_data.hdf5").is_file():
+            raise DatasetError(src, "<folder>", f"this is the data/ folder of a Minari dataset; pass its parent, {root.parent}")
         raise DatasetError(src, "data/main_data.hdf5", "missing (not a Minari dataset folder?)")
     meta: dict[str, Any] = {"format": "minari"}
-    if meta_file.is_file():
+    meta_file = metadata_file(root)
+    if meta_file is not None:
         try:
             meta.update(json.loads(meta_file.read_text()))
         except json.JSONDecodeError as exc:
             raise DatasetError(str(meta_file), "<metadata.json>", f"not valid JSON ({exc})") from exc
+        meta["metadata_file"] = str(meta_file)
     msrc = str(main)
     try:
         f = h5py.File(main, "r")
