@@ -31,25 +31,19 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from training.models.decision_transformer import DecisionTransformer  # noqa: E402
+from record import header, utc_now, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
+
+from training.models.decision_transformer import DecisionTransformer, PolicyConfig  # noqa: E402
 
 OBS, ACT, PLAN = 17, 6, 16  # walker2d-sized
 
 
 def make_model(impl: str, mode: str = "separate", dropout: float = 0.1) -> DecisionTransformer:
     torch.manual_seed(0)
-    return DecisionTransformer(
-        OBS,
-        ACT,
-        PLAN if mode != "off" else None,
-        context_length=20,
-        embed_dim=128,
-        n_layers=4,
-        n_heads=4,
-        dropout=dropout,
-        plan_token_mode=mode,
-        attn_impl=impl,
-    )
+    return DecisionTransformer(PolicyConfig(
+        OBS, ACT, PLAN if mode != "off" else None, context_length=20, embed_dim=128, n_layers=4, n_heads=4,
+        dropout=dropout, plan_token_mode=mode, attn_impl=impl,
+    ))
 
 
 def make_batch(b: int, k: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
@@ -244,13 +238,8 @@ def main() -> None:
     record = json.loads(out.read_text()) if out.exists() and len(sections) < 3 else {}
     record.update(
         {
-            "benchmark": "bench_attention",
-            "machine": {
-                "cpu": platform.processor() or platform.machine(),
-                "threads": args.threads,
-                "torch": torch.__version__,
-                "python": platform.python_version(),
-            },
+            **header("bench_attention", cpu=platform.processor() or platform.machine(), threads=args.threads,
+                     torch=torch.__version__),
             "model": {
                 "obs_dim": OBS,
                 "act_dim": ACT,
@@ -271,12 +260,10 @@ def main() -> None:
         # Each section is self-contained (its baseline is measured in the same process), so a
         # section rerun on its own may replace the previous one in the record.
         record[name] = runners[name]() | {
-            "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "date": utc_now(),
             "args": vars(args),
         }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(record, indent=2))
-    print(f"\nwrote {out}")
+    write(out, record)
 
 
 if __name__ == "__main__":

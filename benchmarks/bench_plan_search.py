@@ -1,4 +1,4 @@
-"""Speed of plan search (SPEC §3): the fast exact search against the naive O(n·T²) oracle.
+"""Speed of plan search (docs/design.md, "Plan search"): the fast exact search against the naive O(n·T²) oracle.
 
 For each dataset variant it times, in the same process:
 
@@ -30,8 +30,6 @@ RTG goes up somewhere: the general, non-monotone search).
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
 import os
 import platform
 import statistics
@@ -43,6 +41,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from record import finish, header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
+
 from training.data.dataset import OfflineDataset  # noqa: E402
 from training.plan_search import (  # noqa: E402
     build_subgoal_dataset,
@@ -306,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="benchmarks/results/plan_search.json")
     args = parser.parse_args(argv)
 
-    load_at_start = os.getloadavg() if hasattr(os, "getloadavg") else None
+    head = header("plan_search")  # at the start: its load average is the one the runs start under
     if args.dataset:
         variants = [(Path(args.dataset).name, load_dataset(args.dataset, args.max_episode_steps))]
     else:
@@ -323,28 +323,20 @@ def main(argv: list[str] | None = None) -> int:
     records = [bench_variant(name, ds, args) for name, ds in variants]
 
     result = {
-        "benchmark": "plan_search",
-        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        **head,
         "machine": {
+            **head["machine"],
             "cpu_count": os.cpu_count(),
-            "affinity_cpus": len(os.sched_getaffinity(0))
-            if hasattr(os, "sched_getaffinity")
-            else None,
-            "platform": platform.platform(),
+            "affinity_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
             "cpu_model": cpu_model(),
-            "load_average_at_start": list(load_at_start) if load_at_start else None,
-            "python": platform.python_version(),
+            "load_average_at_start": head["machine"]["load_average_start"],
             "numpy": np.__version__,
         },
         "config": {k: v for k, v in vars(args).items() if k != "out"},
         "target": "fast >= 100x naive on 1M steps",
         "variants": records,
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"\nwrote {out}")
+    write(args.out, finish(result))
     return 0 if all(r["agree"] for r in records) else 1
 
 

@@ -21,10 +21,7 @@ the record gives p50/p90/p99 of each, the p50 and p99 ratios and the p50 overhea
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
-import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -36,6 +33,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from record import finish, header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
 
 from clients.driver import make_env  # noqa: E402
 from serving.client import DTProClient  # noqa: E402
@@ -122,7 +121,8 @@ def pct(xs: list[float]) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> dict:
-    load_start = os.getloadavg()[0]
+    head = header("server_step")
+    load_start = head["machine"]["load_average_start"][0]
     models_dir = Path(args.models_dir)
     if args.make_bundle:
         models_dir = make_bundle(Path(args.make_bundle))
@@ -170,12 +170,9 @@ def run(args: argparse.Namespace) -> dict:
     m = model.manifest
     tc = m.training_config
     return {
-        "benchmark": "server_step",
-        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
-                    # a shared machine: the 1-minute load average says how contended the run was
-                    "loadavg_1m_start": load_start, "loadavg_1m_end": os.getloadavg()[0]},
+        **finish(head),
+        # a shared machine: the 1-minute load average says how contended the run was (also in "machine")
+        "machine": {**head["machine"], "loadavg_1m_start": load_start, "loadavg_1m_end": os.getloadavg()[0]},
         "server": {"http": args.http, "loop": args.loop, "worker_threads": args.worker_threads, "ort_intra_op_threads": 1,
                    "transport": "loopback TCP, one keep-alive connection; server in a subprocess, client in this one"},
         "model": {"name": name, "method": m.method, "version": m.version, "context_length": m.context_length,
@@ -214,10 +211,7 @@ def main() -> int:
     print(f"means: e2e {b['end_to_end']:.3f} ms = client+HTTP {b['end_to_end'] - b['server_step_mean_ms']:.3f} + server step "
           f"{b['server_step_mean_ms']:.3f} (of which model in the pool {b['server_model_mean_ms']:.3f}; in-process floor {b['model_floor_in_process']:.3f})")
     print(f"served actions equal the floor's: {rec['served_actions_equal_floor_actions']}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rec, indent=2) + "\n")
-    print(f"wrote {out}")
+    write(args.out, rec)
     return 0 if rec["served_actions_equal_floor_actions"] else 1
 
 

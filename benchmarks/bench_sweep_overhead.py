@@ -25,6 +25,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from record import header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
+
 
 def _rss_kib(pid: int) -> int:
     try:
@@ -82,6 +84,7 @@ def main() -> None:
     ap.add_argument("--hold", type=float, default=3.0, help="seconds each no-op trial's subprocess sleeps")
     args = ap.parse_args()
     noop = [sys.executable, "-c", f"import time; time.sleep({args.hold})"]
+    head = header("sweep_overhead")
 
     # baseline: the same subprocesses, as many at once as there are cores, no Ray
     t = time.perf_counter()
@@ -135,7 +138,10 @@ def main() -> None:
     shutdown_s = time.perf_counter() - t
 
     rec = {
-        "machine": f"{platform.machine()} cpus={os.cpu_count()}", "ray": ray.__version__, "trials": args.trials,
+        **head,
+        # this record's "machine" has always been one line of text; the header's facts are in "machine_info"
+        "machine": f"{platform.machine()} cpus={os.cpu_count()}", "machine_info": head["machine"],
+        "ray": ray.__version__, "trials": args.trials,
         "hold_s": args.hold, "ray_startup_s": round(startup_s, 2), "ray_shutdown_s": round(shutdown_s, 2),
         "direct_subprocesses_s": round(direct_s, 2), "tune_trials_s": round(tune_s, 2),
         "tune_overhead_per_trial_s": round((tune_s - direct_s) / args.trials, 2),
@@ -147,7 +153,7 @@ def main() -> None:
     }
     print(json.dumps(rec, indent=2))
     out = ROOT / "benchmarks" / "results" / "sweep_overhead.json"
-    out.write_text(json.dumps(rec, indent=2) + "\n")
+    write(out, rec)
     print(f"Ray start-up {startup_s:.1f} s; Ray's processes {rec['rss_mib_with_trials_total']:.0f} MiB RSS with "
           f"{min(args.trials, os.cpu_count() or 1)} trials running; Tune / direct wall time {rec['ratio_tune_vs_direct']:.2f}x "
           f"(+{rec['tune_overhead_per_trial_s']:.2f} s per trial); wrote {out}", file=sys.stderr)

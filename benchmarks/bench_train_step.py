@@ -21,17 +21,12 @@ training lanes first (SIGSTOP / SIGCONT); the record holds the load average as m
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
-import os
-import platform
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+from record import finish, header, load_average, write  # benchmarks/record.py (the script's folder)
 
 from training.config import build_config
 from training.device import autocast, device_info, native_bf16, resolve_device, synchronize
@@ -118,7 +113,8 @@ def main(argv: list[str] | None = None) -> dict:
         names.insert(0, "fp32")  # the baseline is always measured
     data = synthetic_data(4, 2, args.steps)
     plans = np.random.default_rng(1).normal(size=(data.n_steps, 4)).astype(np.float32)
-    load_before = os.getloadavg()
+    head = header("train_step", argv=argv, torch_threads=torch.get_num_threads(), **device_info(device))
+    load_before = head["machine"]["load_average_start"]
     steps, warm_s = {}, {}
     for name in names:
         step, cfg = make_step(args.preset, args.method, device, data, plans, **VARIANTS[name])
@@ -138,12 +134,8 @@ def main(argv: list[str] | None = None) -> dict:
     med = {k: statistics.median(v) * 1e3 for k, v in rounds.items()}
     ratio = {k: med[k] / med["fp32"] for k in med}
     record = {
-        "benchmark": "train_step",
-        "command": "python " + " ".join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])]),
-        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
-                    "python": platform.python_version(), **device_info(device)},
-        "load_average_before": load_before, "load_average_after": os.getloadavg(),
+        **finish(head),
+        "load_average_before": load_before, "load_average_after": load_average(),
         "config": {"preset": args.preset, "method": args.method, "batch_size": cfg.batch_size,
                    "context_length": cfg.context_length, "embed_dim": cfg.embed_dim, "n_layers": cfg.n_layers,
                    "rounds": args.rounds, "iters": args.iters, "warmup": args.warmup},
@@ -157,10 +149,7 @@ def main(argv: list[str] | None = None) -> dict:
           f" load average {load_before[0]:.2f} -> {record['load_average_after'][0]:.2f}")
     for k in med:
         print(f"  {k:14s} {med[k]:8.2f} ms/step  x{ratio[k]:.2f} of fp32")
-    out = Path(args.out or f"benchmarks/results/train_step_{args.preset}_{device.type}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(record, indent=2) + "\n")
-    print(f"wrote {out}")
+    write(args.out or f"benchmarks/results/train_step_{args.preset}_{device.type}.json", record)
     return record
 
 

@@ -21,11 +21,11 @@ the same distance of dataset z themselves. ``--target-return`` evaluates at anot
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+from record import finish, header, write  # benchmarks/record.py: a script's folder is on sys.path
 
 
 class _Recording:
@@ -110,6 +110,7 @@ def main() -> int:
     p.add_argument("--coverage", action="store_true", help="also measure the encoder's run-time input against the data")
     p.add_argument("--out", default=None, help="JSON record (default benchmarks/results/plan_token_probe-<dataset>-<run>.json)")
     args = p.parse_args()
+    head = header("plan_token_probe")
 
     import torch
 
@@ -153,12 +154,10 @@ def main() -> int:
               f"of steps, above its max {100 * cov['rtg_above_data_max_at_step']:.1f}%; z Mahalanobis distance "
               f"{cov['z_mahalanobis_run_mean']:.2f} (dataset z: {cov['z_mahalanobis_data_mean']:.2f})")
     suffix = "" if args.target_return is None else f"-target{args.target_return:g}"
-    out = Path(args.out or f"benchmarks/results/plan_token_probe-{env_id}-{Path(args.run_dir).name}{suffix}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"run_dir": args.run_dir, "dataset": env_id, "episodes": args.episodes,
-                               "eval_seed": art.cfg.eval_seed, "target_return": target, "results": rows, "coverage": cov,
-                               "ratio_to_real": {m: r["return_mean"] / real for m, r in rows.items()}}, indent=2) + "\n")
-    print(f"wrote {out}")
+    out = args.out or f"benchmarks/results/plan_token_probe-{env_id}-{Path(args.run_dir).name}{suffix}.json"
+    write(out, finish({**head, "run_dir": args.run_dir, "dataset": env_id, "episodes": args.episodes,
+                       "eval_seed": art.cfg.eval_seed, "target_return": target, "results": rows, "coverage": cov,
+                       "ratio_to_real": {m: r["return_mean"] / real for m, r in rows.items()}}))
     return 0
 
 

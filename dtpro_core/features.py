@@ -3,7 +3,7 @@
 
 - states: ``(s - state_mean) / state_std`` with the dataset's statistics (DT / CORL convention);
 - returns-to-go: ``R̂ / rtg_scale``; the RTG itself stays in reward units and is decremented by
-  each reward as received (SPEC §3);
+  each reward as received (docs/design.md, "Evaluation");
 - latent plans: ``(z - plan_mean) / plan_std`` with the dataset's z statistics (:class:`PlanStandardizer`).
 """
 
@@ -45,7 +45,7 @@ class Normalizer:
 
 @dataclass(frozen=True)
 class PlanStandardizer:
-    """z -> (z - plan_mean) / plan_std with the dataset's z statistics (SPEC §3, revised).
+    """z -> (z - plan_mean) / plan_std with the dataset's z statistics (docs/design.md, "The policy and its token layout").
 
     Computed once after plan coding over every dataset step's z from the frozen encoder, then used
     for the policy's training windows, at evaluation and (as manifest fields) by the server. The raw

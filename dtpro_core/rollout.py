@@ -4,7 +4,7 @@ One code path acts for offline evaluation (torch models), for ONNX bundles and f
 reference behaviour, so "the served action equals the evaluated action" is a property of shared
 code, not of two implementations kept in step by hand.
 
-Per step t of an episode (SPEC §3, §5):
+Per step t of an episode (docs/design.md, "Evaluation" and "Episodes"):
   1. R̂_t = target_return − Σ_{i<t} r_i   (reward units; scaled only when fed to a network)
   2. z_t = std(f_θ(norm(S_t), R̂_t / rtg_scale)) — one-step replanning (DT-Pro only), standardized
      with the dataset's z mean/std
@@ -50,7 +50,7 @@ PLAN_SOURCES = ("real", "zeroed", "shuffled")
 
 
 class ReplacedPlans:
-    """An Actor whose plans are replaced: the check that a trained DT-Pro *uses* z (SPEC §3).
+    """An Actor whose plans are replaced: the check that a trained DT-Pro *uses* z (docs/design.md).
 
     ``"zeroed"``: z = 0, i.e. the dataset's mean z once standardized (no plan information, the most
     typical value). ``"shuffled"``: z of random dataset steps (``pool``: standardized z, one row per

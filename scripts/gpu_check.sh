@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The prepared GPU check (issue 23 item 2): DT and DT-Pro at the paper's sizes on maze2d-medium-dense,
+# The prepared GPU check: DT and DT-Pro at the paper's sizes on maze2d-medium-dense,
 # seed 0, as many of the 100k policy steps as fit in the budget (training/gpu_check.py says how).
 #
 #   bash scripts/gpu_check.sh wheels      # here, before the call: the cp312 wheels the GPU image lacks -> .whl/

@@ -1,4 +1,4 @@
-"""Score trained runs at several target returns (the "small target sweep" of issue 13).
+"""Score trained runs at several target returns (a small target sweep; docs/training.md).
 
     python scripts/target_sweep.py RUN_DIR... --targets 2500 3000 3500 4000 [--episodes 50]
         [--eval-seed 1000] [--out benchmarks/results/target_sweep-walker2d-medium.json]

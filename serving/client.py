@@ -4,7 +4,9 @@ Both raise :class:`DTProError` ``(status, code, message)`` for every error respo
 step after a connection-level failure (connect/read/write errors, timeouts): steps are idempotent on
 the server (same index and body → the same action), so a retry can never double-apply a step.
 Creating an episode is retried only when the request provably never reached the server (connect
-error); ending one is never retried (a second DELETE would be a 404).
+error); ending one is never retried (a second DELETE would be a 404). One :class:`RetryPolicy`
+(attempts and exponential backoff) drives every resend, sync and async, HTTP and stream; what each
+request retries on is said where it is sent.
 
 Responses are parsed into :mod:`serving.schemas` models, ignoring fields this client does not know,
 so an older client keeps working against a newer server.
@@ -26,7 +28,8 @@ import asyncio
 import contextlib
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import httpx
@@ -44,6 +47,14 @@ from serving.schemas import (
 )
 
 M = TypeVar("M", bound=BaseModel)
+T = TypeVar("T")
+Errors = tuple[type[BaseException], ...]
+
+# What each request may be resent after. A step is idempotent, so any transport failure; a create only
+# when it cannot have reached the server; a DELETE never.
+ANY_TRANSPORT_ERROR: Errors = (httpx.TransportError,)
+NEVER_SENT: Errors = (httpx.ConnectError,)
+NO_RETRY: Errors = ()
 
 
 class DTProError(Exception):
@@ -103,18 +114,46 @@ def _denied(exc: Exception) -> DTProError:
         return DTProError(status, "bad_response", f"stream refused: {exc}")
 
 
+@dataclass(frozen=True)
+class RetryPolicy:
+    """Up to ``retries`` resends after a failure in ``retry_on``, waiting ``backoff_s · 2**k`` before
+    resend k+1; the last failure is raised as it came. Errors outside ``retry_on`` (a
+    :class:`DTProError`: the server answered) are raised at once."""
+
+    retries: int = 3
+    backoff_s: float = 0.05
+
+    def delay(self, attempt: int) -> float:
+        return self.backoff_s * (2**attempt)
+
+    def call(self, send: Callable[[], T], retry_on: Errors) -> T:
+        for attempt in range(self.retries):
+            with contextlib.suppress(*retry_on):
+                return send()
+            time.sleep(self.delay(attempt))
+        return send()  # the last attempt: its failure is the caller's
+
+    async def acall(self, send: Callable[[], Awaitable[T]], retry_on: Errors) -> T:
+        for attempt in range(self.retries):
+            with contextlib.suppress(*retry_on):
+                return await send()
+            await asyncio.sleep(self.delay(attempt))
+        return await send()
+
+
 class _Common:
     def __init__(self, base_url: str, api_key: str | None, retries: int, backoff_s: float, timeout: float = 10.0) -> None:
         self.base_url = base_url.rstrip("/")
         self.retries, self.backoff_s, self.timeout = retries, backoff_s, timeout
+        self.retry = RetryPolicy(retries, backoff_s)
         self.headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+
+    def _http_options(self) -> dict[str, Any]:
+        return {"base_url": self.base_url, "headers": self.headers, "timeout": self.timeout}
 
     def _stream_url(self, episode_id: str) -> str:
         scheme, _, rest = self.base_url.partition("://")
         return f"{'wss' if scheme == 'https' else 'ws'}://{rest}/v1/episodes/{episode_id}/stream"
-
-    def _delay(self, attempt: int) -> float:
-        return self.backoff_s * (2**attempt)
 
     @staticmethod
     def _step_body(observation: Sequence[float] | np.ndarray, reward: float, step: int) -> dict[str, Any]:
@@ -123,17 +162,10 @@ class _Common:
 
 # ----------------------------------------------------------------------------------------- sync
 class DTProClient(_Common):
-    def __init__(
-        self,
-        base_url: str,
-        api_key: str | None = None,
-        timeout: float = 10.0,
-        retries: int = 3,
-        backoff_s: float = 0.05,
-        transport: httpx.BaseTransport | None = None,
-    ) -> None:
+    def __init__(self, base_url: str, api_key: str | None = None, timeout: float = 10.0, retries: int = 3,
+                 backoff_s: float = 0.05, transport: httpx.BaseTransport | None = None) -> None:
         super().__init__(base_url, api_key, retries, backoff_s, timeout)
-        self._http = httpx.Client(base_url=self.base_url, headers=self.headers, timeout=timeout, transport=transport)
+        self._http = httpx.Client(**self._http_options(), transport=transport)
 
     def __enter__(self) -> DTProClient:
         return self
@@ -144,32 +176,25 @@ class DTProClient(_Common):
     def close(self) -> None:
         self._http.close()
 
-    def _send(self, method: str, path: str, retry_on: tuple[type[Exception], ...], **kw: Any) -> httpx.Response:
-        for attempt in range(self.retries + 1):
-            try:
-                return self._http.request(method, path, **kw)
-            except retry_on:
-                if attempt == self.retries:
-                    raise
-                time.sleep(self._delay(attempt))
-        raise AssertionError("unreachable")
+    def _send(self, method: str, path: str, retry_on: Errors, **kw: Any) -> httpx.Response:
+        return self.retry.call(lambda: self._http.request(method, path, **kw), retry_on)
 
     def create_episode(self, model: str | None = None, target_return: float | None = None) -> EpisodeCreated:
         body = {k: v for k, v in {"model": model, "target_return": target_return}.items() if v is not None}
-        return _parse(self._send("POST", "/v1/episodes", (httpx.ConnectError,), json=body), EpisodeCreated)
+        return _parse(self._send("POST", "/v1/episodes", NEVER_SENT, json=body), EpisodeCreated)
 
     def step(self, episode_id: str, observation: Sequence[float] | np.ndarray, reward: float = 0.0, step: int = 0) -> StepResponse:
         body = self._step_body(observation, reward, step)
-        return _parse(self._send("POST", f"/v1/episodes/{episode_id}/step", (httpx.TransportError,), json=body), StepResponse)
+        return _parse(self._send("POST", f"/v1/episodes/{episode_id}/step", ANY_TRANSPORT_ERROR, json=body), StepResponse)
 
     def get_episode(self, episode_id: str) -> EpisodeStatus:
-        return _parse(self._send("GET", f"/v1/episodes/{episode_id}", (httpx.TransportError,)), EpisodeStatus)
+        return _parse(self._send("GET", f"/v1/episodes/{episode_id}", ANY_TRANSPORT_ERROR), EpisodeStatus)
 
     def end_episode(self, episode_id: str) -> EpisodeSummary:
-        return _parse(self._send("DELETE", f"/v1/episodes/{episode_id}", ()), EpisodeSummary)
+        return _parse(self._send("DELETE", f"/v1/episodes/{episode_id}", NO_RETRY), EpisodeSummary)
 
     def models(self) -> ModelList:
-        return _parse(self._send("GET", "/v1/models", (httpx.TransportError,)), ModelList)
+        return _parse(self._send("GET", "/v1/models", ANY_TRANSPORT_ERROR), ModelList)
 
     def health(self) -> bool:
         """True when /healthz answers (the process is alive)."""
@@ -215,19 +240,18 @@ class StepStream:
         from websockets.exceptions import ConnectionClosed
 
         text = json.dumps(self.client._step_body(observation, reward, step))
-        c = self.client
-        for attempt in range(c.retries + 1):
-            try:
-                if self._ws is None:
-                    self._ws = self._open()
-                self._ws.send(text)
-                return _parse_frame(self._ws.recv(timeout=c.timeout))
-            except (ConnectionClosed, OSError, TimeoutError):
-                self.close()  # a late reply on this connection must not answer the next request
-                if attempt == c.retries:
-                    raise
-                time.sleep(c._delay(attempt))
-        raise AssertionError("unreachable")
+        dropped = (ConnectionClosed, OSError, TimeoutError)
+        return self.client.retry.call(lambda: self._exchange(text, dropped), dropped)
+
+    def _exchange(self, text: str, dropped: Errors) -> StepResponse:
+        try:
+            if self._ws is None:
+                self._ws = self._open()
+            self._ws.send(text)
+            return _parse_frame(self._ws.recv(timeout=self.client.timeout))
+        except dropped:
+            self.close()  # a late reply on this connection must not answer the next request
+            raise
 
     def close(self) -> None:
         ws, self._ws = self._ws, None
@@ -279,17 +303,10 @@ class Episode:
 
 # ---------------------------------------------------------------------------------------- async
 class AsyncDTProClient(_Common):
-    def __init__(
-        self,
-        base_url: str,
-        api_key: str | None = None,
-        timeout: float = 10.0,
-        retries: int = 3,
-        backoff_s: float = 0.05,
-        transport: httpx.AsyncBaseTransport | None = None,
-    ) -> None:
+    def __init__(self, base_url: str, api_key: str | None = None, timeout: float = 10.0, retries: int = 3,
+                 backoff_s: float = 0.05, transport: httpx.AsyncBaseTransport | None = None) -> None:
         super().__init__(base_url, api_key, retries, backoff_s, timeout)
-        self._http = httpx.AsyncClient(base_url=self.base_url, headers=self.headers, timeout=timeout, transport=transport)
+        self._http = httpx.AsyncClient(**self._http_options(), transport=transport)
 
     async def __aenter__(self) -> AsyncDTProClient:
         return self
@@ -300,32 +317,25 @@ class AsyncDTProClient(_Common):
     async def aclose(self) -> None:
         await self._http.aclose()
 
-    async def _send(self, method: str, path: str, retry_on: tuple[type[Exception], ...], **kw: Any) -> httpx.Response:
-        for attempt in range(self.retries + 1):
-            try:
-                return await self._http.request(method, path, **kw)
-            except retry_on:
-                if attempt == self.retries:
-                    raise
-                await asyncio.sleep(self._delay(attempt))
-        raise AssertionError("unreachable")
+    async def _send(self, method: str, path: str, retry_on: Errors, **kw: Any) -> httpx.Response:
+        return await self.retry.acall(lambda: self._http.request(method, path, **kw), retry_on)
 
     async def create_episode(self, model: str | None = None, target_return: float | None = None) -> EpisodeCreated:
         body = {k: v for k, v in {"model": model, "target_return": target_return}.items() if v is not None}
-        return _parse(await self._send("POST", "/v1/episodes", (httpx.ConnectError,), json=body), EpisodeCreated)
+        return _parse(await self._send("POST", "/v1/episodes", NEVER_SENT, json=body), EpisodeCreated)
 
     async def step(self, episode_id: str, observation: Sequence[float] | np.ndarray, reward: float = 0.0, step: int = 0) -> StepResponse:
         body = self._step_body(observation, reward, step)
-        return _parse(await self._send("POST", f"/v1/episodes/{episode_id}/step", (httpx.TransportError,), json=body), StepResponse)
+        return _parse(await self._send("POST", f"/v1/episodes/{episode_id}/step", ANY_TRANSPORT_ERROR, json=body), StepResponse)
 
     async def get_episode(self, episode_id: str) -> EpisodeStatus:
-        return _parse(await self._send("GET", f"/v1/episodes/{episode_id}", (httpx.TransportError,)), EpisodeStatus)
+        return _parse(await self._send("GET", f"/v1/episodes/{episode_id}", ANY_TRANSPORT_ERROR), EpisodeStatus)
 
     async def end_episode(self, episode_id: str) -> EpisodeSummary:
-        return _parse(await self._send("DELETE", f"/v1/episodes/{episode_id}", ()), EpisodeSummary)
+        return _parse(await self._send("DELETE", f"/v1/episodes/{episode_id}", NO_RETRY), EpisodeSummary)
 
     async def models(self) -> ModelList:
-        return _parse(await self._send("GET", "/v1/models", (httpx.TransportError,)), ModelList)
+        return _parse(await self._send("GET", "/v1/models", ANY_TRANSPORT_ERROR), ModelList)
 
     async def health(self) -> bool:
         try:
@@ -363,19 +373,18 @@ class AsyncStepStream:
         from websockets.exceptions import ConnectionClosed
 
         text = json.dumps(self.client._step_body(observation, reward, step))
-        c = self.client
-        for attempt in range(c.retries + 1):
-            try:
-                if self._ws is None:
-                    self._ws = await self._open()
-                await self._ws.send(text)
-                return _parse_frame(await asyncio.wait_for(self._ws.recv(), c.timeout))
-            except (ConnectionClosed, OSError, asyncio.TimeoutError):  # asyncio's is not the builtin on 3.10
-                await self.aclose()  # a late reply on this connection must not answer the next request
-                if attempt == c.retries:
-                    raise
-                await asyncio.sleep(c._delay(attempt))
-        raise AssertionError("unreachable")
+        dropped = (ConnectionClosed, OSError, asyncio.TimeoutError)  # asyncio's is not the builtin on 3.10
+        return await self.client.retry.acall(lambda: self._exchange(text, dropped), dropped)
+
+    async def _exchange(self, text: str, dropped: Errors) -> StepResponse:
+        try:
+            if self._ws is None:
+                self._ws = await self._open()
+            await self._ws.send(text)
+            return _parse_frame(await asyncio.wait_for(self._ws.recv(), self.client.timeout))
+        except dropped:
+            await self.aclose()  # a late reply on this connection must not answer the next request
+            raise
 
     async def aclose(self) -> None:
         ws, self._ws = self._ws, None

@@ -1,4 +1,4 @@
-# The ablation and robustness studies of issue 14 (paper §5.3, App. D.2-D.3; what
+# The ablation and robustness studies (paper §5.3, App. D.2-D.3; what
 # `scripts/ablation_study.sh` ran in session 6): each variant changes one key of the reference DT-Pro
 # (the dataset config + CPU preset; training/ablations.py assigns a row to its study by that key).
 # DT and the default DT-Pro are the reference rows. fp32 (bf16=false) as in session 6, on a CPU without

@@ -1,4 +1,4 @@
-# Issue 23, item 6: does DT-Pro's margin over DT grow with the policy budget? (maze2d-medium-dense)
+# Does DT-Pro's margin over DT grow with the policy budget? (maze2d-medium-dense)
 # The CPU preset trains 4,000 policy steps of batch 64 (256k window samples, ~1% of the paper's 100k x 256).
 # Here 4x the samples as 4x the steps at the same batch (16,000 x 64; warm-up, learning rate and plan
 # coding as in the preset), so a point differs from the preset's default rows in one key, stage2_steps,

@@ -1,4 +1,4 @@
-# Issue 23, item 7: is attention-weight and residual dropout worth its cost?
+# Is attention-weight and residual dropout worth its cost?
 # Measured before this study: with all dropout off a CPU-preset policy step is 0.65x the default's
 # (benchmarks/results/policy_throughput_cpu.json, dropout_share_alone 0.35). Table 4 lists only an
 # embedding dropout of 0.1; this variant keeps that and turns the other two off.

@@ -1,4 +1,4 @@
-# Issue 23, item 8: the sparse-reward path with today's design. hopper-medium-delayed (DT's delayed-return
+# The sparse-reward path with today's design. hopper-medium-delayed (DT's delayed-return
 # variant: every reward moved to the episode's last step), DT vs DT-Pro whose plan search runs on the
 # return-decomposition critic's relabelled returns-to-go (rtg_source: critic, this dataset's own config),
 # fused layout, standardized z. Its old rows are from the first (separate, linear z) design and dirty trees.

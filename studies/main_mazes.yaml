@@ -1,4 +1,4 @@
-# Issue 23, item 5: DT vs the default DT-Pro on both dense mazes, ten seeds each, so that the margin
+# DT vs the default DT-Pro on both dense mazes, ten seeds each, so that the margin
 # between them (about one DT-Pro seed spread with 4-5 seeds) is resolved or shown not to be.
 #   dtpro sweep studies/main_mazes.yaml                       # 40 runs, --record, resumable
 #   dtpro sweep studies/main_mazes.yaml --only maze2d-medium-dense

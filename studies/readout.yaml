@@ -1,4 +1,4 @@
-# The readout study of issue 13 (what `scripts/plan_study.sh readout` ran, session 4): where the policy
+# The readout study (what `scripts/plan_study.sh readout` ran, session 4): where the policy
 # reads its action (token layout) x how z is embedded, on maze2d-umaze-dense, seeds 0 and 1, with DT
 # as the reference. bf16 autocast on, as those rows were trained (the default then; on a CPU without
 # native bf16 it is emulated, ~6x slower, and `bf16: false` makes it another, fp32 variant).

@@ -1,4 +1,4 @@
-"""Peak memory of a ``dtpro serve`` process around one request with a 32 MB header (issue 17, item 2). Not a test.
+"""Peak memory of a ``dtpro serve`` process around one request with a 32 MB header (docs/deployment.md, "Header limits"). Not a test.
 
 Starts ``dtpro serve`` (in-process store, the repo's default bundle) from the given checkout, reads
 its VmHWM (peak RSS) and VmRSS, sends ``GET /healthz`` with a 32 MiB ``X-Big`` header from a raw

@@ -1,4 +1,4 @@
-"""Measure how a ``dtpro serve`` replica rides out a Redis stall (issue 17, items 5 and 7). Not a test.
+"""Measure how a ``dtpro serve`` replica rides out a Redis stall (docs/deployment.md, "Measurements: a Redis stall"). Not a test.
 
 A private ``redis-server`` on a free loopback port, one ``dtpro serve`` replica on it (the committed
 default bundle, the default ``--redis-lock-ms`` and ``--redis-timeout-s`` unless given), N episodes

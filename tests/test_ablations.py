@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from training import ledger
+from training import ledger, results
 from training.ablations import collect, render_ablations
 from training.config import build_config
 from training.data.loading import load_dataset
@@ -129,7 +129,7 @@ def test_a_seed_rerun_at_a_clean_commit_replaces_the_dirty_row_in_tables(tmp_pat
     ledger.append(_row("dt", 1, 90.0), led, rev="bbb2222-dirty")
     ledger.append(_row("dt", 1, 34.0), led, rev="ccc3333")
     ledger.append(_row("dt", 1, 80.0), led, rev="ddd4444-dirty")  # a later dirty row does not win
-    table = ledger.render_table(ledger.load(led))
+    table = results.render_table(ledger.load(led))
     assert "| 2 | 32.0 ± 2.8 |" in table and "aaa1111, ccc3333" in table
     assert len(ledger.load(led)) == 4  # nothing is deleted from the ledger
 
@@ -184,5 +184,5 @@ def test_fp32_rows_form_their_own_study_tables_with_their_own_references(tmp_pat
     assert "| fixed interval | DT-Pro | 2 | 72.0 ± 2.8 | s0 70.0, s1 74.0 | 57.5 ± 31.8 | 18.0 ± 0.7 | 1/2 |" in fp32
     assert "| random |" not in fp32
     # the fp32 study point is an ablation row (left out of the README's main table), its reference is not
-    table = ledger.render_table(ledger.load(led))
+    table = results.render_table(ledger.load(led))
     assert "70.0" not in table and "61.0 ± 1.4" in table and "fp32" in table

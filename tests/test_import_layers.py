@@ -1,4 +1,4 @@
-"""The layers run one way (issue 15): a wrong-way import anywhere in the tree fails here, so in CI.
+"""The layers run one way (docs/design.md, "Package layers"): a wrong-way import anywhere in the tree fails here, so in CI.
 
 - ``dtpro_core`` (bundle format, envs, scoring, units, acting loop) imports no other package of ours;
 - ``serving`` (the server runtime, what the serving image ships) imports only ``dtpro_core``: never
@@ -138,3 +138,102 @@ def test_the_third_party_rule_sees_a_lazy_import(tmp_path, monkeypatch):
     monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path)
     edges = [(m, t) for pkg, m, t, _, _, _ in _graph() if pkg == "serving"]
     assert ("serving.probe", "torch.nn") in edges
+
+
+# No circles: two modules that import each other (or a longer loop) cannot be read, tested or moved
+# one at a time. A type-only import (under ``if TYPE_CHECKING:``) is no dependency at run time and
+# does not count; a lazy import does.
+CIRCLES_BEING_BROKEN: list[set[str]] = [
+    # clients/loadtest/ is being reworked (the load-test helper); the lead empties this list when it lands
+    {"clients.loadtest", "clients.loadtest.api", "clients.loadtest.cli", "clients.loadtest.loops"},
+    # serving/server.py <-> serving/workers.py: appeared with `dtpro serve --workers`, being reworked now
+    {"serving.server", "serving.workers"},
+]
+
+
+def _runtime_edges() -> dict[str, set[str]]:
+    """module -> the modules of ours it imports at run time (a name taken from a package that is a
+    submodule counts as that submodule)."""
+    modules = {m: p for pkg in PACKAGES for m, p in _modules(ROOT / pkg)}
+    edges: dict[str, set[str]] = {m: set() for m in modules}
+    for module, path in modules.items():
+        tree = ast.parse(path.read_text(), str(path))
+        type_only = {id(n) for node in ast.walk(tree)
+                     if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+                     for stmt in node.body for n in ast.walk(stmt)}
+        for node in ast.walk(tree):
+            if id(node) in type_only or not isinstance(node, ast.Import | ast.ImportFrom):
+                continue
+            for target, names in _targets(module, path, node):
+                for t in (target, *(f"{target}.{n}" for n in names)):
+                    if t in modules and t != module:
+                        edges[module].add(t)
+    return edges
+
+
+def _targets(module: str, path: Path, node: ast.Import | ast.ImportFrom) -> list[tuple[str, list[str]]]:
+    if isinstance(node, ast.Import):
+        return [(a.name, []) for a in node.names]
+    base = node.module or ""
+    if node.level:
+        pkg = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
+        pkg = pkg[: len(pkg) - node.level + 1]
+        base = ".".join([*pkg, base] if base else pkg)
+    return [(base, [a.name for a in node.names])]
+
+
+def _circles(edges: dict[str, set[str]]) -> list[set[str]]:
+    """The strongly connected components of more than one module (Tarjan, iteratively)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[set[str]] = []
+    for root in edges:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(edges[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            v, children = work[-1]
+            for w in children:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on_stack.add(w)
+                    work.append((w, iter(sorted(edges[w]))))
+                    break
+                if w in on_stack:
+                    low[v] = min(low[v], index[w])
+            else:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[v])
+                if low[v] == index[v]:
+                    comp = set()
+                    while True:
+                        w = stack.pop()
+                        on_stack.discard(w)
+                        comp.add(w)
+                        if w == v:
+                            break
+                    if len(comp) > 1:
+                        found.append(comp)
+    return found
+
+
+def test_no_two_modules_import_each_other():
+    circles = [c for c in _circles(_runtime_edges()) if c not in CIRCLES_BEING_BROKEN]
+    assert not circles, "modules in an import circle (move what both need below both):\n" + "\n".join(
+        " <-> ".join(sorted(c)) for c in circles)
+
+
+def test_the_circle_check_sees_a_lazy_two_file_circle():
+    # not vacuous: a lazy import back is a circle, a type-only one is not
+    edges = {"a": {"b"}, "b": {"a"}, "c": {"a"}}
+    assert _circles(edges) == [{"a", "b"}]
+    assert _circles({"a": {"b"}, "b": set()}) == []
+    seen = _runtime_edges()
+    assert "training.config" in seen["training.trainer"] and "training.config" not in seen["training.device"]

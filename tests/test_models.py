@@ -10,7 +10,7 @@ import math
 import pytest
 import torch
 
-from training.models.decision_transformer import DecisionTransformer, LastActionPolicy
+from training.models.decision_transformer import DecisionTransformer, LastActionPolicy, PolicyConfig
 from training.models.plan_coder import (
     PlanCoder,
     PlanDecoder,
@@ -29,7 +29,7 @@ def make_dt(mode: str, impl: str = "sdpa", seed: int = 0, **kw) -> DecisionTrans
     cfg = dict(context_length=K, max_timestep=50, embed_dim=32, n_layers=2, n_heads=4)
     cfg.update(kw)
     return DecisionTransformer(
-        OBS, ACT, PLAN if mode != "off" else None, plan_token_mode=mode, attn_impl=impl, **cfg
+        PolicyConfig(OBS, ACT, PLAN if mode != "off" else None, plan_token_mode=mode, attn_impl=impl, **cfg)
     ).eval()
 
 
@@ -243,11 +243,13 @@ def test_configure_optimizers_groups() -> None:
 
 def test_bad_config_is_rejected() -> None:
     with pytest.raises(ValueError):
-        DecisionTransformer(OBS, ACT, None, plan_token_mode="separate")
+        PolicyConfig(OBS, ACT, None, plan_token_mode="separate")
     with pytest.raises(ValueError):
-        DecisionTransformer(OBS, ACT, PLAN, plan_token_mode="both")  # type: ignore[arg-type]
+        PolicyConfig(OBS, ACT, PLAN, plan_token_mode="both")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="plan_embed"):
-        DecisionTransformer(OBS, ACT, PLAN, plan_embed="conv")  # type: ignore[arg-type]
+        PolicyConfig(OBS, ACT, PLAN, plan_embed="conv")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="n_heads=3 must divide embed_dim=32"):
+        PolicyConfig(OBS, ACT, PLAN, embed_dim=32, n_heads=3)
     with pytest.raises(ValueError):  # window longer than the context the masks were built for
         run(make_dt("off"), window(k=K + 1))
 
@@ -485,3 +487,17 @@ def test_plan_coder_eta_zero_turns_regularizer_off() -> None:
     torch.testing.assert_close(out["loss"], out["l_pre"])
     assert out["l_reg"] > 0  # still reported
     out["loss"].backward()  # only L_Pre's graph
+
+
+def test_one_attention_default_and_one_set_of_choices_for_config_and_models() -> None:
+    import inspect
+    from typing import get_args
+
+    from training.config import TrainConfig
+    from training.models.choices import DEFAULT_ATTN_IMPL, PLAN_TOKEN_MODES
+
+    assert TrainConfig().attn_impl == PolicyConfig(OBS, ACT, PLAN).attn_impl == DEFAULT_ATTN_IMPL
+    for cls in (PlanCoder, PlanDecoder):
+        assert inspect.signature(cls).parameters["attn_impl"].default == DEFAULT_ATTN_IMPL
+    layouts = get_args(TrainConfig.__pydantic_fields__["plan_token_mode"].annotation)
+    assert set(layouts) | {"off"} == set(PLAN_TOKEN_MODES)  # the run config's layouts are the policy's, less plain DT

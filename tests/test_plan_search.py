@@ -1,4 +1,4 @@
-"""Plan search (SPEC §3): the fast search equals the naive oracle exactly, ablations, dataset builder."""
+"""Plan search (docs/design.md, "Plan search"): the fast search equals the naive oracle exactly, ablations, dataset builder."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 17, the items a single in-process server shows, over real HTTP on loopback (uvicorn in a thread).
+"""Request limits and input bounds (docs/deployment.md), the items a single in-process server shows, over real HTTP on loopback (uvicorn in a thread).
 
 1. strict step and create fields (no "24" -> 24, false -> 0, 30.0 -> 30, "0.5" -> 0.5, true -> 1.0);
 2. bounded request heads (size and count), 431 with the error body;

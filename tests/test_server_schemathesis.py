@@ -1,4 +1,4 @@
-"""Schemathesis against a real server on loopback, from its own OpenAPI schema (issue 17).
+"""Schemathesis against a real server on loopback, from its own OpenAPI schema (docs/deployment.md, "Schemathesis run").
 
 Two bounded runs, each with every default check of schemathesis (no 5xx, status codes, content
 types, headers and bodies as the schema declares them, refused schema-invalid data, 405 with
@@ -29,7 +29,7 @@ _SETTINGS = {"deadline": timedelta(seconds=10), "suppress_health_check": list(He
 
 def _integral_steps_as_integers(case) -> None:
     """JSON Schema's "integer" admits 30.0; the server refuses a step written with a fraction or exponent
-    (issue 17: no coercion), which no JSON schema can state. Send such a generated step as the integer."""
+    (strict fields: no coercion), which no JSON schema can state. Send such a generated step as the integer."""
     body = case.body
     if isinstance(body, dict) and isinstance(body.get("step"), float) and body["step"].is_integer():
         body["step"] = int(body["step"])

@@ -133,7 +133,7 @@ def test_a_dataset_without_two_clean_seeds_of_both_defaults_is_not_in_the_headli
 
 def test_every_variant_table_compares_each_dtpro_group_with_the_dt_trained_like_it():
     clean = results.split_clean(_fixture())[0]
-    table = ledger.render_table(clean, comparisons=True)
+    table = results.render_table(clean, comparisons=True)
     lines = {ln.split(" | ")[10].strip("`").split("`")[0]: ln for ln in table.splitlines() if ln.startswith(f"| {DATASET}")}
     default_dt, default_dtpro = (results.default_variant(DATASET, m) for m in ("dt", "dtpro"))
     bf16_dt = _row("dt", 0, 0.0)["variant"]

@@ -149,7 +149,7 @@ def test_more_gpus_per_trial_than_the_machine_has_is_refused_not_left_waiting(lo
      "grid.0.variants.0.seed: set by the grid's seeds"),
     ("name: x\ngrid: [{datasets: [d], methods: [dt], seeds: [0]}\n", "not valid YAML"),
     ("name: x\nset: {n_subgoals: 0}\ngrid: [{datasets: [d], methods: [dt], seeds: [0]}]\n",
-     "d dt seed 0: config n_subgoals=0: must be >= 1"),
+     "d dt seed 0: --set n_subgoals=0: Input should be greater than or equal to 1"),
 ])
 def test_a_bad_study_file_is_one_line_naming_file_and_key(tmp_path, capsys, text, message):
     study = tmp_path / "bad.yaml"

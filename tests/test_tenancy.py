@@ -1,4 +1,4 @@
-"""An episode belongs to the API key that created it (issue 25, item 4), on every route and both stores.
+"""An episode belongs to the API key that created it (docs/design.md, "Episodes"), on every route and both stores.
 
 Two keys, A and B, on real servers (the committed bundles, real onnxruntime), with the in-process
 store and with the Redis on 127.0.0.1:6379 (a fresh key prefix per server). Whatever B knows of A's

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from training import ledger
+from training import ledger, results
 from training.config import TrainConfig, build_config
 from training.device import native_bf16
 from training.pipeline import train_and_record
@@ -63,8 +63,10 @@ def test_dtpro_and_dt_train_evaluate_and_reach_the_ledger(tiny_dataset, tmp_path
     stats = json.loads((tmp_path / "dtpro" / "plan_stats.json").read_text())
     assert len(stats["plan_mean"]) == len(stats["plan_std"]) == rows[0]["config"]["plan_dim"]
     assert rows[0]["wall_s"]["stage1_s"] > 0 and "stage1_s" not in rows[1]["wall_s"]
-    table = ledger.render_table(rows)
-    assert "| maze2d-umaze-dense | dtpro | fused, mlp z, std z, rtg dec | 1 |" in table
+    table = results.render_table(rows)
+    # bf16 "auto" resolved to fp32 on a CPU without native bf16, and the table labels fp32 rows so
+    fp32 = "" if native_bf16("cpu") else ", fp32"
+    assert f"| maze2d-umaze-dense | dtpro | fused, mlp z, std z, rtg dec{fp32} | 1 |" in table
     # stage-1 losses are logged separately
     lines = [json.loads(x) for x in (tmp_path / "dtpro" / "metrics.jsonl").read_text().splitlines()]
     assert {"l_pre", "l_reg"} <= set(next(r for r in lines if r["stage"] == "plan coding"))
@@ -178,7 +180,7 @@ def test_results_table_shows_setup_plan_ablation_and_commit(tmp_path):
                        "normalized_score_zeroed_z": b, "normalized_score_shuffled_z": c}, led, rev="abc1234")
     ledger.append({**base, "method": "dtpro", "seed": 0, "normalized_score": 5.0, "config": {}, "variant": "old"}, led,
                   rev="0ld")
-    table = ledger.render_table(ledger.load(led))
+    table = results.render_table(ledger.load(led))
     assert "| d | dtpro | fused, mlp z, std z, rtg dec | 2 | 35.0 ± 7.1 | 12.0 ± 2.8 | 14.0 ± 2.8 |" in table
     assert "| abc1234 |" in table
     # rows from before the switches: the first layout, and no ablation scores
@@ -317,16 +319,17 @@ def test_skip_if_recorded_does_not_train_a_config_twice(tiny_dataset, tmp_path, 
             "--set", "eval_episodes=1", "--skip-if-recorded"]
     assert cli_main([*args, "--run-dir", str(tmp_path / "a")]) == 0
     assert len(ledger.load(led)) == 1
-    # bf16 autocast (the presets' default) is emulated, ~8x slower, on a CPU without native bf16: said so
+    # bf16 "auto" (the presets' default) never asks for emulated bf16, so it never warns
     from training.trainer import native_bf16
-    assert ("[warn] bf16 autocast is on" in capsys.readouterr().err) == (not native_bf16())
+    assert "[warn] bf16 autocast is on" not in capsys.readouterr().err
     # same config (another run dir does not change it): skipped, nothing trained
     assert cli_main([*args, "--run-dir", str(tmp_path / "b")]) == 0
     assert "already recorded" in capsys.readouterr().out
     assert len(ledger.load(led)) == 1 and not (tmp_path / "b").exists()
-    assert cli_main([*args, "--run-dir", str(tmp_path / "c"), "--seed", "1", "--set", "bf16=false"]) == 0  # another runs
+    assert cli_main([*args, "--run-dir", str(tmp_path / "c"), "--seed", "1", "--set", "bf16=true"]) == 0  # another runs
     assert len(ledger.load(led)) == 2
-    assert "[warn] bf16" not in capsys.readouterr().err
+    # bf16 asked for explicitly is emulated, ~8x slower, on a CPU without native bf16: said so
+    assert ("[warn] bf16 autocast is on" in capsys.readouterr().err) == (not native_bf16())
 
 
 def test_plan_drop_zeroes_that_share_of_z_and_keeps_old_hashes(tiny_dataset):

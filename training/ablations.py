@@ -22,13 +22,12 @@ from typing import Any
 import numpy as np
 
 from training.config import HASH_NEUTRAL, build_config
+from training.ledger import LEGACY_DESIGN, latest_per_seed, mean_pm
 
 # Keys that say where, how fast or how verbosely a run ran, not what it learned (device and compile
 # are not in the hash either; rows from before they existed do not hold them).
 IGNORED = {"seed", "run_dir", "extra", "num_threads", "data_dir", "eval_every", "log_every", "checkpoint_every",
            "device", "compile"}
-# What a DT-Pro row's config did not hold before these switches existed (ledger._LEGACY's meaning).
-LEGACY = {"plan_token_mode": "separate", "plan_embed": "linear", "standardize_plans": False, "decoder_queries": "teacher"}
 # Keys DT does not read: a DT row is the reference DT whatever they hold.
 DTPRO_ONLY = {
     "subgoal_method", "n_subgoals", "fixed_interval", "subgoal_noise_share", "subgoal_noise_std", "rtg_source",
@@ -94,7 +93,7 @@ def numerics_label(numerics: dict[str, Any], reference: dict[str, Any]) -> str:
 
 def _full(cfg: dict[str, Any]) -> dict[str, Any]:
     """A row's config with the keys it predates filled in as they behaved then."""
-    return {**HASH_NEUTRAL, **LEGACY, **cfg}
+    return {**HASH_NEUTRAL, **LEGACY_DESIGN, **cfg}
 
 
 def config_diff(cfg: dict[str, Any], reference: dict[str, Any], ignore: set[str] = IGNORED) -> set[str]:
@@ -128,8 +127,6 @@ def numerics_groups(rows: list[dict[str, Any]], dataset: str, preset: str = "cpu
 def collect(rows: list[dict[str, Any]], dataset: str, preset: str = "cpu",
             numerics: dict[str, Any] | None = None) -> list[StudyRows]:
     """Every study's rows on ``dataset`` among rows computed with ``numerics`` (default: the preset's)."""
-    from training.ledger import latest_per_seed
-
     base = reference_config(dataset, preset)
     ref = reference_config(dataset, preset, numerics)
     label = numerics_label(numerics_of(ref, base), base)
@@ -173,14 +170,9 @@ def study_of(row: dict[str, Any], preset: str = "cpu") -> str | None:
     return next(iter(diff)) if len(diff) == 1 and diff <= keys else None
 
 
-def _pm(values: list[float]) -> str:
-    a = np.asarray(values, dtype=float)
-    return f"{a.mean():.1f} ± {a.std(ddof=1):.1f}" if a.size > 1 else f"{a.mean():.1f}"
-
-
 def _col(rows: list[dict[str, Any]], key: str) -> str:
     vals = [r[key] for r in rows if r.get(key) is not None]
-    return _pm(vals) if vals and len(vals) == len(rows) else "—"
+    return mean_pm(vals) if vals and len(vals) == len(rows) else "—"
 
 
 def _per_seed(rows: list[dict[str, Any]]) -> str:
@@ -221,13 +213,13 @@ def render_study(sr: StudyRows) -> str:
              f"| {s.label} | method | seeds | normalized score | per seed | zeroed z | shuffled z | z used | commit |",
              "|---|---|---|---|---|---|---|---|---|"]
     if sr.dt_rows:
-        lines.append(f"| — | DT (reference) | {len(sr.dt_rows)} | {_pm([r['normalized_score'] for r in sr.dt_rows])} "
+        lines.append(f"| — | DT (reference) | {len(sr.dt_rows)} | {mean_pm([r['normalized_score'] for r in sr.dt_rows])} "
                      f"| {_per_seed(sr.dt_rows)} | — | — | — | {_commits(sr.dt_rows)} |")
     for value in sorted(sr.settings, key=_sort_key):
         rs = sr.settings[value]
         tag = " (default)" if value == sr.default else ""
         lines.append(
-            f"| {_fmt_setting(s, value)}{tag} | DT-Pro | {len(rs)} | {_pm([r['normalized_score'] for r in rs])} | "
+            f"| {_fmt_setting(s, value)}{tag} | DT-Pro | {len(rs)} | {mean_pm([r['normalized_score'] for r in rs])} | "
             f"{_per_seed(rs)} | {_col(rs, 'normalized_score_zeroed_z')} | {_col(rs, 'normalized_score_shuffled_z')} | "
             f"{_z_used(rs)} | {_commits(rs)} |"
         )

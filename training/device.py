@@ -21,15 +21,15 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-if TYPE_CHECKING:
+from training.errors import ConfigError
+
+if TYPE_CHECKING:  # a type only: config.py imports this module (lazily), not the other way round
     from training.config import TrainConfig
 
 
 def resolve_device(name: str) -> torch.device:
     """``"auto"`` → ``cuda`` when available, else ``cpu``; anything else as torch spells it
     (``cpu``, ``cuda``, ``cuda:1``, ``mps``). A device torch cannot use is refused here, with the reason."""
-    from training.config import ConfigError
-
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:

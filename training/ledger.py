@@ -1,4 +1,4 @@
-"""The results ledger (SPEC §6): one JSON object per line and per run, committed to git.
+"""The results ledger (docs/design.md, "Measuring and the ledger"): one JSON object per line and per run, committed to git.
 
 The README's headline table and docs/results.md are generated from it by ``dtpro results``
 (training/results.py); no score is typed by hand.
@@ -14,7 +14,6 @@ import os
 import platform
 import re
 import subprocess
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -84,46 +83,16 @@ def load(path: Path = LEDGER) -> list[dict[str, Any]]:
     return rows
 
 
-def _pm(values: list[float]) -> str:
+def mean_pm(values: list[float]) -> str:
     """mean ± sample std (n − 1) over seeds; the mean alone for one seed."""
     a = np.asarray(values, dtype=float)
     return f"{a.mean():.1f} ± {a.std(ddof=1):.1f}" if a.size > 1 else f"{a.mean():.1f}"
 
 
-# What a DT-Pro row's config did not say before these switches existed: the first layout.
-_LEGACY = {"plan_token_mode": "separate", "plan_embed": "linear", "standardize_plans": False, "decoder_queries": "teacher"}
-
-
-def setup_label(row: dict[str, Any]) -> str:
-    """The DT-Pro design a row was trained with (layout, z embedding, z scaling, decoder queries)."""
-    # fp32: trained without bf16 autocast (on a CPU without native bf16, where bf16 is ~6x slower)
-    fp32 = row.get("config", {}).get("bf16", True) is False
-    drop = _dropout_label(row.get("config", {}))
-    if not str(row.get("method", "")).startswith("dtpro"):
-        tags = ", ".join(t for t in (drop, "fp32" if fp32 else "") if t)
-        return f"— ({tags})" if tags else "—"
-    cfg = {**_LEGACY, **row.get("config", {})}
-    label = (f"{cfg['plan_token_mode']}, {cfg['plan_embed']} z, {'std' if cfg['standardize_plans'] else 'raw'} z, "
-             f"{cfg['decoder_queries']} dec")
-    if cfg.get("plan_drop_prob"):
-        label += f", z drop {cfg['plan_drop_prob']:g}"
-    if drop:
-        label += f", {drop}"
-    return label + (", fp32" if fp32 else "")
-
-
-def _dropout_label(cfg: dict[str, Any]) -> str:
-    """'attn/resid drop 0/0' where a row set its own attention / residual dropout (-1 or absent: = dropout)."""
-    attn, resid = cfg.get("attn_dropout", -1.0), cfg.get("resid_dropout", -1.0)
-    if attn < 0 and resid < 0:
-        return ""
-    base = cfg.get("dropout", 0.1)
-    return f"attn/resid drop {attn if attn >= 0 else base:g}/{resid if resid >= 0 else base:g}"
-
-
-def _mean_or_dash(rows: list[dict[str, Any]], key: str) -> str:
-    vals = [r[key] for r in rows if r.get(key) is not None]
-    return _pm(vals) if len(vals) == len(rows) else "—"
+# What a DT-Pro row's config meant by a design switch it does not hold: the first layout, from before
+# the switch existed. One table for every reader of old rows (results.py's setup label, ablations.py).
+LEGACY_DESIGN: dict[str, Any] = {"plan_token_mode": "separate", "plan_embed": "linear", "standardize_plans": False,
+                                 "decoder_queries": "teacher"}
 
 
 def latest_per_seed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -139,87 +108,6 @@ def latest_per_seed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         if old is None or not str(r.get("git_rev", "")).endswith("-dirty") or str(old.get("git_rev", "")).endswith("-dirty"):
             best[key] = r
     return list(best.values())
-
-
-def render_table(rows: list[dict[str, Any]], comparisons: bool = False) -> str:
-    """One line per (dataset, method, variant). ``comparisons``: also each DT-Pro group against the DT
-    group trained like it (n, DT-Pro − DT with its 95% CI, Welch p, P(DT-Pro > DT); docs/results.md),
-    and "(default)" on the variants of today's default design. The caller picks the rows: ``dtpro
-    results`` passes those from clean commits only."""
-    from training.ablations import study_of
-
-    rows = latest_per_seed(rows)
-
-    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
-    n_ablation = 0
-    for r in rows:
-        if study_of(r):  # a non-default point of an ablation study: its study table shows it
-            n_ablation += 1
-            continue
-        groups[(r["dataset"], r["method"], r.get("variant", "?"))].append(r)
-    head = ("| dataset | method | DT-Pro setup | seeds | normalized score | zeroed z | shuffled z | return "
-            "| stage-1 / stage-2 steps | wall per stage (min) | variant | commit |")
-    extra: dict[tuple[str, str, str], list[str]] = {}
-    if comparisons:
-        extra = _comparison_columns(groups)
-        head += " DT variant (seeds) | DT-Pro − DT [95% CI] | Welch p | P(DT-Pro > DT) [95% CI] |"
-    lines = [head, "|---" * head.count(" | ") + "|---|"]
-    for (dataset, method, variant), rs in sorted(groups.items()):
-        steps = rs[-1]["train_steps"]
-        walls = defaultdict(list)
-        for r in rs:
-            for k, v in r["wall_s"].items():
-                walls[k].append(v)
-        wall_txt = ", ".join(
-            f"{k.removesuffix('_s')} {np.mean(walls[k]) / 60:.1f}" for k in ("critic_s", "stage1_s", "stage2_s", "eval_s") if k in walls
-        )
-        lines.append(
-            f"| {dataset} | {method} | {setup_label(rs[-1])} | {len(rs)} | {_pm([r['normalized_score'] for r in rs])} | "
-            f"{_mean_or_dash(rs, 'normalized_score_zeroed_z')} | {_mean_or_dash(rs, 'normalized_score_shuffled_z')} | "
-            f"{_pm([r['return_mean'] for r in rs])} | {steps.get('stage1', 0)} / {steps.get('stage2', 0)} | "
-            f"{wall_txt} | `{variant}`{extra.get((dataset, method, variant), [''])[0]} | "
-            f"{', '.join(sorted({str(r.get('git_rev', '?')) for r in rs}))} |"
-            + "".join(f" {c} |" for c in extra.get((dataset, method, variant), [""])[1:])
-        )
-    lines.append("")
-    lines.append(
-        "Normalized score: mean ± sample std (n − 1) over seeds of each run's mean over its evaluation "
-        "episodes (100·(return − ref_min)/(ref_max − ref_min), SPEC §2). Last checkpoint, not the best. "
-        "One row per seed: a seed trained twice shows its latest run from a clean commit. "
-        "Zeroed / shuffled z: the same DT-Pro policy evaluated on the same seeds with z = 0 (the standardized "
-        "dataset mean) or z of random dataset steps; a DT-Pro that uses its plan scores above both. "
-        "Setup: token layout, z embedding, z standardized or raw, plan-decoder queries, and fp32 where bf16 "
-        "autocast was off (docs/training.md)."
-    )
-    if comparisons:
-        lines.append(
-            "\nDT variant: the DT group trained with every setting DT reads equal to the DT-Pro row's (budget, data, "
-            "numerics); the comparison columns are DT-Pro against it, \"—\" where either has fewer than two seeds. "
-            "(default): today's default design (the README's table). Intervals and tests as in the table above.")
-    if n_ablation:
-        where = "the study tables below" if comparisons else "docs/results.md"
-        lines.append(f"\n{n_ablation} ablation-study rows are tabulated in {where}.")
-    return "\n".join(lines)
-
-
-def _comparison_columns(groups: dict[tuple[str, str, str], list[dict[str, Any]]]) -> dict[tuple[str, str, str], list[str]]:
-    """Per group: [suffix of the variant cell, DT variant (seeds), DT-Pro − DT, Welch p, P(improvement)]."""
-    from training import results
-
-    out: dict[tuple[str, str, str], list[str]] = {}
-    for key, rs in groups.items():
-        dataset, method, variant = key
-        is_default = variant in {results.default_variant(dataset, m) for m in results.METHODS}
-        cells = [" (default)" if is_default else "", "—", "—", "—", "—"]
-        dt_key = results.dt_counterpart(rs, groups) if method.startswith("dtpro") else None
-        if dt_key is not None:
-            dt = groups[dt_key]
-            cells[1] = f"`{dt_key[2]}` ({len(dt)})"
-            if len(rs) >= 2 and len(dt) >= 2:
-                score = [r["normalized_score"] for r in rs], [r["normalized_score"] for r in dt]
-                cells[2:] = results.comparison_cells(results.compare(*score))
-        out[key] = cells
-    return out
 
 
 def update_readme(readme: Path, table: str) -> bool:

@@ -1,4 +1,4 @@
-"""Plan search: critical subgoals by RTG decay (SPEC §3, paper §4.1 and Algorithm 1).
+"""Plan search: critical subgoals by RTG decay (paper §4.1 and Algorithm 1; docs/design.md, "Plan search").
 
 For every step t of an episode with returns-to-go R̂ (length T) and n subgoals, the decay factors are
 λ_i = (n − i)/n for i = 1..n, the targets are λ_i·R̂_t, and subgoal i is
@@ -157,7 +157,7 @@ def build_subgoal_dataset(
     """Run plan search (``"rtg"``) or an ablation (``"random"``, ``"fixed"``) over every episode.
 
     ``rtg`` overrides the dataset's own returns-to-go (shape (N,); e.g. a model's RTG predictions for
-    sparse rewards, SPEC §3); it is searched in float64 and stored as float32. ``seed`` feeds
+    sparse rewards, docs/design.md); it is searched in float64 and stored as float32. ``seed`` feeds
     ``np.random.default_rng`` for ``"random"`` (episodes drawn in dataset order); ``fixed_interval``
     applies to ``"fixed"`` only (None: ceil(T / n) per episode).
     """

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import os
+from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,9 +22,9 @@ from typing import Any
 import numpy as np
 
 from training import statistics as st
-from training.ablations import DTPRO_ONLY, IGNORED, _full, draw_figures, render_ablations
+from training.ablations import DTPRO_ONLY, IGNORED, _full, draw_figures, render_ablations, study_of
 from training.config import ConfigError, build_config
-from training.ledger import _pm, latest_per_seed
+from training.ledger import LEGACY_DESIGN, latest_per_seed, mean_pm
 
 Row = dict[str, Any]
 
@@ -100,7 +101,6 @@ def headline(clean: Sequence[Row]) -> list[HeadlineRow]:
 
 def study_datasets(clean: Sequence[Row]) -> list[str]:
     """The datasets with at least one ablation-study row (whose study tables docs/results.md shows)."""
-    from training.ablations import study_of
 
     return sorted({str(r["dataset"]) for r in clean if study_of(r)})
 
@@ -157,8 +157,8 @@ def _z_check(rows: Sequence[Row]) -> str:
     if not checked:
         return "—"
     used = sum(r["normalized_score"] > max(r["normalized_score_zeroed_z"], r["normalized_score_shuffled_z"]) for r in checked)
-    zeroed = _pm([r["normalized_score_zeroed_z"] for r in checked])
-    shuffled = _pm([r["normalized_score_shuffled_z"] for r in checked])
+    zeroed = mean_pm([r["normalized_score_zeroed_z"] for r in checked])
+    shuffled = mean_pm([r["normalized_score_shuffled_z"] for r in checked])
     return f"{zeroed} / {shuffled} ({used}/{len(checked)})"
 
 
@@ -199,7 +199,7 @@ def render_headline(rows: Sequence[Row]) -> str:
     for h in hs:
         c = h.comparison
         lines.append(
-            f"| {h.dataset} | {c.n_y} / {c.n_x} | {_pm(list(_scores(h.dt)))} | {_pm(list(_scores(h.dtpro)))} | "
+            f"| {h.dataset} | {c.n_y} / {c.n_x} | {mean_pm(list(_scores(h.dt)))} | {mean_pm(list(_scores(h.dtpro)))} | "
             f"{_num(c.iqm_x)} {_ci(*c.iqm_x_ci)} | " + " | ".join(comparison_cells(c)) +
             f" | {_z_check(h.dtpro)} | {_commits(h.dt + h.dtpro)} |")
     if not hs:
@@ -214,7 +214,7 @@ def render_headline(rows: Sequence[Row]) -> str:
         f"at the CPU preset in fp32 (`--preset cpu --set {' --set '.join(DEFAULT_OVERRIDES)}`): the same budget, "
         "data and evaluation episodes for DT and DT-Pro. A dataset is listed when both have at least "
         f"{MIN_SEEDS} seeds from clean commits. Variants (config hash without the seed): {variants or '—'}.",
-        "- **Scores**: the normalized score (100·(return − ref_min)/(ref_max − ref_min), SPEC §2) of the last "
+        "- **Scores**: the normalized score (100·(return − ref_min)/(ref_max − ref_min)) of the last "
         "checkpoint, each seed's mean over its evaluation episodes; one value per seed (a seed trained twice "
         "counts once: its latest run from a clean commit).",
         "- **n**: seeds (DT / DT-Pro). **DT**, **DT-Pro**: mean ± sample std (n − 1) of the seed scores. "
@@ -233,13 +233,121 @@ def render_headline(rows: Sequence[Row]) -> str:
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------- every group, one table
+def setup_label(row: dict[str, Any]) -> str:
+    """The DT-Pro design a row was trained with (layout, z embedding, z scaling, decoder queries)."""
+    # fp32: trained without bf16 autocast (on a CPU without native bf16, where bf16 is ~6x slower)
+    fp32 = row.get("config", {}).get("bf16", True) is False
+    drop = _dropout_label(row.get("config", {}))
+    if not str(row.get("method", "")).startswith("dtpro"):
+        tags = ", ".join(t for t in (drop, "fp32" if fp32 else "") if t)
+        return f"— ({tags})" if tags else "—"
+    cfg = {**LEGACY_DESIGN, **row.get("config", {})}
+    label = (f"{cfg['plan_token_mode']}, {cfg['plan_embed']} z, {'std' if cfg['standardize_plans'] else 'raw'} z, "
+             f"{cfg['decoder_queries']} dec")
+    if cfg.get("plan_drop_prob"):
+        label += f", z drop {cfg['plan_drop_prob']:g}"
+    if drop:
+        label += f", {drop}"
+    return label + (", fp32" if fp32 else "")
+
+
+def _dropout_label(cfg: dict[str, Any]) -> str:
+    """'attn/resid drop 0/0' where a row set its own attention / residual dropout (-1 or absent: = dropout)."""
+    attn, resid = cfg.get("attn_dropout", -1.0), cfg.get("resid_dropout", -1.0)
+    if attn < 0 and resid < 0:
+        return ""
+    base = cfg.get("dropout", 0.1)
+    return f"attn/resid drop {attn if attn >= 0 else base:g}/{resid if resid >= 0 else base:g}"
+
+
+def _mean_or_dash(rows: list[dict[str, Any]], key: str) -> str:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return mean_pm(vals) if len(vals) == len(rows) else "—"
+
+
+def render_table(rows: list[dict[str, Any]], comparisons: bool = False) -> str:
+    """One line per (dataset, method, variant). ``comparisons``: also each DT-Pro group against the DT
+    group trained like it (n, DT-Pro − DT with its 95% CI, Welch p, P(DT-Pro > DT); docs/md),
+    and "(default)" on the variants of today's default design. The caller picks the rows: ``dtpro
+    results`` passes those from clean commits only."""
+    rows = latest_per_seed(rows)
+
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
+    n_ablation = 0
+    for r in rows:
+        if study_of(r):  # a non-default point of an ablation study: its study table shows it
+            n_ablation += 1
+            continue
+        groups[(r["dataset"], r["method"], r.get("variant", "?"))].append(r)
+    head = ("| dataset | method | DT-Pro setup | seeds | normalized score | zeroed z | shuffled z | return "
+            "| stage-1 / stage-2 steps | wall per stage (min) | variant | commit |")
+    extra: dict[tuple[str, str, str], list[str]] = {}
+    if comparisons:
+        extra = _comparison_columns(groups)
+        head += " DT variant (seeds) | DT-Pro − DT [95% CI] | Welch p | P(DT-Pro > DT) [95% CI] |"
+    lines = [head, "|---" * head.count(" | ") + "|---|"]
+    for (dataset, method, variant), rs in sorted(groups.items()):
+        steps = rs[-1]["train_steps"]
+        walls = defaultdict(list)
+        for r in rs:
+            for k, v in r["wall_s"].items():
+                walls[k].append(v)
+        wall_txt = ", ".join(
+            f"{k.removesuffix('_s')} {np.mean(walls[k]) / 60:.1f}" for k in ("critic_s", "stage1_s", "stage2_s", "eval_s") if k in walls
+        )
+        lines.append(
+            f"| {dataset} | {method} | {setup_label(rs[-1])} | {len(rs)} | {mean_pm([r['normalized_score'] for r in rs])} | "
+            f"{_mean_or_dash(rs, 'normalized_score_zeroed_z')} | {_mean_or_dash(rs, 'normalized_score_shuffled_z')} | "
+            f"{mean_pm([r['return_mean'] for r in rs])} | {steps.get('stage1', 0)} / {steps.get('stage2', 0)} | "
+            f"{wall_txt} | `{variant}`{extra.get((dataset, method, variant), [''])[0]} | "
+            f"{', '.join(sorted({str(r.get('git_rev', '?')) for r in rs}))} |"
+            + "".join(f" {c} |" for c in extra.get((dataset, method, variant), [""])[1:])
+        )
+    lines.append("")
+    lines.append(
+        "Normalized score: mean ± sample std (n − 1) over seeds of each run's mean over its evaluation "
+        "episodes (100·(return − ref_min)/(ref_max − ref_min)). Last checkpoint, not the best. "
+        "One row per seed: a seed trained twice shows its latest run from a clean commit. "
+        "Zeroed / shuffled z: the same DT-Pro policy evaluated on the same seeds with z = 0 (the standardized "
+        "dataset mean) or z of random dataset steps; a DT-Pro that uses its plan scores above both. "
+        "Setup: token layout, z embedding, z standardized or raw, plan-decoder queries, and fp32 where bf16 "
+        "autocast was off (docs/training.md)."
+    )
+    if comparisons:
+        lines.append(
+            "\nDT variant: the DT group trained with every setting DT reads equal to the DT-Pro row's (budget, data, "
+            "numerics); the comparison columns are DT-Pro against it, \"—\" where either has fewer than two seeds. "
+            "(default): today's default design (the README's table). Intervals and tests as in the table above.")
+    if n_ablation:
+        where = "the study tables below" if comparisons else "docs/md"
+        lines.append(f"\n{n_ablation} ablation-study rows are tabulated in {where}.")
+    return "\n".join(lines)
+
+
+def _comparison_columns(groups: dict[tuple[str, str, str], list[dict[str, Any]]]) -> dict[tuple[str, str, str], list[str]]:
+    """Per group: [suffix of the variant cell, DT variant (seeds), DT-Pro − DT, Welch p, P(improvement)]."""
+    out: dict[tuple[str, str, str], list[str]] = {}
+    for key, rs in groups.items():
+        dataset, method, variant = key
+        is_default = variant in {default_variant(dataset, m) for m in METHODS}
+        cells = [" (default)" if is_default else "", "—", "—", "—", "—"]
+        dt_key = dt_counterpart(rs, groups) if method.startswith("dtpro") else None
+        if dt_key is not None:
+            dt = groups[dt_key]
+            cells[1] = f"`{dt_key[2]}` ({len(dt)})"
+            if len(rs) >= 2 and len(dt) >= 2:
+                score = [r["normalized_score"] for r in rs], [r["normalized_score"] for r in dt]
+                cells[2:] = comparison_cells(compare(*score))
+        out[key] = cells
+    return out
+
+
 # ------------------------------------------------------------------------------- the doc
 def render_doc(rows: Sequence[Row], datasets: Sequence[str], figures: Sequence[Path] = (),
                doc_dir: Path = Path("docs"), source: str = "benchmarks/ledger.jsonl") -> str:
     """docs/results.md: the headline, every variant (with DT-Pro − DT where a DT counterpart exists),
     the ablation and robustness studies, and the figures."""
-    from training.ledger import render_table
-
     clean, dirty = split_clean(rows)
     rel = [Path(os.path.relpath(p, doc_dir)).as_posix() for p in figures]
     seed_figs = [p for p in rel if Path(p).name.startswith("results-")]

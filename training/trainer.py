@@ -34,7 +34,7 @@ from training.data.dataset import OfflineDataset
 from training.data.loading import load_dataset
 from training.device import autocast, device_info, resolve_device, resolve_numerics, rng_state, set_rng_state
 from training.device import native_bf16 as _native_bf16
-from training.models.decision_transformer import DecisionTransformer
+from training.models.decision_transformer import DecisionTransformer, PolicyConfig
 from training.models.plan_coder import PlanCoder, subgoal_decode_errors
 from training.plan_search import build_subgoal_dataset
 from training.sequence_data import DeviceBatches, PreparedData, sample_plan_batch
@@ -199,9 +199,10 @@ def build_plan_coder(cfg: TrainConfig, obs_dim: int) -> PlanCoder:
     )
 
 
-def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> DecisionTransformer:
+def policy_config(cfg: TrainConfig, obs_dim: int, act_dim: int) -> PolicyConfig:
+    """The policy a run trains: DT-Pro's layout, or plain DT ("off") for ``method="dt"``."""
     dtpro = cfg.method == "dtpro"
-    return DecisionTransformer(
+    return PolicyConfig(
         obs_dim=obs_dim,
         act_dim=act_dim,
         plan_dim=cfg.plan_dim if dtpro else None,
@@ -211,12 +212,16 @@ def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> DecisionTransf
         n_layers=cfg.n_layers,
         n_heads=cfg.n_heads,
         dropout=cfg.dropout,
-        plan_token_mode=cfg.plan_token_mode if dtpro else "off",
-        attn_impl=cfg.attn_impl,
-        plan_embed=cfg.plan_embed,
-        attn_dropout=None if cfg.attn_dropout < 0 else cfg.attn_dropout,
+        attn_dropout=None if cfg.attn_dropout < 0 else cfg.attn_dropout,  # -1 in the run config: = dropout
         resid_dropout=None if cfg.resid_dropout < 0 else cfg.resid_dropout,
+        plan_token_mode=cfg.plan_token_mode if dtpro else "off",
+        plan_embed=cfg.plan_embed,
+        attn_impl=cfg.attn_impl,
     )
+
+
+def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> DecisionTransformer:
+    return DecisionTransformer(policy_config(cfg, obs_dim, act_dim))
 
 
 @torch.no_grad()

@@ -1,4 +1,4 @@
-"""Local Gym-MuJoCo datasets with D4RL's recipe on ``*-v5`` (SPEC §2), made from a saved behaviour policy.
+"""Local Gym-MuJoCo datasets with D4RL's recipe on ``*-v5`` (docs/design.md, "Data and the normalized score"), made from a saved behaviour policy.
 
 - ``<env>-medium``: stochastic rollouts of the medium SAC actor (``behaviour_policies/<env>/policy.npz``,
   trained by :mod:`training.datagen.behaviour_sac`), 1M steps as in D4RL. ``terminals`` marks a real
@@ -161,7 +161,7 @@ def load_replay(spec: LocomotionSpec, replay_path: Path) -> OfflineDataset:
 
 def compute_reference_scores(spec: LocomotionSpec, n_episodes: int = REFERENCE_EPISODES,
                              seed: int = REFERENCE_SEED) -> dict[str, Any]:
-    """ref_min: a uniform-random policy on our v5 env (measured); ref_max: D4RL's REF_MAX (SPEC §2)."""
+    """ref_min: a uniform-random policy on our v5 env (measured); ref_max: D4RL's REF_MAX (docs/design.md)."""
     env = gym.make(spec.gym_id, max_episode_steps=spec.max_episode_steps)
     env.action_space.seed(seed)
     returns = []

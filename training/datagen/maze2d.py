@@ -1,4 +1,4 @@
-"""Local maze2d datasets with D4RL's recipe on gymnasium-robotics (SPEC §2).
+"""Local maze2d datasets with D4RL's recipe on gymnasium-robotics (docs/design.md, "Data and the normalized score").
 
 D4RL's ``scripts/generation/generate_maze2d_datasets.py``, re-done on today's env:
 

@@ -9,14 +9,12 @@ switch between written-out matmul attention and ``F.scaled_dot_product_attention
 from __future__ import annotations
 
 import math
-from typing import Literal
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-AttnImpl = Literal["matmul", "sdpa"]
-ATTN_IMPLS: tuple[str, ...] = ("matmul", "sdpa")
+from training.models.choices import ATTN_IMPLS, AttnImpl
 
 
 def split_heads(x: torch.Tensor, n_heads: int) -> torch.Tensor:

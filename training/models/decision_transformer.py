@@ -8,7 +8,7 @@ Token layout (``plan_token_mode``), per environment step t, in this order:
 - ``"fused"`` (DT-Pro default):  (R̂_t, S_t + z_t, a_t) -> 3 tokens/step, a_t read at the S_t token;
   z_t's embedding is *added* to the state embedding, so the sequence is as long as plain DT's.
 - ``"before_state"`` (ablation): (R̂_t, z_t, S_t, a_t)  -> 4 tokens/step, a_t read at the S_t token.
-- ``"separate"`` (ablation, the first SPEC's layout): (R̂_t, S_t, z_t, a_t) -> 4 tokens/step, a_t
+- ``"separate"`` (ablation, this project's first layout): (R̂_t, S_t, z_t, a_t) -> 4 tokens/step, a_t
   read at the z_t token. Measured worse (docs/training.md): the token the action is read from
   holds no state of its own.
 - ``"off"`` (plain DT):          (R̂_t, S_t, a_t)       -> 3 tokens/step, a_t read at the S_t token.
@@ -31,7 +31,7 @@ every row (also a padding query's row) has at least one allowed key and softmax 
 all -inf row (no NaN). Padded steps' raw inputs are replaced by zeros before embedding, so arbitrary
 garbage (even NaN/inf) in padding cannot leak into real positions through 0 * inf.
 
-Attention: ``attn_impl="sdpa"`` (default) or ``"matmul"``, same weights, same outputs (to 1e-5).
+Attention: ``attn_impl="matmul"`` (default) or ``"sdpa"``, same weights, same outputs (to 1e-5).
 benchmarks/bench_attention.py on the 2-core dev CPU: in fp32 SDPA is 5-10% faster than matmul;
 the fastest training step is matmul under bf16 autocast (~0.64x the fp32 matmul step, loss curve
 within 2e-4 relative over 100 steps); torch.compile was slower than eager there.
@@ -43,16 +43,23 @@ Export notes (ONNX, opset 17+, dynamic batch): no data-dependent Python control 
 
 from __future__ import annotations
 
-from typing import Literal
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 
-from training.models.attention import ATTN_IMPLS, AttnImpl, attend, merge_heads, split_heads
-
-PlanTokenMode = Literal["fused", "before_state", "separate", "off"]
-PlanEmbed = Literal["mlp", "linear"]
-PLAN_TOKEN_MODES = ("fused", "before_state", "separate", "off")
+from training.models.attention import attend, merge_heads, split_heads
+from training.models.choices import (
+    ACTIVATIONS,
+    ATTN_IMPLS,
+    DEFAULT_ATTN_IMPL,
+    PLAN_EMBEDS,
+    PLAN_TOKEN_MODES,
+    Activation,
+    AttnImpl,
+    PlanEmbed,
+    PlanTokenMode,
+)
 
 # Per layout: the token names of one step, in order, and the one whose output predicts a_t.
 TOKEN_LAYOUTS: dict[str, tuple[tuple[str, ...], str]] = {
@@ -61,6 +68,40 @@ TOKEN_LAYOUTS: dict[str, tuple[tuple[str, ...], str]] = {
     "separate": (("rtg", "state", "plan", "action"), "plan"),
     "off": (("rtg", "state", "action"), "state"),
 }
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Everything that shapes a :class:`DecisionTransformer` (nanoGPT's ``GPTConfig``); defaults are
+    the paper's Table 4. training/trainer.py builds it from a run's TrainConfig."""
+
+    obs_dim: int
+    act_dim: int
+    plan_dim: int | None = None  # z width; ignored (None) when plan_token_mode is "off"
+    context_length: int = 20  # K, steps in the window
+    max_timestep: int = 1000  # size of the timestep embedding
+    embed_dim: int = 128
+    n_layers: int = 4
+    n_heads: int = 4
+    dropout: float = 0.1  # embedding dropout; also attention-weight and residual dropout unless set below
+    attn_dropout: float | None = None  # None: same as ``dropout``
+    resid_dropout: float | None = None  # None: same as ``dropout``
+    activation: Activation = "relu"
+    plan_token_mode: PlanTokenMode = "fused"
+    plan_embed: PlanEmbed = "mlp"
+    attn_impl: AttnImpl = DEFAULT_ATTN_IMPL
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("plan_token_mode", PLAN_TOKEN_MODES), ("plan_embed", PLAN_EMBEDS),
+                              ("activation", ACTIVATIONS), ("attn_impl", ATTN_IMPLS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.plan_token_mode != "off" and not self.plan_dim:
+            raise ValueError(f"plan_token_mode={self.plan_token_mode!r} needs a positive plan_dim")
+        if self.embed_dim % self.n_heads:
+            raise ValueError(f"n_heads={self.n_heads} must divide embed_dim={self.embed_dim}")
+
+
 class CausalSelfAttention(nn.Module):
     """Multi-head self-attention with an explicit boolean mask (True = may attend).
 
@@ -151,60 +192,34 @@ class DecisionTransformer(nn.Module):
     (-1, 1): actions of all our environments are bounded to [-1, 1] (the caller rescales otherwise).
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        plan_dim: int | None,
-        context_length: int = 20,
-        max_timestep: int = 1000,
-        embed_dim: int = 128,
-        n_layers: int = 4,
-        n_heads: int = 4,
-        dropout: float = 0.1,
-        activation: str = "relu",
-        plan_token_mode: PlanTokenMode = "fused",
-        attn_impl: AttnImpl = "sdpa",
-        plan_embed: PlanEmbed = "mlp",
-        attn_dropout: float | None = None,
-        resid_dropout: float | None = None,
-    ):
-        """``dropout`` is the embedding dropout, and also the attention-weight and residual dropout
-        unless ``attn_dropout`` / ``resid_dropout`` name their own (None: same as ``dropout``)."""
+    def __init__(self, config: PolicyConfig):
         super().__init__()
-        if plan_token_mode not in PLAN_TOKEN_MODES:
-            raise ValueError(f"plan_token_mode must be one of {PLAN_TOKEN_MODES}, got {plan_token_mode!r}")
-        if plan_embed not in ("mlp", "linear"):
-            raise ValueError(f"plan_embed must be mlp|linear, got {plan_embed!r}")
-        if plan_token_mode != "off" and not plan_dim:
-            raise ValueError(f"plan_token_mode={plan_token_mode!r} needs a positive plan_dim")
-        if activation not in ("relu", "gelu"):
-            raise ValueError(f"activation must be relu|gelu, got {activation!r}")
-        self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.plan_dim = plan_dim if plan_token_mode != "off" else None
-        self.context_length, self.max_timestep = context_length, max_timestep
-        self.plan_token_mode: PlanTokenMode = plan_token_mode
-        self.plan_embed_kind: PlanEmbed = plan_embed
-        self.token_layout, self.action_read_token = TOKEN_LAYOUTS[plan_token_mode]
+        c = self.config = config
+        e = c.embed_dim
+        self.obs_dim, self.act_dim = c.obs_dim, c.act_dim
+        self.plan_dim = c.plan_dim if c.plan_token_mode != "off" else None
+        self.context_length, self.max_timestep = c.context_length, c.max_timestep
+        self.plan_token_mode: PlanTokenMode = c.plan_token_mode
+        self.plan_embed_kind: PlanEmbed = c.plan_embed
+        self.token_layout, self.action_read_token = TOKEN_LAYOUTS[c.plan_token_mode]
         self.tokens_per_step = len(self.token_layout)
         # Index (within a step) of the token whose output predicts a_t.
         self.action_read_offset = self.token_layout.index(self.action_read_token)
 
-        self.embed_timestep = nn.Embedding(max_timestep, embed_dim)
-        self.embed_return = nn.Linear(1, embed_dim)
-        self.embed_state = nn.Linear(obs_dim, embed_dim)
-        self.embed_action = nn.Linear(act_dim, embed_dim)
-        self.embed_ln = nn.LayerNorm(embed_dim)
-        self.drop = nn.Dropout(dropout)
+        self.embed_timestep = nn.Embedding(c.max_timestep, e)
+        self.embed_return = nn.Linear(1, e)
+        self.embed_state = nn.Linear(c.obs_dim, e)
+        self.embed_action = nn.Linear(c.act_dim, e)
+        self.embed_ln = nn.LayerNorm(e)
+        self.drop = nn.Dropout(c.dropout)
+        attn_dropout = c.dropout if c.attn_dropout is None else c.attn_dropout
         self.blocks = nn.ModuleList(
-            Block(embed_dim, n_heads, dropout if attn_dropout is None else attn_dropout, activation, attn_impl,
-                  resid_dropout)
-            for _ in range(n_layers)
+            Block(e, c.n_heads, attn_dropout, c.activation, c.attn_impl, c.resid_dropout) for _ in range(c.n_layers)
         )
-        self.ln_f = nn.LayerNorm(embed_dim)
-        self.action_head = nn.Linear(embed_dim, act_dim)
+        self.ln_f = nn.LayerNorm(e)
+        self.action_head = nn.Linear(e, c.act_dim)
 
-        n_tokens = context_length * self.tokens_per_step
+        n_tokens = c.context_length * self.tokens_per_step
         # Not persistent: derived from shapes, and the state_dict of "off" must equal that of
         # "separate" minus the plan embedding.
         ones = torch.ones(n_tokens, n_tokens, dtype=torch.bool)
@@ -216,12 +231,10 @@ class DecisionTransformer(nn.Module):
         # and DT-Pro start from identical shared weights.
         self.embed_plan: nn.Module | None = None
         if self.plan_dim is not None:
-            if plan_embed == "mlp":
-                self.embed_plan = nn.Sequential(
-                    nn.Linear(self.plan_dim, embed_dim), nn.ReLU(), nn.Linear(embed_dim, embed_dim)
-                )
+            if c.plan_embed == "mlp":
+                self.embed_plan = nn.Sequential(nn.Linear(self.plan_dim, e), nn.ReLU(), nn.Linear(e, e))
             else:
-                self.embed_plan = nn.Linear(self.plan_dim, embed_dim)
+                self.embed_plan = nn.Linear(self.plan_dim, e)
             self.embed_plan.apply(self._init_weights)
 
     @staticmethod

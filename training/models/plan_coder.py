@@ -13,15 +13,12 @@ tensor here is already normalized/scaled. Plain PyTorch, export-friendly.
 
 from __future__ import annotations
 
-from typing import Literal
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from training.models.attention import AttnImpl, attend, merge_heads, split_heads
-
-QueryMode = Literal["rtg", "teacher"]
+from training.models.attention import attend, merge_heads, split_heads
+from training.models.choices import DECODER_QUERIES, DEFAULT_ATTN_IMPL, AttnImpl, DecoderQueries
 
 
 def _init_weights(module: nn.Module) -> None:
@@ -171,13 +168,13 @@ class PlanDecoder(nn.Module):
         n_heads: int = 16,
         dropout: float = 0.1,
         n_memory: int = 1,
-        attn_impl: AttnImpl = "sdpa",
-        query_mode: QueryMode = "rtg",
+        attn_impl: AttnImpl = DEFAULT_ATTN_IMPL,
+        query_mode: DecoderQueries = "rtg",
     ):
         super().__init__()
-        if query_mode not in ("rtg", "teacher"):
-            raise ValueError(f"query_mode must be rtg|teacher, got {query_mode!r}")
-        self.query_mode: QueryMode = query_mode
+        if query_mode not in DECODER_QUERIES:
+            raise ValueError(f"query_mode must be one of {DECODER_QUERIES}, got {query_mode!r}")
+        self.query_mode: DecoderQueries = query_mode
         if embed_dim % n_heads:
             raise ValueError(f"n_heads={n_heads} must divide embed_dim={embed_dim}")
         self.obs_dim, self.plan_dim, self.n_subgoals = obs_dim, plan_dim, n_subgoals
@@ -304,8 +301,8 @@ class PlanCoder(nn.Module):
         decoder_heads: int = 16,
         n_memory: int = 1,
         dropout: float = 0.1,
-        attn_impl: AttnImpl = "sdpa",
-        query_mode: QueryMode = "rtg",
+        attn_impl: AttnImpl = DEFAULT_ATTN_IMPL,
+        query_mode: DecoderQueries = "rtg",
     ):
         super().__init__()
         self.eta, self.temperature = eta, temperature

@@ -1,4 +1,4 @@
-"""The return-predicting DT of the sparse-reward path (paper §4.4, SPEC §3): relabel RTG before plan search.
+"""The return-predicting DT of the sparse-reward path (paper §4.4; docs/design.md): relabel RTG before plan search.
 
 With delayed rewards every step of an episode has the same return-to-go (the episode return G),
 so Alg. 1 has nothing to search. The paper pretrains a DT as a critic and replaces the RTG with its
