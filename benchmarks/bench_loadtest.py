@@ -12,6 +12,21 @@ runs in this process on the same machine.
    handler so one request runs at a time.
 3. **ours, unbatched** — ``serving.app`` with ``batch_max_size=0`` (each step its own onnxruntime call).
 4. **ours, batched** — ``serving.app`` with cross-episode micro-batching (``serving/batching.py``).
+5. **peers** (``--variants ray,litserve``, or ``--peers`` for the whole side-by-side table): the same
+   bundle, the same features and the same onnxruntime model (``loadbench/peer_model.py``) on
+   **Ray Serve** (``loadbench/ray_serve_peer.py``: per-episode windows in the replica, ``@serve.batch``)
+   and on **LitServe** (``loadbench/litserve_peer.py``: stateless, the client sends its whole window
+   each step). Before the load, one episode is stepped through every server and its actions compared
+   with ours (``action_parity`` in the record): a peer that computed another action would not count.
+   Needs the ``peers`` extra (``pip install -c constraints.txt -e '.[peers]'``); a missing one is
+   skipped with a message, not an error.
+6. **ours with the Redis store** (``redis``: ``DTPRO_STORE=redis``, a key prefix of its own, removed
+   afterwards) and **ours with N workers** (``workers``: ``dtpro serve`` with ``DTPRO_WORKERS=N``,
+   ``--workers N``, on the Redis store, which several workers need to share episodes; skipped with a
+   message where this tree's settings have no ``workers``).
+
+Server CPU per step is that of the server's whole process tree (``/proc``, all its descendants:
+Ray's GCS/raylet/proxy/replica, LitServe's API server and worker, uvicorn's workers).
 
 Each server gets the closed loop at 1, 4, 16, 64 concurrent episodes (real gymnasium envs, as
 simulations step them) and an open-loop sweep of request rates (latency from the intended send time);
@@ -24,29 +39,30 @@ Results: ``benchmarks/results/loadtest.json`` and ``benchmarks/results/loadtest.
     .venv/bin/python benchmarks/bench_loadtest.py --profile               # also: per-stage costs of one step
         # in process, and a py-spy sampling profile of the server under load (py-spy if installed)
     .venv/bin/python benchmarks/bench_loadtest.py --quick                 # a short smoke run of everything
+    .venv/bin/python benchmarks/bench_loadtest.py --peers                 # the peer table: ours (memory, Redis,
+        # 2 workers), naive, Ray Serve, LitServe; 1/16/64 episodes, closed loop only; loadtest_peers.json/png
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime as _dt
-import json
 import os
-import platform
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-# the parts (benchmarks/loadbench/, next to this script, so on sys.path when it runs)
 # the parts, in benchmarks/loadbench/ next to this script (so on sys.path when it runs)
 from loadbench.floor import best_floor, model_floor  # noqa: E402
 from loadbench.naive_server import naive_main  # noqa: E402
+from loadbench.parity import compare_actions, episode_actions  # noqa: E402
 from loadbench.profiler import profile_app, profile_stages, profile_under_load  # noqa: E402
+from record import finish, header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
 
 from clients import loadtest as lt  # noqa: E402
 from dtpro_core.bundle import read_manifest  # noqa: E402
@@ -62,15 +78,31 @@ def _env_pool(env_id: str, n: int) -> list[Any]:
 
 def run_interleaved(servers: dict[str, lt.SpawnedServer], env_pool: list[Any], trajs: list, concurrencies: list[int],
                     rates: list[float], duration: float, warmup: float, slots: int,
-                    clients: dict[str, lt.ClientKind] | None = None) -> list[dict]:
+                    clients: dict[str, lt.ClientKind] | None = None,
+                    parity: tuple[dict[str, Any], str] | None = None, idle: dict[str, Any] | None = None) -> list[dict]:
     """Every server up at once; each load point runs on each server in turn (then the next point), so
     a noisy spell of the shared machine hits all variants alike. An open-loop sweep stops for a
-    server once it is past capacity (achieved < 80% of offered, or p99 > 2 s)."""
+    server once it is past capacity (achieved < 80% of offered, or p99 > 2 s).
+
+    ``parity=(out, env_id)``: before any load, one episode is stepped through every server and its
+    actions stored in ``out[label]`` (:func:`loadbench.parity.compare_actions` compares them).
+    ``idle``: each server tree's CPU while idle (all up, 3 s), in cores, goes into it: what a server
+    costs the others while they are measured."""
 
     runs: list[dict] = []
     clients = clients or {}
     with contextlib.ExitStack() as stack:
         live = {label: stack.enter_context(srv) for label, srv in servers.items()}
+        if parity is not None:
+            out, env_id = parity
+            for lab, srv in live.items():
+                out[lab] = episode_actions(srv.url, env_id, clients.get(lab, "lean"))
+        if idle is not None:
+            windows = {lab: lt.CpuWindow(srv.pid).start() for lab, srv in live.items()}
+            time.sleep(3.0)
+            for lab, w in windows.items():
+                idle[lab] = round(w.stop(0).get("server_cores", float("nan")), 3)
+            print("idle server CPU (cores):", {lab: idle[lab] for lab in live}, flush=True)
         for c in concurrencies:
             for label, srv in live.items():
                 r = lt.run_sync(lt.closed_loop(srv.url, c, duration, warmup, envs=env_pool, server_pid=srv.pid,
@@ -90,6 +122,42 @@ def run_interleaved(servers: dict[str, lt.SpawnedServer], env_pool: list[Any], t
                     print(f"{label}: past capacity at {rate:.0f}/s; higher rates skipped", flush=True)
                     saturated.add(label)
     return runs
+
+
+def peer_targets(runs: list[dict], ours: str, peers: list[str], concurrency: int = 64) -> dict[str, Any]:
+    """The peer target, measured: ours ≥ 2× the best peer's steps/s at ``concurrency`` episodes."""
+    def rate(label: str) -> float | None:
+        r = next((r for r in runs if r["label"] == label and r["mode"] == "closed" and r["concurrency"] == concurrency), None)
+        return r["achieved_rate"] if r else None
+
+    o = rate(ours)
+    got = {p: rate(p) for p in peers if rate(p) is not None}
+    if o is None or not got:
+        return {}
+    best = max(got, key=lambda p: got[p] or 0.0)
+    ratio = o / max(got[best] or 0.0, 1e-9)
+    return {f"{concurrency} episodes >= 2x the best peer": {"value": ratio, "ours": o, "best_peer": best, "best_peer_steps_per_s": got[best],
+                                                          "met": ratio >= 2}}
+
+
+def closed_table(runs: list[dict]) -> str:
+    """The closed-loop runs as a Markdown table: one row per server, per concurrency steps/s, p50/p99, server CPU per step."""
+    closed = [r for r in runs if r["mode"] == "closed"]
+    conc = sorted({r["concurrency"] for r in closed})
+    head = "| server | " + " | ".join(f"{c} ep: steps/s, p50 / p99 ms, server CPU µs/step" for c in conc) + " |"
+    lines = [head, "|---|" + "---|" * len(conc)]
+    for lab in dict.fromkeys(r["label"] for r in closed):
+        cells = []
+        for c in conc:
+            r = next((r for r in closed if r["label"] == lab and r["concurrency"] == c), None)
+            if r is None:
+                cells.append("—")
+                continue
+            lat, cpu = r["latency"], r["cpu"].get("server_cpu_us_per_step", float("nan"))
+            err = f", {r['error_count']} errors" if r["error_count"] else ""
+            cells.append(f"{r['achieved_rate']:.0f}, {lat['p50_ms']:.1f} / {lat['p99_ms']:.1f}, {cpu:.0f}{err}")
+        lines.append(f"| {lab} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def evaluate_targets(runs: list[dict], floor: dict[int, float], ours: str, naive: str) -> dict[str, Any]:
@@ -125,7 +193,15 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=8.0, help="measured seconds per point")
     p.add_argument("--warmup", type=float, default=2.0, help="excluded seconds before each point")
     p.add_argument("--variants", default="naive,unbatched,batched,stream",
-                   help="which servers to run: naive, unbatched, batched, stream (batched, stepped over WebSockets), base (see --ab-src)")
+                   help="which servers to run: naive, unbatched, batched, stream (batched, stepped over WebSockets), base (see --ab-src), "
+                        "redis (batched, Redis store), workers (batched, --workers N), ray (Ray Serve peer), litserve (LitServe peer)")
+    p.add_argument("--peers", action="store_true",
+                   help="the peer table: variants batched,redis,workers,naive,ray,litserve (+ base with --ab-src), concurrency 1,16,64, "
+                        "closed loop only, written to loadtest_peers.json/png unless --out/--plot say otherwise")
+    p.add_argument("--workers", type=int, default=2, help="worker processes of the 'workers' variant (DTPRO_WORKERS)")
+    p.add_argument("--no-open-loop", action="store_true", help="closed loop only (no open-loop sweep, no overload point)")
+    p.add_argument("--isolated", action="store_true",
+                   help="one server up at a time (each variant's points in a row) instead of all up and interleaved point by point")
     p.add_argument("--batch-setting", action="append", default=[], metavar="KEY=VALUE",
                    help="extra DTPRO_* setting of the batched server, e.g. batch_window_ms=1 (repeatable)")
     p.add_argument("--unbatched-setting", action="append", default=[], metavar="KEY=VALUE")
@@ -134,15 +210,33 @@ def main() -> int:
                         "e.g. after `git worktree add /tmp/base HEAD~1`")
     p.add_argument("--profile", action="store_true", help="also the per-stage costs and py-spy profiles of our servers")
     p.add_argument("--quick", action="store_true", help="short smoke run: 1.5 s points, fewer rates")
-    p.add_argument("--out", default=str(DEFAULT_OUT / "loadtest.json"))
-    p.add_argument("--plot", default=str(DEFAULT_OUT / "loadtest.png"))
+    p.add_argument("--out", default=None, help="default benchmarks/results/loadtest.json (--peers: loadtest_peers.json)")
+    p.add_argument("--plot", default=None, help="default benchmarks/results/loadtest.png (--peers: loadtest_peers.png)")
     # internal: the naive baseline server process
     p.add_argument("--naive-server", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--ray-server", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--litserve-server", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--bundle", default=None, help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.naive_server:
         return naive_main(args)
+    if args.ray_server:
+        from loadbench.ray_serve_peer import ray_main
+
+        return ray_main(args)
+    if args.litserve_server:
+        from loadbench.litserve_peer import litserve_main
+
+        return litserve_main(args)
+    stem = "loadtest_peers" if args.peers else "loadtest"
+    args.out = args.out or str(DEFAULT_OUT / f"{stem}.json")
+    args.plot = args.plot or str(DEFAULT_OUT / f"{stem}.png")
+    if args.peers:
+        args.variants = "batched,redis,workers,naive,ray,litserve"
+        if args.concurrency == p.get_default("concurrency"):
+            args.concurrency = "1,16,64"
+        args.no_open_loop = True
 
     if args.quick:
         args.duration, args.warmup, args.rates = 1.5, 0.5, "100,400"
@@ -159,10 +253,10 @@ def main() -> int:
         raise SystemExit(f"no bundle {args.model!r} in {models_dir}")
     manifest = read_manifest(bundle)
     concurrencies = [int(x) for x in args.concurrency.split(",")]
-    rates = [float(x) for x in args.rates.split(",")]
+    rates = [] if args.no_open_loop else [float(x) for x in args.rates.split(",")]
     out_json, out_png = Path(args.out), Path(args.plot)
     out_json.parent.mkdir(parents=True, exist_ok=True)
-    load_start = os.getloadavg()[0]
+    head = header("loadtest")  # command, date, git rev, machine and the load average now, before any server
 
     print(f"bundle {bundle} ({manifest.method}, K={manifest.context_length}, embed "
           f"{manifest.training_config.get('embed_dim')}, {manifest.training_config.get('n_layers')} layers)", flush=True)
@@ -186,6 +280,7 @@ def main() -> int:
     batched_env = {"DTPRO_BATCH_MAX_SIZE": "16", **settings(args.batch_setting)}
 
     base_rev = _git_rev(args.ab_src) if args.ab_src else None
+    redis_prefix = f"dtpro-bench-{os.getpid()}"  # our own keys on the shared Redis, removed afterwards
     servers = {
         "naive": lambda: _naive_server(bundle, args.run_dir),
         # the other checkout's code: python -m uvicorn imports `serving` from its working directory first
@@ -194,14 +289,39 @@ def main() -> int:
         "stream": lambda: lt.SpawnedServer({**common, **batched_env}),
         "unbatched": lambda: lt.SpawnedServer({**common, "DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)}),
         "batched": lambda: lt.SpawnedServer({**common, **batched_env}),
+        "redis": lambda: lt.SpawnedServer({**common, **batched_env, "DTPRO_STORE": "redis", "DTPRO_REDIS_PREFIX": redis_prefix}),
+        # several worker processes share episodes only through Redis (dtpro serve refuses workers > 1 with the memory store)
+        "workers": lambda: _workers_server({**common, **batched_env, "DTPRO_STORE": "redis", "DTPRO_REDIS_PREFIX": redis_prefix + "-w"},
+                                           args.workers),
+        "ray": lambda: _peer_server("--ray-server", bundle, "/readyz"),
+        "litserve": lambda: _peer_server("--litserve-server", bundle, "/health"),
     }
     labels = {"naive": "naive baseline", "unbatched": "ours, unbatched", "batched": "ours, batched",
-              "base": f"ours, batched @ {base_rev}", "stream": "ours, batched, WebSocket stream"}
-    chosen = args.variants.split(",")
+              "base": f"ours, batched @ {base_rev}", "stream": "ours, batched, WebSocket stream",
+              "redis": "ours, batched, Redis store", "workers": f"ours, batched, {args.workers} workers, Redis store",
+              "ray": "Ray Serve (windows in the replica)", "litserve": "LitServe (stateless, client sends the window)"}
+    unknown = [v for v in args.variants.split(",") if v not in servers]
+    if unknown:
+        raise SystemExit(f"error: --variants: unknown {', '.join(unknown)} (known: {', '.join(servers)})")
+    chosen, skipped = _available(args.variants.split(","))
+    for v, why in skipped.items():
+        print(f"skipped {labels[v]!r}: {why}", flush=True)
     if args.ab_src and "base" not in chosen:
         chosen.append("base")
-    runs = run_interleaved({labels[v]: servers[v]() for v in chosen}, env_pool, trajs, concurrencies, rates,
-                           args.duration, args.warmup, args.slots, clients={labels["stream"]: "ws"})
+    clients: dict[str, lt.ClientKind] = {labels["stream"]: "ws", labels["litserve"]: "window"}
+    episodes: dict[str, Any] = {}
+    idle: dict[str, Any] = {}
+    # --isolated: one server up at a time (no other's idle CPU while it is measured), else all up, interleaved
+    groups = [[v] for v in chosen] if args.isolated else [chosen]
+    runs = []
+    try:
+        for group in groups:
+            runs += run_interleaved({labels[v]: servers[v]() for v in group}, env_pool, trajs, concurrencies, rates,
+                                    args.duration, args.warmup, args.slots, clients=clients, parity=(episodes, manifest.env_id), idle=idle)
+    finally:
+        if "redis" in chosen or "workers" in chosen:
+            _drop_redis_keys(redis_prefix)  # also the workers' ("<prefix>-w")
+    parity = compare_actions(episodes, labels["batched"] if "batched" in chosen else labels[chosen[0]])
     profiles: dict[str, Any] = {}
     if args.profile:
         prof_dir = out_json.parent / "profiles"
@@ -216,7 +336,7 @@ def main() -> int:
     # with --ab-src the other checkout's server takes the same overload, alternating, twice each
     overload: dict[str, Any] | None = None
     overload_ab: list[dict[str, Any]] = []
-    if "batched" in chosen:
+    if "batched" in chosen and not args.no_open_loop:
         best = max((r["achieved_rate"] for r in runs if r["label"] == labels["batched"] and r["mode"] == "closed"), default=500.0)
         rate = 2.0 * best
         bounded = {**common, **batched_env, "DTPRO_BATCH_MAX_QUEUED": "64"}
@@ -241,17 +361,14 @@ def main() -> int:
     floor = best_floor(floor_start, floor_end)
     targets = evaluate_targets(runs, floor, labels["batched"], labels["naive"])
     stream_targets = evaluate_targets(runs, floor, labels["stream"], labels["naive"]) if "stream" in chosen else None
+    targets |= peer_targets(runs, labels["batched"], [labels[v] for v in ("ray", "litserve") if v in chosen])
     client_cpu = {f"{r['label']} {r['mode']} {r['concurrency'] if r['mode'] == 'closed' else r['offered_rate']}":
                   {"client_share_of_machine": r["cpu"].get("client_share_of_machine"),
                    "client_cpu_us_per_step": r["cpu"].get("client_cpu_us_per_step"),
                    "server_share_of_machine": r["cpu"].get("server_share_of_machine")} for r in runs}
     tc = manifest.training_config
     rec = {
-        "benchmark": "loadtest",
-        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
-                    "loadavg_1m_start": load_start, "loadavg_1m_end": os.getloadavg()[0]},
+        **finish(head),
         "model": {"name": bundle.name, "method": manifest.method, "context_length": manifest.context_length,
                   "embed_dim": tc.get("embed_dim"), "n_layers": tc.get("n_layers"), "plan_dim": manifest.plan_dim},
         "setup": {"client": "clients.loadtest lean HTTP/1.1 client, one keep-alive connection per episode, uvloop, this process",
@@ -259,18 +376,25 @@ def main() -> int:
                   "duration_s": args.duration, "warmup_s": args.warmup, "open_loop_slots": args.slots,
                   "batched_settings": batched_env, "ab_src": args.ab_src, "ab_rev": base_rev,
                   "rev": _git_rev(str(ROOT)),
-                  "unbatched_settings": {"DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)}},
+                  "unbatched_settings": {"DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)},
+                  "peers": {"ray": _version("ray"), "litserve": _version("litserve"),
+                            "batching": "peers batch up to 16 rows with a 1 ms wait (@serve.batch, LitServe max_batch_size), as ours"}},
         "model_floor": {"start": floor_start, "end": floor_end, "best_steps_per_s": {str(k): v for k, v in floor.items()}},
         "stage_profile_us": stages,
         "pyspy_profiles": profiles or None,
+        "variants_skipped": {labels[v]: why for v, why in skipped.items()} or None,
+        "action_parity": parity,
+        "idle_server_cores": idle,
+        "isolated": args.isolated,
         "runs": runs,
         "overload": overload,
         "overload_ab": overload_ab or None,
         "targets": targets,
+        "closed_loop_table_md": closed_table(runs),
         "targets_websocket_stream": stream_targets,
         "client_cpu": client_cpu,
     }
-    out_json.write_text(json.dumps(rec, indent=2) + "\n")
+    write(out_json, rec)
     lt.plot_sweep(runs + ([overload] if overload else []), out_png, floor=floor,
                   title=f"dtpro serving on {os.cpu_count()} cores: {bundle.name} (embed {tc.get('embed_dim')}, "
                         f"{tc.get('n_layers')} layers, K={manifest.context_length}); client on the same machine")
@@ -279,7 +403,8 @@ def main() -> int:
             print(title)
             for k, v in tg.items():
                 print(f"  {'MET ' if v['met'] else 'MISS'} {k}: {({kk: vv for kk, vv in v.items() if kk != 'met'})}")
-    print(f"wrote {out_json} and {out_png}")
+    print(closed_table(runs))
+    print(f"wrote {out_png}")
     return 0
 
 
@@ -290,6 +415,69 @@ def _git_rev(src: str) -> str:
 
     rev = git("rev-parse", "--short", "HEAD") or "unknown"
     return rev + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
+def _available(variants: list[str]) -> tuple[list[str], dict[str, str]]:
+    """The variants this install and tree can run, and why the others cannot (a clear line each, no traceback)."""
+    import importlib.util
+
+    from serving.settings import ServerSettings
+
+    why: dict[str, str] = {}
+    for v in variants:
+        if v in ("ray", "litserve"):
+            mod = "ray.serve" if v == "ray" else "litserve"
+            try:
+                found = importlib.util.find_spec(mod) is not None
+            except ModuleNotFoundError:
+                found = False
+            if not found:
+                why[v] = f"{mod} is not installed (pip install -c constraints.txt -e '.[peers]')"
+        elif v == "workers" and "workers" not in ServerSettings.model_fields:
+            why[v] = "this tree's ServerSettings has no `workers` setting (DTPRO_WORKERS); run it on a tree that has"
+        if v in ("redis", "workers") and v not in why:
+            try:
+                import redis
+
+                redis.Redis.from_url(ServerSettings().redis_url, socket_timeout=1).ping()
+            except Exception as exc:  # noqa: BLE001 - any failure means: no Redis to benchmark against
+                why[v] = f"no Redis at {ServerSettings().redis_url} ({type(exc).__name__})"
+    return [v for v in variants if v not in why], why
+
+
+def _drop_redis_keys(prefix: str) -> None:
+    """Delete the benchmark's own keys (``prefix*``) from the shared Redis; nothing else."""
+    import redis
+
+    from serving.settings import ServerSettings
+
+    r = redis.Redis.from_url(ServerSettings().redis_url)
+    keys = list(r.scan_iter(match=f"{prefix}*", count=1000))
+    for i in range(0, len(keys), 500):
+        r.delete(*keys[i : i + 500])
+
+
+def _version(dist: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return None
+
+
+def _workers_server(env: dict[str, str], workers: int) -> lt.SpawnedServer:
+    """Ours through ``dtpro serve`` with ``DTPRO_WORKERS`` (several uvicorn processes need the CLI, not one uvicorn app)."""
+    port = lt.free_port()
+    cmd = [sys.executable, "-c", "import sys; from dtpro_cli.main import main; sys.exit(main(sys.argv[1:]))", "serve"]
+    return lt.SpawnedServer({**env, "DTPRO_WORKERS": str(workers), "DTPRO_HOST": "127.0.0.1", "DTPRO_PORT": str(port),
+                             "DTPRO_ACCESS_LOG": "false"}, cmd=cmd, port=port)
+
+
+def _peer_server(flag: str, bundle: Path, ready_path: str) -> lt.SpawnedServer:
+    port = lt.free_port()
+    cmd = [sys.executable, str(Path(__file__).resolve()), flag, "--bundle", str(bundle), "--port", str(port)]
+    return lt.SpawnedServer(cmd=cmd, port=port, ready_path=ready_path, ready_timeout_s=300.0)
 
 
 def _naive_server(bundle: Path, run_dir: str | None) -> lt.SpawnedServer:

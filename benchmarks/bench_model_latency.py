@@ -17,16 +17,21 @@ Sections (each merges its own key into ``benchmarks/results/model_latency.json``
 - ``--quant``: int8 variants (op types, embeddings, per-channel, pre-processing): action error on
   random windows and on the on-policy windows of evaluation episodes, and the normalized score of
   fp32 vs int8 with the same seeds.
+- ``--int8``: static (batch-invariant, the default ``quantize_bundle``) vs dynamic int8 vs fp32, all
+  onnxruntime: one model step's speed at each batch (ratio to fp32, same rounds), whether each row's
+  action is bit-identical alone / in its batch / in batches of 7 (dataset windows), the action error,
+  and the normalized score of all three on the same seeds. Needs no torch run (``--no-latency --int8``).
 
     .venv/bin/python benchmarks/bench_model_latency.py                      # exported_models/maze2d-umaze-dense
     .venv/bin/python benchmarks/bench_model_latency.py --graph --quant --episodes 100
     .venv/bin/python benchmarks/bench_model_latency.py --paper-size --graph  # random weights, Table-4 size
+    .venv/bin/python benchmarks/bench_model_latency.py --no-latency --int8 --episodes 100   # static vs dynamic int8
+    .venv/bin/python benchmarks/bench_model_latency.py --paper-size --no-latency --int8 --episodes 0
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import json
 import platform
 import sys
@@ -43,13 +48,16 @@ sys.path.insert(0, str(ROOT))
 
 import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
+from record import header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
 
 from dtpro_core.bundle import Bundle, load_bundle  # noqa: E402
 from training.quantize import (  # noqa: E402
     ShadowActor,
     action_error,
+    batch_invariance,
     bundle_score,
     bundle_windows,
+    dataset_windows,
     optimize_policy_onnx,
     quantize_bundle,
 )
@@ -280,7 +288,8 @@ def section_quant(
     res: dict[str, Any] = {}
     bundles = {}
     for i, (name, kw) in enumerate(variants.items()):
-        bundles[name] = load_bundle(quantize_bundle(fp32.path, tmp / f"int8-{i}", **kw))
+        # the dynamic recipe study of docs/onnx.md (static vs dynamic: --int8)
+        bundles[name] = load_bundle(quantize_bundle(fp32.path, tmp / f"int8-{i}", method="dynamic", **kw))
     n_shadow = shadow_episodes
     for name, b in bundles.items():
         rand = action_error(fp32, b, n_windows=1024)
@@ -315,6 +324,40 @@ def section_quant(
     return res
 
 
+def section_int8(fp32: Bundle, tmp: Path, batches: list[int], rounds: int, episodes: int) -> dict[str, Any]:
+    """Static vs dynamic int8 vs fp32: batch invariance, error, speed per batch, score on the same seeds."""
+    t0 = time.perf_counter()
+    static = load_bundle(quantize_bundle(fp32.path, tmp / "int8-static", method="static"))
+    t_static = time.perf_counter() - t0
+    dynamic = load_bundle(quantize_bundle(fp32.path, tmp / "int8-dynamic", method="dynamic"))
+    variants = {"fp32": fp32, "int8-static": static, "int8-dynamic": dynamic}
+    feeds = dataset_windows(fp32, n_windows=128, batch=64, seed=1)  # not the calibration windows (seed 0)
+    res: dict[str, Any] = {"static_quantize_s": t_static}
+    for name, b in variants.items():
+        inv = batch_invariance(b, feeds)
+        res[name] = {"batch_invariance": inv}
+        line = f"[int8] {name:13s} batch-invariant: {inv['batch_invariant']} (max |Δ| {inv['max_abs_diff']:.2e} over {inv['rows']} rows)"
+        if name != "fp32":
+            res[name]["error_random_windows"] = rand = action_error(fp32, b, n_windows=1024)
+            d = np.concatenate([np.abs(fp32.act(**w) - b.act(**w)).ravel() for w in feeds])
+            res[name]["error_dataset_windows"] = {"max_abs": float(d.max()), "mean_abs": float(d.mean()), "n_windows": 128}
+            line += f" | error random max {rand['max_abs']:.4f} mean {rand['mean_abs']:.5f}, dataset max {d.max():.4f} mean {d.mean():.5f}"
+        print(line)
+    for bs in batches:
+        st, rt, w = step_inputs(fp32, bs)
+        stats = time_rounds({n: step_fn(b, st, rt, w) for n, b in variants.items()}, rounds, max(2, 64 // bs))
+        add_ratios(stats, "fp32")
+        print_table(f"int8 static vs dynamic, one step (plan + policy), batch {bs}", stats, "fp32")
+        res[f"latency_batch_{bs}"] = stats
+    if episodes > 0:
+        for name, b in variants.items():
+            ev = bundle_score(b, b, episodes)
+            res[name]["score"] = {k: ev[k] for k in ("normalized_score_mean", "normalized_score_std", "n_episodes", "seeds") if k in ev}
+            print(f"[int8] score {name}: {ev.get('normalized_score_mean', float('nan')):.2f} ± {ev.get('normalized_score_std', float('nan')):.2f} "
+                  f"({episodes} episodes, same seeds)")
+    return res
+
+
 # ------------------------------------------------------------------------------------------ main
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -330,6 +373,7 @@ def main() -> None:
     ap.add_argument("--shadow-episodes", type=int, default=20, help="episodes whose on-policy windows measure int8 error")
     ap.add_argument("--score-all", action="store_true", help="score every int8 variant, not just the recommended one")
     ap.add_argument("--no-latency", action="store_true", help="skip the torch/fp32/int8 latency section")
+    ap.add_argument("--int8", action="store_true", help="also static vs dynamic int8: batch invariance, speed, error, score")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
 
@@ -341,7 +385,7 @@ def main() -> None:
         bundle_dir = export_artifacts(art, tmp / "paper-random")
         print(f"exported the paper-size bundle in {time.perf_counter() - t0:.0f} s")
         model_desc = "paper size (embed 128, 4 layers, 4 heads, K=20), random weights"
-    else:
+    elif not args.no_latency or args.graph:  # the torch side: the run the bundle came from
         if not args.bundle.is_dir() or not args.run_dir.is_dir():
             sys.exit(f"no bundle at {args.bundle} or no run at {args.run_dir}: pass them, or --paper-size")
         from training.trainer import load_run
@@ -349,34 +393,38 @@ def main() -> None:
         art = load_run(args.run_dir)
         bundle_dir = args.bundle
         model_desc = f"{args.bundle.name} from {args.run_dir}"
+    else:  # onnxruntime only (--quant, --int8): the bundle alone
+        if not args.bundle.is_dir():
+            sys.exit(f"no bundle at {args.bundle}: pass --bundle, or --paper-size")
+        art, bundle_dir, model_desc = None, args.bundle, args.bundle.name
     fp32 = load_bundle(bundle_dir)
-    if fp32.manifest.training_config_hash != art.cfg.hash():
+    if art is not None and fp32.manifest.training_config_hash != art.cfg.hash():
         sys.exit(f"{bundle_dir} was not exported from {args.run_dir} (config hash differs)")
-    int8 = load_bundle(quantize_bundle(bundle_dir, tmp / "int8"))
-    actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None, plan_stats=art.plan_stats)
-    cfg = art.cfg
-    print(f"model: {model_desc}; embed {cfg.embed_dim}, {cfg.n_layers} layers, {cfg.n_heads} heads, K={cfg.context_length}")
+    tc = fp32.manifest.training_config
+    print(f"model: {model_desc}; embed {tc.get('embed_dim')}, {tc.get('n_layers')} layers, {tc.get('n_heads')} heads, "
+          f"K={fp32.manifest.context_length}")
 
     record: dict[str, Any] = json.loads(args.out.read_text()) if args.out.is_file() else {}
     meta = {
-        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join([".venv/bin/python", "benchmarks/bench_model_latency.py", *sys.argv[1:]]),
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": __import__("os").cpu_count(),
-                    "onnxruntime": ort.__version__, "torch": torch.__version__},
+        **header("bench_model_latency", processor=platform.processor(), onnxruntime=ort.__version__,
+                 torch=torch.__version__),
         "model": model_desc,
         "threads": "torch.set_num_threads(1); onnxruntime intra_op 1, inter_op 1 (unless a variant says otherwise)",
     }
     suffix = "_paper_size" if args.paper_size else ""
     if not args.no_latency:
+        int8 = load_bundle(quantize_bundle(bundle_dir, tmp / "int8"))  # the default recipe (static)
+        actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None, plan_stats=art.plan_stats)
         record["latency" + suffix] = meta | {"rounds": args.rounds, "results": section_latency(fp32, int8, actor, args.batches, args.rounds)}
     if args.graph:
         record["graph" + suffix] = meta | {"rounds": args.rounds, "results": section_graph(fp32, art.policy, tmp, args.graph_batches, args.rounds)}
     if args.quant:
         record["quant" + suffix] = meta | {"episodes": args.episodes, "results": section_quant(fp32, tmp, args.episodes, args.shadow_episodes, args.score_all, args.rounds, [1, 64])}
+    if args.int8:
+        record["int8" + suffix] = meta | {"rounds": args.rounds, "episodes": args.episodes,
+                                          "results": section_int8(fp32, tmp, args.batches, args.rounds, args.episodes)}
     record["benchmark"] = "bench_model_latency"
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(record, indent=2) + "\n")
-    print(f"\nwrote {args.out}")
+    write(args.out, record)
 
 
 if __name__ == "__main__":

@@ -32,20 +32,17 @@ writes benchmarks/results/policy_throughput_cpu.json.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
 import math
-import platform
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from record import finish, header, write  # benchmarks/record.py: a script's folder is on sys.path
 
-from training.models.decision_transformer import DecisionTransformer
+from training.models.decision_transformer import DecisionTransformer, PolicyConfig
 from training.models.plan_coder import PlanCoder
 from training.trainer import native_bf16
 
@@ -123,7 +120,9 @@ def make_step(name: str, bf16: bool):
             return (((pred - b["actions"]) ** 2).mean(-1) * b["attention_mask"]).sum() / b["attention_mask"].sum()
     else:
         mode = {"dt": "off", "dtpro": "separate", "dtpro-fused": "fused"}[name]
-        model = DecisionTransformer(OBS, ACT, PLAN if mode != "off" else None, K, 1000, 128, 4, 4, 0.1, plan_token_mode=mode)
+        # sdpa: the models' default when this benchmark was written (now matmul), kept so its numbers compare
+        model = DecisionTransformer(PolicyConfig(OBS, ACT, PLAN if mode != "off" else None, K, 1000, 128, 4, 4, 0.1,
+                                                 plan_token_mode=mode, attn_impl="sdpa"))
 
         def loss_fn():
             return model.loss(b["rtg"], b["states"], b["plans"] if mode != "off" else None, b["actions"], b["timesteps"], b["attention_mask"])
@@ -143,7 +142,7 @@ def make_step(name: str, bf16: bool):
 
 
 def stage1_step():
-    coder = PlanCoder(OBS, PLAN, 5)
+    coder = PlanCoder(OBS, PLAN, 5, attn_impl="sdpa")  # as when this benchmark was written
     opt = coder.configure_optimizers(1e-4, 1e-4)
     g = torch.Generator().manual_seed(0)
     n = 128
@@ -216,11 +215,11 @@ def make_cpu_step(variant: str, data=None, plans: np.ndarray | None = None):
     bf16 = "bf16" in variant
     dropout = 0.0 if "nodropout" in variant else 0.1
     torch.manual_seed(0)
-    model = DecisionTransformer(
+    model = DecisionTransformer(PolicyConfig(
         OBS, ACT, PLAN if dtpro else None, K, CPU_SHAPE["max_timestep"], CPU_SHAPE["embed"],
         CPU_SHAPE["layers"], CPU_SHAPE["heads"], dropout,
         plan_token_mode="fused" if dtpro else "off", attn_impl=CPU_SHAPE["attn_impl"],
-    )
+    ))
     opt = model.configure_optimizers(1e-4, 3e-4)
     if "fused-adamw" in variant:
         for g in opt.param_groups:
@@ -271,6 +270,9 @@ def cpu_preset_main(args: argparse.Namespace) -> None:
     import sys
 
     torch.set_num_threads(args.threads)
+    head = header("policy_throughput_cpu_preset", torch_threads=torch.get_num_threads(), torch=torch.__version__,
+                  # bf16 autocast is emulated (several times slower than fp32) without AVX-512-BF16 / AMX
+                  cpu_capability=torch.backends.cpu.get_cpu_capability(), native_bf16=native_bf16())
     data = synthetic_prepared()
     plans = np.random.default_rng(1).normal(size=(data.n_steps, PLAN)).astype(np.float32)
     steps = {v: make_cpu_step(v, data, plans) for v in CPU_VARIANTS}
@@ -288,14 +290,7 @@ def cpu_preset_main(args: argparse.Namespace) -> None:
     med_a = {k: statistics.median(v) * 1e3 for k, v in alone.items()}
     med_s = {k: statistics.median(v) * 1e3 for k, v in side.items()}
     result = {
-        "benchmark": "policy_throughput_cpu_preset",
-        "command": "python " + " ".join(sys.argv),
-        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"cpus": __import__("os").cpu_count(), "torch_threads": torch.get_num_threads(),
-                    "torch": torch.__version__, "platform": platform.platform(),
-                    # bf16 autocast is emulated (several times slower than fp32) without AVX-512-BF16 / AMX
-                    "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-                    "native_bf16": native_bf16()},
+        **head,
         "config": {"rounds": args.rounds, "iters": args.iters, "B": B, "K": K, **CPU_SHAPE},
         "median_step_ms_alone": med_a,
         "median_step_ms_side_by_side": med_s,
@@ -314,10 +309,7 @@ def cpu_preset_main(args: argparse.Namespace) -> None:
     print(f"bf16 / fp32 {result['bf16_over_fp32_alone']:.2f}; trainer / model step "
           f"{result['trainer_over_model_step_alone']:.2f}; dropout share {result['dropout_share_alone']:.0%}; "
           f"fused AdamW / default {result['fused_adamw_over_default_alone']:.2f}")
-    out = args.out or "benchmarks/results/policy_throughput_cpu.json"
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    Path(out).write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out}")
+    write(args.out or "benchmarks/results/policy_throughput_cpu.json", finish(result))
 
 
 def burn(threads: int) -> None:
@@ -351,6 +343,7 @@ def main() -> None:
     args.out = args.out or "benchmarks/results/policy_throughput.json"
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    head = header("policy_throughput", torch_threads=torch.get_num_threads(), torch=torch.__version__)
 
     names = ["naive-dt", "dt", "dtpro", "dtpro-fused"]
     variants = [(n, False) for n in names] + ([(n, True) for n in names[1:]] if args.bf16 else [])
@@ -372,9 +365,7 @@ def main() -> None:
         return dtpro / (args.stage2_steps * med["dt"])
 
     result = {
-        "benchmark": "policy_throughput",
-        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"cpus": torch.get_num_threads(), "torch": torch.__version__, "platform": platform.platform()},
+        **head,
         "config": vars(args) | {"B": B, "K": K, "embed": 128, "layers": 4, "heads": 4},
         "median_step_ms": {k: v * 1e3 for k, v in med.items()},
         "samples_per_s": {k: B / v for k, v in med.items() if k != "stage1"},
@@ -391,9 +382,7 @@ def main() -> None:
     print(f"DT-Pro policy step / DT policy step: {result['dtpro_policy_step_over_dt']:.2f}")
     print(f"overall DT-Pro / DT for {args.stage1_steps} + {args.stage2_steps} steps: "
           + ", ".join(f"{p} {v:.2f}" for p, v in result["overall_dtpro_over_dt"].items()))
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write(args.out, finish(result))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from dtpro_cli.common import add_command
 
 # -------------------------------------------------------------------------------------- serving
 def _cmd_serve(args: argparse.Namespace) -> int:
-    """Loads every bundle in --models-dir, warms it, and serves the episode API (SPEC §5).
+    """Loads every bundle in --models-dir, warms it, and serves the episode API (docs/design.md#episodes).
     Each flag overrides its DTPRO_* environment variable. OpenAPI docs at /docs.
     """
     from pydantic import ValidationError
@@ -26,7 +26,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         print(f"error: invalid server settings:\n{exc}", file=sys.stderr)
         return 2
-    problem = settings.open_bind_problem()  # before importing the server (onnxruntime): a one-line answer
+    problem = settings.open_bind_problem() or settings.workers_problem()  # before importing the server (onnxruntime): one line
     if problem is not None:
         print(f"error: {problem}", file=sys.stderr)
         return 2

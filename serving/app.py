@@ -20,6 +20,7 @@ import numpy as np
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from starlette.routing import WebSocketRoute
+from starlette.types import Receive, Scope, Send
 
 from serving.batching import MicroBatcher, batchable
 from serving.bounds import ModelBounds
@@ -27,11 +28,13 @@ from serving.dependencies import Runtime
 from serving.episode_service import EpisodeService
 from serving.episode_store import EpisodeState, EpisodeStore, InProcessEpisodeStore
 from serving.errors import install_error_handlers
+from serving.hot_path import HotPath, hot_routes
 from serving.metrics import Metrics
 from serving.middleware import BodyLimitMiddleware
 from serving.model_registry import ModelRegistry
 from serving.routes import api, probes
 from serving.settings import ServerSettings
+from serving.step_route import StepRoute, handle_step
 from serving.step_stream import step_stream
 from serving.v2_protocol import infer_routes, models_v2, probes_v2
 
@@ -109,7 +112,22 @@ async def _sweep_forever(store: EpisodeStore, interval_s: float) -> None:
             log.exception("episode sweep failed")
 
 
-def create_app(settings: ServerSettings | None = None) -> FastAPI:
+class PolicyApp(FastAPI):
+    """FastAPI, with the step requests served by :class:`serving.hot_path.HotPath` before its stack when set."""
+
+    hot_path: HotPath | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        hot = self.hot_path
+        if hot is not None:
+            found = hot.route(scope)
+            if found is not None:
+                await hot.serve(scope, receive, send, *found)
+                return
+        await super().__call__(scope, receive, send)
+
+
+def create_app(settings: ServerSettings | None = None) -> PolicyApp:
     settings = settings or ServerSettings()
     metrics = Metrics()
 
@@ -126,6 +144,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         service = EpisodeService(registry, store, metrics, executor, settings.episode_ttl_s, batchers=batchers)
         rt = Runtime(registry, store, service)
         app.state.runtime = rt
+        if app.hot_path is not None:
+            app.hot_path.check_middleware()  # middleware is final once the app runs
         try:
             await asyncio.get_running_loop().run_in_executor(executor, registry.warm_up, settings.warmup_runs)
             for info in registry.infos():
@@ -147,7 +167,7 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
             await store.close()
             executor.shutdown(wait=True, cancel_futures=True)
 
-    app = FastAPI(
+    app = PolicyApp(
         title="dtpro policy server",
         version=_version(),
         description=DESCRIPTION,
@@ -168,11 +188,14 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     app.router.routes[0:0] = infer_routes
     # a Starlette route, not in OpenAPI (which has no WebSockets); described in DESCRIPTION, README and docs/decisions.md
     app.router.routes.append(WebSocketRoute("/v1/episodes/{episode_id}/stream", step_stream))
+    if settings.hot_path:
+        app.hot_path = HotPath(app, hot_routes(api.routes, StepRoute, handle_step, infer_routes),
+                               settings.max_body_bytes, metrics.count_error)
     return app
 
 
 def _openapi(app: FastAPI, settings: ServerSettings) -> dict[str, Any]:
-    """FastAPI's schema, made true of this deployment (issue 17).
+    """FastAPI's schema, made true of this deployment (docs/deployment.md#the-openapi-schema-states-what-one-schema-can).
 
     - Security is declared only when API keys are configured: the auth dependency names both schemes
       always (so the code path is one), but an open server requires none, and a client generated from

@@ -51,14 +51,16 @@ from serving.model_registry import LoadedModel
 def batchable(model: LoadedModel) -> tuple[bool, str]:
     """Whether this model's steps may share calls, and why not.
 
-    fp32 graphs compute every row independently (a row is bit-identical to its batch-1 result here).
-    Dynamically quantized (int8) graphs do not: ``DynamicQuantizeLinear`` scales an activation
-    tensor by its range *across the batch*, so an episode's action would depend on which other
-    episodes it was batched with (``training/quantize.py``). Such models run each step alone.
+    fp32 graphs compute every row independently (a row is bit-identical to its batch-1 result here),
+    and so do statically quantized ones (``int8-static``: activation scales fixed at export; export
+    checks every row bit for bit alone and in batches before it writes the bundle). Dynamically
+    quantized graphs do not: ``DynamicQuantizeLinear`` scales an activation tensor by its range
+    *across the batch*, so an episode's action would depend on which other episodes it was batched
+    with (``training/quantize.py``). Such models run each step alone.
     """
-    quantized = [f.file for f in model.manifest.files() if f.quantization != "none"]
-    if quantized:
-        return False, f"{', '.join(quantized)} quantized: batched results would depend on the batch"
+    dynamic = [f.file for f in model.manifest.files() if f.quantization == "int8-dynamic"]
+    if dynamic:
+        return False, f"{', '.join(dynamic)} dynamically quantized: batched results would depend on the batch"
     return True, ""
 
 

@@ -1,11 +1,11 @@
 """What magnitudes a client may send: static bounds (in the OpenAPI schema) and per-model ones.
 
-Why bounds at all (issue 17): a finite but absurd number is not an error of float arithmetic, it is
+Why bounds at all: a finite but absurd number is not an error of float arithmetic, it is
 an error of the client. A reward of 1e38 used to be accepted and left ``returns_to_go`` at −1e38
 for the rest of the episode; an observation value of 1e30 went into the network. Both are now
 refused with a 422 that names the value and the bound, and the episode is left as it was.
 
-The bounds, and why these numbers (docs/deployment.md, "Input bounds", has the table):
+The bounds, and why these numbers (docs/deployment.md#magnitudes has the table):
 
 - **Static, every model** (:data:`MAX_ABS_INPUT`): every observation value, reward and target
   return is finite with ``|x| <= 1e9``. The models compute in float32 (largest finite value

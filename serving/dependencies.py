@@ -21,6 +21,7 @@ from starlette.requests import HTTPConnection
 from serving.episode_service import EpisodeService
 from serving.episode_store import EpisodeStore
 from serving.errors import ApiError, ErrorCode
+from serving.hot_request import is_json_media_type, not_json_message
 from serving.metrics import Metrics
 from serving.model_registry import ModelRegistry
 from serving.settings import ServerSettings
@@ -115,17 +116,14 @@ async def require_api_key(
 
 
 async def require_json(request: Request) -> None:
-    """422 unless the request says its body is JSON (issue 17).
+    """422 unless the request says its body is JSON (docs/deployment.md#create-needs-a-json-body).
 
     Why on create, whose fields are all optional (``{}`` is a valid body): a browser sends a cross-origin ``text/plain`` (or form)
     POST without a CORS preflight, so any web page could fill the episode cap from its visitors'
     browsers. ``application/json`` forces a preflight, which this server (no CORS) never grants.
     The same 422 ``validation_error`` as the step route's, naming the content type.
     """
-    from serving.step_route import is_json_media_type  # no cycle at import time
-
     ctype = request.headers.get("content-type")
     if not is_json_media_type(ctype):
-        shown = "none" if not ctype else repr(ctype[:100])
-        raise ApiError(ErrorCode.validation_error,
-                       f"the body must be JSON sent with content-type application/json ({{}} for the defaults; content-type: {shown})")
+        raise ApiError(ErrorCode.validation_error, "the body must be JSON sent with content-type application/json "
+                       f"({{}} for the defaults; content-type: {not_json_message(ctype)})")

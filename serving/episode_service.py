@@ -1,6 +1,7 @@
-"""Episode lifecycle and step semantics (SPEC §5), independent of HTTP.
+"""Episode lifecycle and step semantics (docs/design.md#episodes), independent of HTTP.
 
-A step, under the episode's lock:
+A step, under the episode's lock (the in-process store) or committed by a compare-and-set that,
+when another request committed first, has the step decided again on its result (Redis):
 
 1. idempotency: the index of the last answered step with the same body returns the stored response;
    with a different body it is a ``step_conflict``; any index but the next is ``step_out_of_order``;
@@ -34,8 +35,16 @@ import numpy as np
 
 from serving.batching import BatcherOverloaded, MicroBatcher
 from serving.bounds import RTG_SCALED_MAX
-from serving.episode_store import Clock, EpisodeExists, EpisodeNotFound, EpisodeState, EpisodeStore, StoreFull
-from serving.errors import ApiError, ErrorCode
+from serving.episode_store import (
+    Clock,
+    EpisodeExists,
+    EpisodeNotFound,
+    EpisodeState,
+    EpisodeStore,
+    StateChanged,
+    StoreFull,
+)
+from serving.errors import ApiError, ErrorCode, StoreUnavailable
 from serving.metrics import Metrics
 from serving.model_registry import LoadedModel, ModelRegistry
 from serving.schemas import (
@@ -46,6 +55,10 @@ from serving.schemas import (
     StepRequest,
     StepResponse,
 )
+
+# how often one step is decided again after a lock-free store found it raced (serving/redis_store.py);
+# each time means another request committed a step of this episode meanwhile
+_MAX_RACES = 8
 
 
 def request_hash(req: StepRequest) -> str:
@@ -221,21 +234,29 @@ class EpisodeService:
         """
         t0 = time.perf_counter()
         try:
-            async with self.store.acquire(episode_id, owner) as st:
-                if model is not None and st.model != model:
-                    raise EpisodeNotFound(episode_id)
-                if next_index:
-                    req = req.model_copy(update={"step": st.next_step})
-                resp = await self._step_locked(st, req, request_hash(req))
+            for attempt in range(_MAX_RACES + 1):
+                try:
+                    async with self.store.acquire(episode_id, owner) as st:
+                        if model is not None and st.model != model:
+                            raise EpisodeNotFound(episode_id)
+                        this = req.model_copy(update={"step": st.next_step}) if next_index else req
+                        resp = await self._step_locked(st, this, request_hash(this))
+                    break
+                except StateChanged:
+                    # a lock-free store (Redis): another request committed first, or this answer came from a copy
+                    # that was stale; decided again on the episode as it is now (a retry, a 409, or computed anew)
+                    if attempt == _MAX_RACES:
+                        raise StoreUnavailable(f"episode {episode_id[:64]!r} kept changing under this step (steps sent for it "
+                                               "at once elsewhere); nothing was changed; resend it") from None
         except EpisodeNotFound:
             raise _not_found(episode_id) from None
-        self.metrics.step_latency.labels(model=st.model).observe(time.perf_counter() - t0)
+        self.metrics.of_model(st.model).step_latency.observe(time.perf_counter() - t0)
         return resp
 
     async def _step_locked(self, st: EpisodeState, req: StepRequest, digest: str) -> StepResponse:
         if st.last_response is not None and req.step == st.next_step - 1:
             if digest == st.last_request_hash:
-                self.metrics.step_retries.labels(model=st.model).inc()
+                self.metrics.of_model(st.model).step_retries.inc()
                 return StepResponse.model_validate(st.last_response)
             raise ApiError(ErrorCode.step_conflict, f"step {req.step} was already answered for a different request body; the next step is {st.next_step}")
         if req.step != st.next_step:
@@ -265,7 +286,7 @@ class EpisodeService:
             except BatcherOverloaded as exc:  # past capacity: shed with 503 (nothing was changed; retry is safe)
                 raise ApiError(ErrorCode.capacity_exhausted, f"the server is at capacity ({exc}); retry the same step later",
                                headers={"Retry-After": "1"}) from exc
-        self.metrics.model_latency.labels(model=model.name).observe(time.perf_counter() - t_model)
+        self.metrics.of_model(model.name).model_latency.observe(time.perf_counter() - t_model)
         if not np.isfinite(action).all():
             # finite but extreme inputs can overflow inside the network; the episode stays as it was
             raise ApiError(ErrorCode.invalid_observation, "the policy produced a non-finite action for this observation; are its values in the range the model was trained on?")
@@ -279,5 +300,5 @@ class EpisodeService:
         resp = StepResponse(action=[float(a) for a in action], step=req.step, returns_to_go=rtg)
         st.last_request_hash, st.last_response = digest, resp.model_dump()
         await self.store.save(st)
-        self.metrics.steps.labels(model=model.name).inc()
+        self.metrics.of_model(model.name).steps.inc()
         return resp

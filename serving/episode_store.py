@@ -6,12 +6,14 @@ and its context window as preallocated ring buffers (:class:`ContextRing`). It s
 (:meth:`EpisodeState.to_bytes`, a JSON header plus raw arrays; no pickle, so bytes read back from a
 shared store cannot execute code), which is all a Redis-backed store needs.
 
-The store interface (:class:`EpisodeStore`) is deliberately small: create, ``acquire`` (hold the
-episode's lock and get its state), ``save``, ``peek``, ``delete``, ``sweep``, ``count``. The lock is
-per episode, so two requests for one episode never interleave while different episodes proceed
-concurrently.
+The store interface (:class:`EpisodeStore`) is deliberately small: create, ``acquire`` (the
+episode's state for an ``async with`` block), ``save``, ``peek``, ``delete``, ``sweep``, ``count``.
+Two requests for one episode never both commit a step: the in-process store holds a per-episode
+lock for the block, so they never interleave; the Redis store holds nothing and commits with a
+compare-and-set, so the second one's save raises :class:`StateChanged` and the service decides it
+again on the first one's result. Different episodes proceed concurrently either way.
 
-Tenancy (issue 25): an episode belongs to the API key that created it (``extra["owner"]``, the key's
+Tenancy (docs/deployment.md#tenancy-an-episode-belongs-to-its-key): an episode belongs to the API key that created it (``extra["owner"]``, the key's
 id). ``acquire``, ``peek`` and ``delete`` take the caller's ``owner``; for an episode of another
 owner they raise :class:`EpisodeNotFound`, exactly as for an unknown id, before touching anything
 (no lock taken, no idle timer refreshed), so a key cannot even learn that another key's id exists.
@@ -38,6 +40,20 @@ Clock = Callable[[], float]
 
 class EpisodeNotFound(KeyError):
     """No live episode with this id (never created, ended, or expired)."""
+
+
+class StateChanged(Exception):
+    """A lock-free store's commit found the episode changed since it was read (serving/redis_store.py).
+
+    Another request committed a step first (a duplicate sent to another worker or replica at the
+    same moment), or the episode was ended and started again under its id. Nothing was written;
+    ``state`` is the episode as it is now, and the step is decided again on it: a retry of what was
+    committed is answered from its record, a different body is a 409, as with the in-process store.
+    """
+
+    def __init__(self, state: EpisodeState) -> None:
+        super().__init__(f"episode {state.episode_id[:64]!r} changed while its step was computed")
+        self.state = state
 
 
 class EpisodeExists(ValueError):
@@ -156,6 +172,8 @@ class EpisodeState:
     last_request_hash: str | None = None  # of the last answered step, for idempotent retries
     last_response: dict[str, Any] | None = None
     extra: dict[str, Any] = field(default_factory=dict)  # room for later fields without a format change
+    # what the store read (Redis: incarnation and step index, checked by the commit); never serialized
+    store_version: Any = field(default=None, compare=False, repr=False)
 
     def to_bytes(self) -> bytes:
         r = self.ring
@@ -204,7 +222,7 @@ class EpisodeStore(ABC):
 
     @abstractmethod
     def acquire(self, episode_id: str, owner: str | None = None) -> AbstractAsyncContextManager[EpisodeState]:
-        """Hold the episode's lock for the ``async with`` block and yield its state (marked seen).
+        """Yield the episode's state for the ``async with`` block (marked seen; the in-process store holds its lock).
 
         :class:`EpisodeNotFound` if it does not exist, has expired, or is not :func:`visible_to`
         ``owner``. Changes persist only through :meth:`save`, called inside the block.
@@ -212,7 +230,10 @@ class EpisodeStore(ABC):
 
     @abstractmethod
     async def save(self, state: EpisodeState) -> None:
-        """Persist a state changed under :meth:`acquire`."""
+        """Persist a state changed under :meth:`acquire` (one new step; the last call in the block).
+
+        A lock-free store (Redis) may raise :class:`StateChanged` instead: nothing was written.
+        """
 
     @abstractmethod
     async def peek(self, episode_id: str, owner: str | None = None) -> EpisodeState:

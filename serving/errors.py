@@ -129,7 +129,8 @@ def describe_validation(exc: RequestValidationError) -> str:
     return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
 
 
-# JSON names of what a strict field refused (issue 17: "24", false, 30.0 for the step are not coerced)
+# JSON names of what a strict field refused ("24", false, 30.0 for the step are not coerced:
+# docs/deployment.md#strict-fields)
 _JSON_TYPES = {str: "a string", bool: "a boolean", int: "an integer", float: "a number with a fraction or exponent",
                list: "an array", dict: "an object", type(None): "null"}
 
@@ -154,7 +155,7 @@ def _allowed_methods(request: Request) -> str:
     """Every method some route of this path answers.
 
     Starlette's 405 names only the methods of the *first* route whose path matched, and GET and
-    DELETE of ``/v1/episodes/{id}`` are two routes: its ``Allow`` said ``GET`` alone (issue 17).
+    DELETE of ``/v1/episodes/{id}`` are two routes: its ``Allow`` said ``GET`` alone (docs/deployment.md#405).
     """
     # each method asked of the router's own matching (FastAPI nests included routers; no internals used)
     methods = [m for m in _METHODS
@@ -165,29 +166,22 @@ def _allowed_methods(request: Request) -> str:
 _METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 
-def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> None:
-    """Route every exception to the error shape; ``count_error(code)`` feeds the metrics."""
+def handled_response(request: Request, exc: Exception, count_error: Callable[[str], None]) -> JSONResponse | None:
+    """The error response for an exception the app answers as a client-facing error, or None for any other.
 
-    def respond(request: Request, code: ErrorCode, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
-        count_error(code.value)
-        return error_response(code, message, headers, v2=is_v2_path(request.url.path))
-
-    @app.exception_handler(ApiError)
-    async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
-        return respond(request, exc.code, exc.message, exc.headers)
-
-    @app.exception_handler(StoreUnavailable)
-    async def _store_unavailable(request: Request, exc: StoreUnavailable) -> JSONResponse:
+    One function for both ways a request can reach a handler: the exception handlers that
+    :func:`install_error_handlers` registers, and the hot path (serving/hot_path.py), which runs its
+    handlers without the middleware stack and must answer exactly as those handlers do.
+    """
+    if isinstance(exc, ApiError):
+        return _respond(request, count_error, exc.code, exc.message, exc.headers)
+    if isinstance(exc, StoreUnavailable):
         # the cause (host, errno) goes to the log, not to the client
         log.warning("episode store unavailable: %s (cause: %r)", exc, exc.__cause__)
-        return respond(request, ErrorCode.store_unavailable, str(exc), {"Retry-After": "1"})
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-        return respond(request, ErrorCode.validation_error, describe_validation(exc))
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return _respond(request, count_error, ErrorCode.store_unavailable, str(exc), {"Retry-After": "1"})
+    if isinstance(exc, RequestValidationError):
+        return _respond(request, count_error, ErrorCode.validation_error, describe_validation(exc))
+    if isinstance(exc, StarletteHTTPException):
         # routing errors (unknown path, wrong method) and FastAPI's own 400s on unreadable bodies
         code = _HTTP_CODES.get(exc.status_code)
         if code is None:
@@ -200,9 +194,36 @@ def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> 
         if exc.status_code == 405:
             headers["Allow"] = _allowed_methods(request)
         return JSONResponse(error_body(code, str(exc.detail), is_v2_path(request.url.path)), status_code=status, headers=headers)
+    return None
+
+
+def unexpected_response(request: Request, count_error: Callable[[str], None]) -> JSONResponse:
+    """The 500 for a bug, not the client's fault: the traceback to the log, nothing internal to the client.
+
+    Call it inside the ``except`` block (``log.exception`` logs the exception being handled).
+    """
+    log.exception("unhandled error on %s %s", request.method, request.url.path)
+    return _respond(request, count_error, ErrorCode.internal_error, "internal server error")
+
+
+def _respond(request: Request, count_error: Callable[[str], None], code: ErrorCode, message: str,
+             headers: dict[str, str] | None = None) -> JSONResponse:
+    count_error(code.value)
+    return error_response(code, message, headers, v2=is_v2_path(request.url.path))
+
+
+def install_error_handlers(app: FastAPI, count_error: Callable[[str], None]) -> None:
+    """Route every exception to the error shape; ``count_error(code)`` feeds the metrics."""
+
+    async def _handled(request: Request, exc: Exception) -> JSONResponse:
+        response = handled_response(request, exc, count_error)
+        if response is None:  # pragma: no cover - registered only for the types it answers
+            raise exc
+        return response
+
+    for exc_type in (ApiError, StoreUnavailable, RequestValidationError, StarletteHTTPException):
+        app.add_exception_handler(exc_type, _handled)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
-        # a bug, not the client's fault: log the traceback, tell the client nothing internal
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return respond(request, ErrorCode.internal_error, "internal server error")
+        return unexpected_response(request, count_error)

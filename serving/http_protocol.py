@@ -1,6 +1,6 @@
 """uvicorn's httptools protocol with bounded request heads and the error body on its own refusals.
 
-Why (issue 17): httptools (llhttp) puts no limit on the request line and headers, and uvicorn adds
+Why (docs/deployment.md#header-limits): httptools (llhttp) puts no limit on the request line and headers, and uvicorn adds
 none: one 32 MB header or 20,000 headers got a 200, and the server held the whole head in memory for
 the request. uvicorn's only header limit, ``h11_max_incomplete_event_size``, applies to the h11
 parser, which is several times slower per request than httptools (docs/serving-performance.md).
@@ -22,10 +22,21 @@ still sending a 32 MB head gets the reset anyway, after the server has stopped r
 The requests uvicorn refuses itself (llhttp's parse errors: a bad Content-Length, an unknown
 method, a malformed request line) get 400 with the error body (``bad_request``, llhttp's reason in
 the message) instead of uvicorn's plain-text "Invalid HTTP request received.".
+
+**Head timeout** (docs/deployment.md#header-limits): a connection must complete each request head within ``head_timeout_s``
+(setting, default 10 s) of the moment it opened or the head's first byte arrived, else it is closed
+(no response: the request was never read). Why: uvicorn times out only *idle* keep-alive connections
+(``timeout_keep_alive``, armed after a response); a connection that never sends a head, or sends
+half of one, was kept forever — 3,000 such connections each held a descriptor and buffers. The timer
+is one ``call_later`` per head, cancelled when the head completes; a head that began while an earlier
+request of the connection is still being answered (pipelining) is given its time again rather than
+cutting that answer off. The timeout is read from the app's settings at connection time, so
+``bounded_httptools`` needs no new argument (``head_timeout_s`` overrides it, for tests).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 from typing import Any
@@ -51,9 +62,12 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
 
     max_header_bytes = 16_384
     max_headers = 100
+    head_timeout_s: float | None = None  # None: the app's settings.head_timeout_s (else 10 s)
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self._head_timer: asyncio.TimerHandle | None = None
+        self._head_deadline_s = 10.0  # set from the settings when the connection is made
         self._in_head = True  # no message, or one whose headers are not complete yet
         self._began = False  # a message began during the chunk being fed
         self._head_bytes = 0  # exact: URL + headers of the current head, from the callbacks
@@ -65,6 +79,45 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         self._v2 = False  # the current request's target is under /v2: its refusals take that protocol's error shape
 
     # ----------------------------------------------------------------------------- the socket
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._head_deadline_s = self._head_timeout()
+        self._arm_head_timer()  # a connection that never sends a byte is an unfinished head too
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._cancel_head_timer()
+        super().connection_lost(exc)
+
+    def _head_timeout(self) -> float:
+        if self.head_timeout_s is not None:
+            return self.head_timeout_s
+        settings = getattr(getattr(self._asgi_app(), "state", None), "settings", None)
+        return float(getattr(settings, "head_timeout_s", 10.0))
+
+    def _arm_head_timer(self) -> None:
+        if self._head_timer is None:
+            self._head_timer = self.loop.call_later(self._head_deadline_s, self._on_head_timeout)
+
+    def _cancel_head_timer(self) -> None:
+        if self._head_timer is not None:
+            self._head_timer.cancel()
+            self._head_timer = None
+
+    def _on_head_timeout(self) -> None:
+        self._head_timer = None
+        if self._refused or self.transport.is_closing():
+            return
+        if self.cycle is not None and not self.cycle.response_complete:
+            # an earlier request of this connection is still being answered: let it finish, then time the head again
+            self._arm_head_timer()
+            return
+        log.debug("closed a connection from %s: no complete request head within %g s", self.client, self._head_deadline_s)
+        self.transport.close()
+
+    def handle_websocket_upgrade(self) -> None:
+        self._cancel_head_timer()  # the WebSocket protocol owns the connection from here
+        super().handle_websocket_upgrade()
+
     def data_received(self, data: bytes) -> None:
         if self._refused:  # answered already: drop what the client is still sending
             self._drained += len(data)
@@ -130,6 +183,7 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
     # ------------------------------------------------------------------------- parser callbacks
     def on_message_begin(self) -> None:
         super().on_message_begin()
+        self._arm_head_timer()  # no-op for a connection's first head: it is timed from the connection
         self._in_head, self._began = True, True
         self._head_bytes = self._head_count = self._streamed = 0
         self._v2 = False
@@ -156,6 +210,7 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
 
     def on_headers_complete(self) -> None:
         self._in_head = False
+        self._cancel_head_timer()
         super().on_headers_complete()
 
     def on_message_complete(self) -> None:
@@ -163,7 +218,11 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         super().on_message_complete()
 
 
-def bounded_httptools(max_header_bytes: int, max_headers: int) -> type[BoundedHttpToolsProtocol]:
-    """The protocol class for uvicorn's ``http`` with these limits (a subclass: uvicorn instantiates it)."""
+def bounded_httptools(max_header_bytes: int, max_headers: int, head_timeout_s: float | None = None) -> type[BoundedHttpToolsProtocol]:
+    """The protocol class for uvicorn's ``http`` with these limits (a subclass: uvicorn instantiates it).
+
+    ``head_timeout_s`` None: each connection reads it from the app's settings (``ServerSettings.head_timeout_s``).
+    """
     return type("BoundedHttpToolsProtocol", (BoundedHttpToolsProtocol,),
-                {"max_header_bytes": max_header_bytes, "max_headers": max_headers, "__module__": __name__})
+                {"max_header_bytes": max_header_bytes, "max_headers": max_headers, "head_timeout_s": head_timeout_s,
+                 "__module__": __name__})

@@ -6,6 +6,9 @@ process (tests, or an embedding application) never share or double-register seri
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client import exposition as _exposition
 
@@ -16,8 +19,19 @@ CONTENT_TYPE = _exposition.CONTENT_TYPE_LATEST
 _STEP_BUCKETS = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
 
 
+@dataclass(frozen=True)
+class ModelSeries:
+    """One model's labelled children of the per-step series, looked up once (:meth:`Metrics.of_model`)."""
+
+    step_latency: Any
+    model_latency: Any
+    steps: Any
+    step_retries: Any
+
+
 class Metrics:
     def __init__(self) -> None:
+        self._by_model: dict[str, ModelSeries] = {}
         self.registry = CollectorRegistry(auto_describe=True)
         r = self.registry
         self.step_latency = Histogram(
@@ -43,6 +57,17 @@ class Metrics:
         # the Open Inference Protocol's share of the traffic (its steps, errors and latencies are in the series above)
         self.v2_requests = Counter("dtpro_v2_requests", "Open Inference Protocol (/v2) requests by endpoint", ["endpoint"], registry=r)
         self.v2_infer_requests = self.v2_requests.labels(endpoint="infer")  # looked up once: the hot path counts every step
+
+    def of_model(self, model: str) -> ModelSeries:
+        """The per-step series of ``model``. Why cached: ``labels(model=...)`` takes a lock and builds the
+        label tuple on every call, and a step made three such calls (measured 15-20 µs a call under load,
+        against 3 µs for the ``inc`` on a child; docs/serving-performance.md, "The hot path")."""
+        series = self._by_model.get(model)
+        if series is None:
+            series = self._by_model[model] = ModelSeries(
+                self.step_latency.labels(model=model), self.model_latency.labels(model=model),
+                self.steps.labels(model=model), self.step_retries.labels(model=model))
+        return series
 
     def count_error(self, code: str) -> None:
         self.errors.labels(code=code).inc()

@@ -51,7 +51,8 @@ _CREATED_LINKS = {"links": {
           tags=["episodes"], operation_id="create_episode", dependencies=[Depends(require_json)],
           summary="Start an episode (503 + Retry-After when the live-episode cap is reached, 429 when the key's cap is)")
 async def create_episode(service: Service, owner: Owner, body: CreateEpisodeRequest) -> EpisodeCreated:
-    # the body is required ({} for the defaults): a JSON body, not merely a JSON content type (issue 17)
+    # the body is required ({} for the defaults): a JSON body, not merely a JSON content type
+    # (docs/deployment.md#create-needs-a-json-body)
     return await service.create(body, owner=owner)
 
 

@@ -1,11 +1,11 @@
-"""Request and response bodies of the HTTP API (SPEC §5), pydantic v2, unknown fields refused.
+"""Request and response bodies of the HTTP API (docs/design.md#episodes), pydantic v2, unknown fields refused.
 
 Shared by the server (validation + OpenAPI) and the Python client (typed results).
 
 Request bodies are *strict* (:class:`_StrictRequest`): a float field takes a JSON number (an integer
 literal is a number too) and nothing else, an integer field a JSON integer literal; ``"24"``,
 ``false`` or ``30.0`` for the step, ``"0.5"`` or ``true`` in an observation are 422s, never coerced
-(issue 17). Numbers may still be NaN/inf or huge here on purpose: the service checks them against
+(docs/deployment.md#strict-fields). Numbers may still be NaN/inf or huge here on purpose: the service checks them against
 the model (:mod:`serving.bounds`) and answers the specific ``invalid_observation`` /
 ``invalid_reward`` codes, naming the value and the bound, rather than a generic schema error. The
 static part of those bounds is declared in the JSON schema (``minimum``/``maximum``), so that a

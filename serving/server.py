@@ -1,8 +1,9 @@
 """Run the app under uvicorn (``dtpro serve``).
 
-One worker process on purpose: the in-process episode store lives in that process, so more workers
-would split episodes between processes that cannot see each other's. Scale out with replicas behind
-a shared (Redis) store instead. uvloop and httptools are used when installed (the ``serve`` extra),
+One process by default. ``workers`` > 1 (``--workers N``, docs/deployment.md#workers) runs N processes on one listening
+socket (:mod:`serving.workers`), which needs the shared (Redis) store: the in-process store lives in
+one process, and more workers would split episodes between processes that cannot see each other's,
+so that combination is refused. uvloop and httptools are used when installed (the ``serve`` extra),
 httptools through :mod:`serving.http_protocol`, which bounds request heads.
 """
 
@@ -55,11 +56,26 @@ def serve(settings: ServerSettings) -> int:
     warning = settings.open_bind_warning()
     if warning is not None:
         print(warning, file=sys.stderr, flush=True)
+    problem = settings.workers_problem()
+    if problem is None and settings.store == "redis":
+        from serving.redis_conn import RedisAddress
+
+        try:
+            RedisAddress.parse(settings.redis_url)
+        except ValueError as exc:  # what is not supported, with the URL's password starred out
+            problem = str(exc)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     try:
         ModelRegistry.verify_dir(settings.resolved_models_dir(), settings.default_model)
     except RegistryError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if settings.workers > 1:
+        from serving.workers import serve_workers
+
+        return serve_workers(settings)
     server = uvicorn.Server(uvicorn_config(settings))
     server.run()
     # uvicorn returns without raising when startup (e.g. loading a bad bundle) fails; it has logged why

@@ -51,6 +51,14 @@ class ServerSettings(BaseSettings):
         16_384, ge=1024, description="request line + headers larger than this are refused with 431 (docs/deployment.md, 'Header limits')"
     )
     max_headers: int = Field(100, ge=8, description="requests with more header fields than this are refused with 431")
+    head_timeout_s: float = Field(
+        10.0, gt=0, description="a connection that has not sent a complete request head this long after it opened (or after "
+        "the head began) is closed (serving/http_protocol.py; idle keep-alive connections: uvicorn's keep-alive timeout)"
+    )
+    hot_path: bool = Field(
+        True, description="serve the step requests (/v1 step, /v2 infer) ahead of the middleware stack, same answers "
+        "(serving/hot_path.py); false: through FastAPI's full stack, as before"
+    )
     max_episodes_per_key: int = Field(
         0, ge=0, description="with api_keys: cap on the live episodes one key may hold (429 + Retry-After beyond it); 0: no per-key cap"
     )
@@ -77,9 +85,14 @@ class ServerSettings(BaseSettings):
         "dtpro", min_length=1, description="Redis key prefix: replicas that share episodes use the same one, other deployments another"
     )
     redis_lock_ms: int = Field(
-        5000, ge=100, description="lease of an episode's step lock in Redis; a replica killed mid-step delays that episode this long at most"
+        5000, ge=100, description="only for episodes of the old Redis string format (format 1), converted on first touch: how long "
+        "a step waits for an old replica's lock on one (the store itself takes no locks)"
     )
     redis_timeout_s: float = Field(1.0, gt=0, description="Redis connect/read timeout; past it a request answers 503 store_unavailable")
+    workers: int = Field(
+        1, ge=1, le=64, description="server processes sharing the port (dtpro serve only; each loads the models); more than 1 needs "
+        "store=redis, since each process's in-process store would hold its own episodes (docs/deployment.md, 'Workers')"
+    )
 
     @field_validator("api_keys", mode="before")
     @classmethod
@@ -120,6 +133,18 @@ class ServerSettings(BaseSettings):
         return (f"refusing to serve on {self.host}:{self.port} without API keys: anyone who can reach it could create "
                 f"and step episodes; set DTPRO_API_KEYS (or --api-keys KEY1,KEY2), bind 127.0.0.1, or run open on "
                 f"purpose with DTPRO_ALLOW_OPEN=true (--allow-open)")
+
+    def workers_problem(self) -> str | None:
+        """The one-line refusal of ``workers`` > 1 with the in-process store, or None.
+
+        A step goes to whichever worker accepted its connection; with the in-process store that
+        worker would not hold the episode (a 404, or worse an empty window), so it is refused up front.
+        """
+        if self.workers == 1 or self.store != "memory":
+            return None
+        return (f"refusing --workers {self.workers} with the in-process episode store: each worker process would hold its own "
+                f"episodes, and a step reaching another worker would not find its episode; use --store redis (DTPRO_STORE=redis), "
+                f"or one worker")
 
     def open_bind_warning(self) -> str | None:
         """The warning line for a server that runs open on purpose (``allow_open``), or None."""

@@ -20,6 +20,10 @@ FastAPI route cost 363-383 µs of CPU per step, this one 223-230 µs (docs/servi
 
 The class refuses an endpoint with dependencies other than those two, so that a dependency added to
 the router later cannot be skipped silently.
+
+The handler, :func:`handle_step`, is a plain function of the request: served through this route
+(FastAPI's middleware stack and router, ``hot_path=false``) or straight from the hot path
+(serving/hot_path.py, the default), it is the same code, so both answer alike.
 """
 
 from __future__ import annotations
@@ -27,37 +31,29 @@ from __future__ import annotations
 from collections.abc import Callable, Coroutine
 from typing import Any
 
-from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
-from pydantic import ValidationError
 from starlette.requests import Request
 from starlette.responses import Response
 
 from serving.dependencies import check_api_key_headers, get_service, require_api_key, runtime_of
-from serving.schemas import StepRequest
+from serving.hot_request import is_json_media_type, parse_step_request
+
+# re-exported: serving/v2_protocol.py (not this module's to change) imports is_json_media_type from here
+__all__ = ["StepRoute", "handle_step", "is_json_media_type", "parse_step_request"]
 
 # What the handler does by hand, by the dependency it stands for.
 _HANDLED = {require_api_key, get_service}
 
 
-def is_json_media_type(content_type: str | None) -> bool:
-    """FastAPI's rule: ``application/json`` or any ``application/*+json``, parameters ignored."""
-    if not content_type:
-        return False
-    main, _, sub = content_type.split(";", 1)[0].strip().lower().partition("/")
-    return main == "application" and (sub == "json" or sub.endswith("+json"))
-
-
-def parse_step_request(body: bytes | str, content_type: str | None) -> StepRequest:
-    """The body as a :class:`StepRequest`, or a :class:`RequestValidationError` (422) saying what is wrong."""
-    if not is_json_media_type(content_type):
-        shown = "none" if not content_type else repr(content_type[:100])
-        raise RequestValidationError([{"type": "json_type", "loc": ("body",),
-                                       "msg": f"the body must be JSON sent with content-type application/json (content-type: {shown})"}])
-    try:
-        return StepRequest.model_validate_json(body)
-    except ValidationError as exc:
-        raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]) from None
+async def handle_step(request: Request) -> Response:
+    """``POST /v1/episodes/{episode_id}/step``: the work of the route's dependencies and body, by hand (module doc)."""
+    headers = request.headers
+    owner = check_api_key_headers(request.app.state.settings.api_keys, headers)
+    service = runtime_of(request).service
+    service.check_admission()
+    req = parse_step_request(await request.body(), headers.get("content-type"))
+    resp = await service.step(request.path_params["episode_id"], req, owner)
+    return Response(resp.__pydantic_serializer__.to_json(resp), media_type="application/json")
 
 
 class StepRoute(APIRoute):
@@ -70,12 +66,4 @@ class StepRoute(APIRoute):
                             f"the endpoint's dependencies differ ({', '.join(names)}): handle them in serving/step_route.py")
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
-        async def handle_step(request: Request) -> Response:
-            owner = check_api_key_headers(request.app.state.settings.api_keys, request.headers)
-            service = runtime_of(request).service
-            service.check_admission()
-            req = parse_step_request(await request.body(), request.headers.get("content-type"))
-            resp = await service.step(request.path_params["episode_id"], req, owner)
-            return Response(resp.__pydantic_serializer__.to_json(resp), media_type="application/json")
-
         return handle_step

@@ -30,7 +30,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from serving.dependencies import check_api_key_headers, runtime_of
 from serving.errors import STATUS, ApiError, ErrorCode, StoreUnavailable, describe_validation, error_response
-from serving.step_route import parse_step_request
+from serving.hot_request import parse_step_request
 
 log = logging.getLogger("dtpro.serving")
 

@@ -159,15 +159,20 @@ def test_a_failing_batch_fails_each_of_its_steps_and_the_next_batch_works(dtpro_
     np.testing.assert_allclose(ok[1], dtpro_model.infer(*cases[2])[1], atol=ATOL, rtol=0)
 
 
-def test_only_fp32_models_are_batched(dtpro_model):
+def test_fp32_and_static_int8_models_are_batched_dynamic_int8_is_not(dtpro_model):
     assert batchable(dtpro_model) == (True, "")
     m = dtpro_model.manifest
-    int8 = m.model_copy(update={"policy": m.policy.model_copy(update={"quantization": "int8-dynamic"})})
-    model = LoadedModel(dtpro_model.name, dtpro_model.bundle.__class__(dtpro_model.bundle.path, int8, dtpro_model.bundle.policy,
-                                                                       dtpro_model.bundle.encoder, None),
-                        dtpro_model.action_low, dtpro_model.action_high)
-    ok, why = batchable(model)
+
+    def labelled(quantization: str) -> LoadedModel:
+        q = m.model_copy(update={"policy": m.policy.model_copy(update={"quantization": quantization})})
+        bundle = dtpro_model.bundle.__class__(dtpro_model.bundle.path, q, dtpro_model.bundle.policy,
+                                              dtpro_model.bundle.encoder, None)
+        return LoadedModel(dtpro_model.name, bundle, dtpro_model.action_low, dtpro_model.action_high)
+
+    ok, why = batchable(labelled("int8-dynamic"))
     assert not ok and "policy.onnx" in why
+    # static int8 is batch-invariant (tests/test_quantize.py checks it bit for bit), so it is batched
+    assert batchable(labelled("int8-static")) == (True, "")
 
 
 # ------------------------------------------------------------------------- through the server

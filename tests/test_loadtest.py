@@ -273,3 +273,124 @@ def test_dtpro_loadtest_against_a_url_writes_json_and_a_plot(live_server, tmp_pa
     assert "steps/s" in capsys.readouterr().out
     assert main(["loadtest", "--mode", "open", "--url", live_server.url, "--rate", "30", "--slots", "2",
                  "--duration", "0.5", "--warmup", "0.1"]) == 0
+
+
+# ---------------------------------------------------------------------------- peers (bench_loadtest --peers)
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _peer_imports() -> object:
+    """benchmarks/loadbench (the benchmark's parts live next to the script, not in a package of ours)."""
+    if str(BENCH) not in sys.path:
+        sys.path.insert(0, str(BENCH))
+    from loadbench import parity, peer_model
+
+    return peer_model, parity
+
+
+def test_peer_features_give_our_servers_actions_stateless_and_stateful(live_server, smoke_bundle_dir: Path):
+    """The peers' model code (the stateless window LitServe gets, the per-episode window a Ray Serve
+    replica keeps) computes exactly our server's action at every step of a real episode: otherwise
+    the peer table would compare different models."""
+    peer_model, parity = _peer_imports()
+    policy = peer_model.PeerPolicy(smoke_bundle_dir)
+    m = policy.manifest
+    env = _env()
+    ours = parity.episode_actions(live_server.url, m.env_id, "lean", steps=40, seed=3)
+    obs, _ = env.reset(seed=3)
+    stateful = peer_model.EpisodeWindow(policy, m.default_target_return)
+    hist: dict[str, list] = {"obs": [], "rtg": [], "act": []}
+    reward, rtg = 0.0, m.default_target_return
+    for t in range(len(ours)):
+        rtg = policy.rtg_after(rtg, reward, t)
+        hist["obs"].append(np.asarray(obs, np.float64).tolist())
+        hist["rtg"].append(rtg)
+        k = m.context_length
+        a_stateless = policy.act_rows([policy.stateless_row(hist["obs"][-k:], hist["rtg"][-k:], hist["act"][-(min(t, k - 1)):] if t else [], t)])[0]
+        row, new_rtg, _ = stateful.row(hist["obs"][-1], reward, t)
+        a_stateful = policy.act_rows([row])[0]
+        stateful.commit(row, new_rtg, a_stateful)
+        np.testing.assert_allclose(a_stateless, ours[t], atol=1e-6, rtol=0, err_msg=f"stateless, step {t}")
+        np.testing.assert_allclose(a_stateful, ours[t], atol=1e-6, rtol=0, err_msg=f"stateful, step {t}")
+        hist["act"].append(a_stateless.tolist())
+        obs, reward, *_ = env.step(ours[t])
+    env.close()
+    assert len(ours) == 40 and len(stateful.steps) == m.context_length - 1  # the window really filled and rolled
+
+
+def test_stateless_window_refuses_a_window_that_does_not_add_up(smoke_bundle_dir: Path):
+    peer_model, _ = _peer_imports()
+    policy = peer_model.PeerPolicy(smoke_bundle_dir)
+    obs = [[0.0] * policy.manifest.obs_dim] * 3
+    with pytest.raises(ValueError, match="one number per observation"):
+        policy.stateless_row(obs, [1.0, 2.0], [[0.0, 0.0]] * 2, 2)
+    with pytest.raises(ValueError, match="the 2 actions before the current step"):
+        policy.stateless_row(obs, [1.0, 2.0, 3.0], [[0.0, 0.0]], 2)
+
+
+def _spawn_peer(flag: str, bundle: Path, ready: str) -> lt.SpawnedServer:
+    port = lt.free_port()
+    cmd = [sys.executable, str(BENCH / "bench_loadtest.py"), flag, "--bundle", str(bundle), "--port", str(port)]
+    return lt.SpawnedServer(cmd=cmd, port=port, ready_path=ready, ready_timeout_s=240)
+
+
+def test_litserve_peer_acts_like_our_server_with_the_window_client(live_server, smoke_bundle_dir: Path):
+    pytest.importorskip("litserve", reason="LitServe is in the `peers` extra (pip install -c constraints.txt -e '.[peers]')")
+    _, parity = _peer_imports()
+    ours = parity.episode_actions(live_server.url, "maze2d-umaze-dense", "lean", steps=30, seed=5)
+    with _spawn_peer("--litserve-server", smoke_bundle_dir, "/health") as srv:
+        theirs = parity.episode_actions(srv.url, "maze2d-umaze-dense", "window", steps=30, seed=5)
+        r = lt.run_sync(lt.closed_loop(srv.url, 2, 1.0, 0.2, env_factory=_env, client="window", server_pid=srv.pid))
+    np.testing.assert_allclose(theirs, ours, atol=1e-6, rtol=0)
+    assert r.steps_ok > 0 and r.error_count == 0
+    assert r.cpu["server_processes"] >= 2  # LitServe's API server and inference worker: its whole tree is counted
+
+
+def test_ray_serve_peer_acts_like_our_server(live_server, smoke_bundle_dir: Path):
+    pytest.importorskip("ray.serve", reason="Ray Serve is in the `peers` extra (pip install -c constraints.txt -e '.[peers]')")
+    _, parity = _peer_imports()
+    ours = parity.episode_actions(live_server.url, "maze2d-umaze-dense", "lean", steps=30, seed=6)
+    with _spawn_peer("--ray-server", smoke_bundle_dir, "/readyz") as srv:
+        theirs = parity.episode_actions(srv.url, "maze2d-umaze-dense", "lean", steps=30, seed=6)
+        pgid = srv.pid
+    np.testing.assert_allclose(theirs, ours, atol=1e-6, rtol=0)
+    # nothing of that Ray instance (GCS, raylet, workers) outlives the server; killed processes may
+    # linger a moment as zombies until reaped, which run nothing, so those are not counted
+    deadline = time.monotonic() + 10
+    while (left := _running_in_group(pgid)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not left, f"processes of the Ray peer left running: {left}"
+
+
+def _running_in_group(pgid: int) -> list[int]:
+    """Pids of the live (not zombie) processes of process group ``pgid``."""
+    out = []
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            fields = (p / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(p.name))
+    return out
+
+
+def test_plot_draws_only_the_panels_of_what_was_run(tmp_path: Path):
+    """A closed-loop-only run draws one row of panels (not two empty open-loop ones), and vice versa."""
+    from PIL import Image
+
+    def rec(mode: str, label: str, x: float) -> dict:
+        return {"label": label, "mode": mode, "concurrency": int(x) if mode == "closed" else 8, "offered_rate": x if mode == "open" else None,
+                "achieved_rate": x * 10, "steps_ok": 100, "error_count": 0, "errors": {},
+                "latency": {"p50_ms": 1.0, "p99_ms": 2.0}}
+
+    closed = [rec("closed", lab, c) for lab in ("a", "b") for c in (1, 16, 64)]
+    opened = [rec("open", "a", r) for r in (100.0, 200.0)]
+    h_closed = Image.open(lt.plot_sweep(closed, tmp_path / "c.png")).size[1]
+    h_open = Image.open(lt.plot_sweep(opened, tmp_path / "o.png")).size[1]
+    h_both = Image.open(lt.plot_sweep(closed + opened, tmp_path / "b.png")).size[1]
+    assert h_closed == h_open and h_both > 1.8 * h_closed
+    with pytest.raises(ValueError, match="no runs to plot"):
+        lt.plot_sweep([], tmp_path / "none.png")

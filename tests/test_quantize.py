@@ -1,10 +1,13 @@
-"""int8 bundles (training.quantize): a verified, honestly labelled copy whose actions stay close to fp32.
+"""int8 bundles (training.quantize): a verified, honestly labelled copy whose actions stay close to fp32,
+and (static, the default) do not depend on which episodes share a batch.
 
 Tolerances come from measurement (docs/onnx.md, ``benchmarks/bench_model_latency.py --quant``): on the
 trained maze2d-umaze-dense policy the recommended recipe's largest action error was 0.051 over 1,024
 random windows (0.055 with per-tensor scales) and 0.037 on on-policy windows, with a mean of 0.005
 (actions are tanh-bounded to [-1, 1]); its score did not move beyond episode noise (19.55 → 19.85). The smoke bundle here is barely trained, so
-its errors are far smaller; the bounds below are the trained model's, so they hold for both.
+its errors are far smaller; the bounds below are the trained model's, so they hold for both. Static
+int8 (activation scales fixed at export, the default) measured 0.049 max / 0.0031 mean on random
+windows of the trained bundle.
 """
 
 from __future__ import annotations
@@ -18,21 +21,40 @@ import onnx
 import pytest
 
 from dtpro_core.bundle import Bundle, BundleError, load_bundle
-from training.quantize import action_error, bundle_windows, quantize_bundle, weight_matmuls
+from dtpro_core.features import Normalizer
+from dtpro_core.rollout import run_episodes
+from training.quantize import (
+    CalibrationDataMissing,
+    action_error,
+    batch_invariance,
+    bundle_windows,
+    dataset_windows,
+    quantize_bundle,
+    weight_matmuls,
+)
 
-MAX_ABS = 0.08  # worst case over random windows: measured 0.051-0.055, plus margin
-MEAN_ABS = 0.01  # measured 0.005
+MAX_ABS = 0.08  # worst case over random windows: measured 0.051-0.055 dynamic, 0.049 static, plus margin
+MEAN_ABS = 0.01  # measured 0.003-0.005
 
 
 @pytest.fixture(scope="module")
 def int8_dir(smoke_bundle_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The default: static int8, calibrated on the smoke bundle's own (tiny) dataset."""
     return quantize_bundle(smoke_bundle_dir, tmp_path_factory.mktemp("int8") / "dtpro-smoke-int8")
+
+
+@pytest.fixture(scope="module")
+def dynamic_dir(smoke_bundle_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return quantize_bundle(smoke_bundle_dir, tmp_path_factory.mktemp("int8dyn") / "dtpro-smoke-int8-dynamic", method="dynamic")
 
 
 def test_int8_bundle_loads_verified_and_says_int8(smoke_bundle_dir: Path, int8_dir: Path) -> None:
     fp32, int8 = load_bundle(smoke_bundle_dir), load_bundle(int8_dir)  # load_bundle checks every sha256
     m, src = int8.manifest, fp32.manifest
-    assert m.policy.quantization == "int8-dynamic"
+    assert m.policy.quantization == "int8-static"
+    q = m.evaluation["quantization"]
+    assert q["method"].endswith("quantize_static") and q["calibrate_method"] == "MinMax" and src.dataset_id in q["calibration"]
+    assert q["batch_invariance_checked"]["batch_invariant"] is True  # checked before it was published
     assert m.plan_encoder is not None and m.plan_encoder.quantization == "none"  # left fp32 on purpose
     assert m.policy.sha256 != src.policy.sha256 and m.plan_encoder.sha256 == src.plan_encoder.sha256
     assert (m.name, m.version) == (src.name + "-int8", src.version + "-int8")
@@ -45,15 +67,23 @@ def test_int8_bundle_loads_verified_and_says_int8(smoke_bundle_dir: Path, int8_d
         assert getattr(m, key) == getattr(src, key), key
 
 
-def test_int8_graph_quantizes_the_blocks_but_not_the_thin_layers(smoke_bundle_dir: Path, int8_dir: Path) -> None:
-    ops = [n.op_type for n in onnx.load(str(int8_dir / "policy.onnx")).graph.node]
+def test_int8_graph_quantizes_the_blocks_but_not_the_thin_layers(smoke_bundle_dir: Path, int8_dir: Path, dynamic_dir: Path) -> None:
     dims = weight_matmuls(smoke_bundle_dir / "policy.onnx")
     big = {n for n, d in dims.items() if min(d) >= 32 and not n.endswith("_MatMul")}
-    assert big and ops.count("MatMulInteger") == len(big)  # each block Linear, nothing else
+    g = onnx.load(str(int8_dir / "policy.onnx")).graph
+    static_ops = [n.op_type for n in g.node]
+    assert big and static_ops.count("MatMulIntegerToFloat") == len(big)  # each block Linear, nothing else
+    # static: no per-call scale anywhere, every activation scale a constant of the file
+    inits = {i.name for i in g.initializer}
+    assert "DynamicQuantizeLinear" not in static_ops
+    assert all(n.input[1] in inits for n in g.node if n.op_type == "QuantizeLinear")
+    ops = [n.op_type for n in onnx.load(str(dynamic_dir / "policy.onnx")).graph.node]
+    assert ops.count("MatMulInteger") == len(big)
 
 
-def test_int8_actions_close_to_fp32(smoke_bundle_dir: Path, int8_dir: Path) -> None:
-    fp32, int8 = load_bundle(smoke_bundle_dir), load_bundle(int8_dir)
+@pytest.mark.parametrize("which", ["static", "dynamic"])
+def test_int8_actions_close_to_fp32(smoke_bundle_dir: Path, int8_dir: Path, dynamic_dir: Path, which: str) -> None:
+    fp32, int8 = load_bundle(smoke_bundle_dir), load_bundle(int8_dir if which == "static" else dynamic_dir)
     err = action_error(fp32, int8, n_windows=512)
     assert err["max_abs"] <= MAX_ABS and err["mean_abs"] <= MEAN_ABS, err
     assert err["max_abs"] > 0  # it really is a different (quantized) model
@@ -75,7 +105,7 @@ def test_edited_int8_file_is_refused(int8_dir: Path, tmp_path: Path) -> None:
     (b / "policy.onnx").write_bytes(bytes(data))
     with pytest.raises(BundleError, match=r"policy.onnx sha256 .* does not match"):
         load_bundle(b)
-    # the label itself is schema-checked: only "none" and "int8-dynamic" exist
+    # the label itself is schema-checked: only "none", "int8-static" and "int8-dynamic" exist
     m = json.loads((int8_dir / "manifest.json").read_text())
     m["policy"]["quantization"] = "int4"
     (b / "manifest.json").write_text(json.dumps(m))
@@ -86,16 +116,62 @@ def test_edited_int8_file_is_refused(int8_dir: Path, tmp_path: Path) -> None:
 def test_quantize_refuses_in_place_and_double_quantization(smoke_bundle_dir: Path, int8_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="must differ"):
         quantize_bundle(smoke_bundle_dir, smoke_bundle_dir)
-    with pytest.raises(ValueError, match="already int8-dynamic"):
+    with pytest.raises(ValueError, match="already int8-static"):
         quantize_bundle(int8_dir, tmp_path / "twice")
     assert not (tmp_path / "twice").exists() and not (tmp_path / "twice.partial").exists()
 
 
-def test_int8_action_depends_on_the_batch_but_within_tolerance(smoke_bundle_dir: Path, int8_dir: Path) -> None:
+def _episode_actions(bundle: Bundle, seeds: list[int]) -> dict[int, np.ndarray]:
+    """Each seed's actions from one lockstep rollout of these episodes (one batched call per step)."""
+    from dtpro_core.envs.maze2d import make_eval_env
+
+    m = bundle.manifest
+    envs = [make_eval_env(m.env_id) for _ in seeds]
+    try:
+        res = run_episodes(bundle, Normalizer.from_dict(m.model_dump()), envs, seeds, m.default_target_return,
+                           np.asarray(m.action_low, np.float32), np.asarray(m.action_high, np.float32), record_actions=True)
+    finally:
+        for e in envs:
+            e.close()
+    return dict(zip(seeds, res.actions))
+
+
+def test_static_int8_episode_acts_the_same_alone_and_in_any_batch(int8_dir: Path) -> None:
+    """An episode's static-int8 actions are bit-identical whether it runs alone or batched with any
+    other episodes (real onnxruntime, real env): every step of the rollout, not just one window."""
+    int8 = load_bundle(int8_dir)
+    alone = {s: _episode_actions(int8, [s])[s] for s in (0, 1, 2)}
+    for mix in ([0, 1, 2], [2, 7, 0, 9, 11], [1, 5]):
+        together = _episode_actions(int8, mix)
+        for s in set(mix) & set(alone):
+            np.testing.assert_array_equal(together[s], alone[s], err_msg=f"seed {s} in batch {mix}")
+
+
+def test_static_int8_window_is_batch_invariant_on_dataset_and_random_windows(smoke_bundle_dir: Path, int8_dir: Path,
+                                                                               dynamic_dir: Path) -> None:
+    int8, dyn = load_bundle(int8_dir), load_bundle(dynamic_dir)
+    feeds = dataset_windows(load_bundle(smoke_bundle_dir), n_windows=48, batch=24) + [bundle_windows(int8, 33, seed=5)]
+    for group in (1, 2, 5, 16):
+        assert batch_invariance(int8, feeds, group=group)["max_abs_diff"] == 0.0, group
+    # a shuffled batch: each row's action follows the row, bit for bit
+    w = feeds[-1]
+    perm = np.random.default_rng(0).permutation(33)
+    np.testing.assert_array_equal(int8.act(**{k: v[perm] for k, v in w.items()}), int8.act(**w)[perm])
+    # the dynamic copy is the contrast the static method exists for (its bound: see the next test)
+    assert batch_invariance(dyn, feeds)["max_abs_diff"] <= MAX_ABS
+
+
+def test_static_int8_without_its_dataset_is_refused_in_one_line(smoke_bundle_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(CalibrationDataMissing, match=r"calibrates on the bundle's dataset .*--calibration-data"):
+        quantize_bundle(smoke_bundle_dir, tmp_path / "q", data_dir=tmp_path / "nowhere")
+    assert not (tmp_path / "q").exists() and not (tmp_path / "q.partial").exists()
+
+
+def test_int8_action_depends_on_the_batch_but_within_tolerance(smoke_bundle_dir: Path, dynamic_dir: Path) -> None:
     """Dynamic quantization scales each activation tensor by its own range, and that tensor spans the
     batch: an episode's int8 action changes (slightly) with the episodes batched beside it, while
     fp32's does not. Documented in docs/onnx.md; here it is kept within the same bound."""
-    fp32, int8 = load_bundle(smoke_bundle_dir), load_bundle(int8_dir)
+    fp32, int8 = load_bundle(smoke_bundle_dir), load_bundle(dynamic_dir)
     w = bundle_windows(int8, 32, seed=7)
     def one_by_one(b: Bundle) -> np.ndarray:
         return np.concatenate([b.act(**{k: v[i : i + 1] for k, v in w.items()}) for i in range(32)])

@@ -1,10 +1,11 @@
-"""Issue 17, the Redis faults, each against a real ``redis-server`` of the test's own (never the one on 6379).
+"""The Redis faults, each against a real ``redis-server`` of the test's own (never the one on 6379).
 
-5. Redis paused (SIGSTOP) while steps are in flight, then resumed: the lock acquisitions the server
-   gave up on still run inside Redis when it comes back; none may lock an episode out afterwards.
-6. A save that Redis applied but whose reply was lost: the 503 says the step may have been applied,
+5. Redis paused (SIGSTOP) while steps are in flight, then resumed: the calls the server gave up on
+   still run inside Redis when it comes back; none may hold an episode up afterwards (in the old
+   store they were lock acquisitions; the store takes no locks now, and the test stays as the guard).
+6. A commit that Redis applied but whose reply was lost: the 503 says the step may have been applied,
    and the resend of the same body gets the same action without applying it twice. The reply is
-   lost by a TCP relay between the server and Redis that passes everything until the save script's
+   lost by a TCP relay between the server and Redis that passes everything until the commit script's
    call, then drops what Redis answers on that connection: the server and Redis are the real ones.
 7. Create, ``/readyz`` and ``/metrics`` on a paused Redis answer with one attempt each (Redis's own
    command counts after the resume), not one per retry.
@@ -28,7 +29,7 @@ import pytest
 from test_replicas import OwnRedis
 
 redis = pytest.importorskip("redis", reason="redis-py is not installed (the serve extra)")
-from serving.redis_store import _SAVE, RedisEpisodeStore  # noqa: E402  (needs redis-py)
+from serving.redis_store import _COMMIT, RedisEpisodeStore  # noqa: E402  (needs redis-py)
 
 OBS = [0.5, -0.25, 0.0, 0.1]
 
@@ -97,7 +98,7 @@ class ReplyDroppingRelay:
 
     def __init__(self, upstream_port: int) -> None:
         self.upstream_port = upstream_port
-        self.trigger = hashlib.sha1(_SAVE.encode()).hexdigest().encode()  # EVALSHA carries the script's sha1
+        self.trigger = hashlib.sha1(_COMMIT.encode()).hexdigest().encode()  # EVALSHA carries the commit script's sha1
         self.armed = threading.Event()
         self.fired = threading.Event()
         self._srv = socket.create_server(("127.0.0.1", 0))
@@ -205,7 +206,7 @@ def test_create_readyz_and_metrics_on_a_paused_redis_answer_with_one_attempt_eac
     # "once, not once per retry": each of the three calls gives up at redis_timeout_s and is not resent
     # (a resend of a command that timed out would run again when Redis comes back; a reconnect-retry
     # would open another connection). Redis's own counters after the resume say what each request
-    # did while it was paused. (Before issue 17 the retries of connect + read made these calls take
+    # did while it was paused. (Before the store's own deadlines the retries of connect + read made these calls take
     # ~9 timeouts each.)
     srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_timeout_s=0.5)
     with httpx.Client(base_url=srv.url, timeout=60) as h, redis.Redis(port=own_redis.port, socket_timeout=30) as adm:

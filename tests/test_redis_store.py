@@ -18,11 +18,19 @@ import numpy as np
 import pytest
 from services import redis_test_prefix
 
-from serving.episode_store import ContextRing, EpisodeNotFound, EpisodeState, StoreFull
+from serving.episode_store import ContextRing, EpisodeNotFound, EpisodeState, StateChanged, StoreFull
 from serving.errors import StoreUnavailable
 
 redis = pytest.importorskip("redis", reason="redis-py is not installed (the serve extra)")
-from serving.redis_store import RedisEpisodeStore  # noqa: E402  (needs redis-py)
+from serving.redis_conn import RedisConnection  # noqa: E402
+from serving.redis_store import (  # noqa: E402
+    SCRIPTS,
+    RedisEpisodeStore,
+    pack_record,
+    pack_window,
+    record_dtype,
+    unpack_window,
+)
 
 REDIS_URL = "redis://127.0.0.1:6379/0"
 K, OBS, ACT, PLAN = 5, 3, 2, 4
@@ -50,24 +58,77 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+# ------------------------------------------------------------------------------ packed windows
+def _odd_floats(rng: np.random.Generator, n: int) -> np.ndarray:
+    """float32 values that a lossy encoding would change: -0.0, subnormals, extremes, inf, a NaN payload."""
+    special = np.array([-0.0, 1e-45, -3e-39, np.finfo(np.float32).max, np.finfo(np.float32).tiny, np.inf, -np.inf], np.float32)
+    nan = np.frombuffer(np.uint32(0x7FC01234).tobytes(), np.float32)
+    vals = np.concatenate([special, nan, rng.normal(size=max(0, n - 8)).astype(np.float32)])
+    return rng.permutation(vals)[:n]
+
+
+def _push(ring: ContextRing, rng: np.random.Generator, t: int) -> None:
+    ring.push(float(_odd_floats(rng, 1)[0]), _odd_floats(rng, OBS), _odd_floats(rng, PLAN), t)
+    ring.set_last_action(_odd_floats(rng, ACT))
+
+
+@pytest.mark.parametrize("steps", [0, 3, K, 2 * K + 3])
+def test_packed_windows_round_trip_bit_exactly(steps):
+    rng = np.random.default_rng(steps)
+    ring = ContextRing(K, OBS, ACT, PLAN)
+    for t in range(steps):
+        _push(ring, rng, t)
+    data = pack_window(ring, steps)
+    assert len(data) == K * record_dtype(OBS, ACT, PLAN).itemsize  # fixed-size records, no JSON
+    back = unpack_window(data, K, OBS, ACT, PLAN, steps)
+    for got, want in zip(back.arrays(), ring.arrays()):
+        assert got.tobytes() == want.tobytes()  # bit for bit: -0.0, subnormals and the NaN payload included
+    assert (back.head, back.count) == (ring.head, ring.count)
+    if steps:  # a commit writes the newest step's record into its slot of the same layout
+        rec = pack_record(ring)
+        slot = (steps - 1) % K
+        assert data[slot * len(rec):(slot + 1) * len(rec)] == rec
+
+
 # ------------------------------------------------------------------------------ the store itself
-def test_a_state_saved_by_one_replica_is_what_another_reads(prefix):
+async def _commit_step(store: RedisEpisodeStore, eid: str, seed: int, owner: str | None = None) -> EpisodeState:
+    """One step as the service does it: acquire, append one step to the window, save (the commit); decided
+    again on the episode as it is when the store says it changed (another store instance committed)."""
+    for _ in range(3):
+        try:
+            async with store.acquire(eid, owner) as st:
+                t = st.next_step
+                _push(st.ring, np.random.default_rng(seed), t)
+                st.next_step, st.rtg, st.total_reward = t + 1, st.rtg - 0.5, st.total_reward + 0.5
+                st.last_request_hash, st.last_response = f"{t:064x}", {"action": [0.5, -0.25], "step": t, "returns_to_go": st.rtg}
+                await store.save(st)
+                return st
+        except StateChanged:
+            continue
+    raise AssertionError("the step kept racing")
+
+
+@pytest.mark.parametrize("parser", ["hiredis", "python"])
+def test_steps_committed_by_alternating_replicas_give_the_window_one_process_would_hold(prefix, parser):
     async def main():
         a, b = _store(prefix), _store(prefix)
+        if parser == "python":  # the connection's own RESP code, what runs where hiredis is not installed
+            for s in (a, b):
+                s._conn = RedisConnection(REDIS_URL, s.timeout_s, SCRIPTS, use_hiredis=False)
         try:
             await a.create(_state("e1"))
-            rng = np.random.default_rng(0)
-            async with b.acquire("e1") as st:
-                for t in range(K + 2):  # wrap the ring: head != 0
-                    st.ring.push(float(rng.normal()), rng.normal(size=OBS).astype(np.float32), rng.normal(size=PLAN).astype(np.float32), t)
-                    st.ring.set_last_action(rng.normal(size=ACT).astype(np.float32))
-                st.next_step, st.rtg, st.total_reward = K + 2, 7.5, 2.5
-                st.last_request_hash, st.last_response = "ab" * 32, {"action": [0.5, -0.25], "step": K + 1}
-                await b.save(st)
-                want = st.to_bytes()
+            ref = ContextRing(K, OBS, ACT, PLAN)
+            for t in range(2 * K + 1):  # wraps the window twice
+                _push(ref, np.random.default_rng(t), t)
+                await _commit_step((a, b)[t % 2], "e1", t)
             got = await a.peek("e1")
-            got.last_seen = st.last_seen  # peek derives last_seen from the TTL; everything else is the bytes
-            assert got.to_bytes() == want
+            for x, y in zip(got.ring.arrays(), ref.arrays()):
+                assert x.tobytes() == y.tobytes()
+            assert (got.next_step, got.rtg, got.total_reward) == (2 * K + 1, 10.0 - 0.5 * (2 * K + 1), 0.5 * (2 * K + 1))
+            assert got.last_response == {"action": [0.5, -0.25], "step": 2 * K, "returns_to_go": got.rtg}
+            args = (1.5, np.ones(OBS, np.float32), np.ones(PLAN, np.float32), 99)
+            for name, arr in ref.window_with(*args).items():
+                assert got.ring.window_with(*args)[name].tobytes() == arr.tobytes(), name
             assert await a.count() == await b.count() == 1
         finally:
             await a.close()
@@ -87,13 +148,92 @@ def test_unknown_and_ended_episodes_are_not_found(prefix):
                 async with s.acquire("nope"):
                     pass
             await s.create(_state("e1"))
-            async with s.acquire("e1") as st:
-                st.next_step = 3
-                await s.save(st)
+            for t in range(3):
+                await _commit_step(s, "e1", t)
             assert (await s.delete("e1")).next_step == 3  # the final state
             with pytest.raises(EpisodeNotFound):
                 await s.peek("e1")
             assert await s.count() == 0
+        finally:
+            await s.close()
+
+    asyncio.run(main())
+
+
+def test_one_step_committed_twice_at_once_is_applied_once(prefix):
+    async def main():
+        a, b = _store(prefix), _store(prefix)
+        try:
+            await a.create(_state("x"))
+            rng = np.random.default_rng(1)
+            # both read step 0 (no lock: both may compute), a commits first
+            async with a.acquire("x") as sa, b.acquire("x") as sb:
+                for st, h in ((sa, "a"), (sb, "b")):
+                    _push(st.ring, rng, 0)
+                    st.next_step, st.last_request_hash, st.last_response = 1, h * 64, {"step": 0, "by": h}
+                await a.save(sa)
+                with pytest.raises(StateChanged) as lost:
+                    await b.save(sb)
+            now = lost.value.state  # nothing of b's was written; this is a's step, as committed
+            assert (now.next_step, now.last_request_hash, now.last_response) == (1, "a" * 64, {"step": 0, "by": "a"})
+            assert (await b.peek("x")).ring.arrays()[1].tobytes() == sa.ring.arrays()[1].tobytes()
+            with pytest.raises(RuntimeError, match="saved already"):
+                await a.save(sa)  # one commit per read
+        finally:
+            await a.close()
+            await b.close()
+
+    asyncio.run(main())
+
+
+def test_an_answer_from_a_stale_copy_is_checked_and_decided_again(prefix):
+    async def main():
+        a, b = _store(prefix), _store(prefix)
+        try:
+            await a.create(_state("x"))
+            await _commit_step(a, "x", 0)  # a keeps its copy of the episode at step 1: no read for its next step
+            await _commit_step(b, "x", 1)  # another replica or worker moves the episode to step 2
+            with pytest.raises(StateChanged) as changed:  # answered from a's stale copy without a commit (a retry)
+                async with a.acquire("x") as st:
+                    assert st.next_step == 1  # the copy
+            assert changed.value.state.next_step == 2  # decided again on the episode as it is
+            await _commit_step(b, "x", 2)  # step 3 now
+            with pytest.raises(StateChanged) as changed:  # an error answered from a stale copy (a 409, a 422): the same
+                async with a.acquire("x") as st:
+                    assert st.next_step == 2
+                    raise ValueError("answered from the copy")
+            assert changed.value.state.next_step == 3
+            with pytest.raises(ValueError):  # from a copy that is current, the answer stands
+                async with a.acquire("x") as st:
+                    assert st.next_step == 3
+                    raise ValueError("answered from the copy")
+        finally:
+            await a.close()
+            await b.close()
+
+    asyncio.run(main())
+
+
+def test_a_step_computed_on_an_ended_episode_cannot_land_on_its_successor(prefix):
+    async def main():
+        s = _store(prefix)
+        try:
+            await s.create(_state("seq"))
+            async with s.acquire("seq") as old:
+                await s.delete("seq")
+                await s.create(_state("seq"))  # a v2 sequence_start: the same id, a new episode at step 0
+                _push(old.ring, np.random.default_rng(2), 0)
+                old.next_step = 1
+                with pytest.raises(StateChanged) as changed:
+                    await s.save(old)  # same id, same index 0, another incarnation: refused
+            assert changed.value.state.next_step == 0
+            assert (await s.peek("seq")).next_step == 0
+            async with s.acquire("seq") as again:
+                await s.delete("seq")  # ended while its step was computed
+                _push(again.ring, np.random.default_rng(3), 0)
+                again.next_step = 1
+                with pytest.raises(EpisodeNotFound):
+                    await s.save(again)
         finally:
             await s.close()
 
@@ -108,7 +248,7 @@ def test_idle_episodes_expire_by_redis_ttl_and_a_step_refreshes_it(prefix):
             await s.create(_state("a"))
             await s.create(_state("b"))
             await asyncio.sleep(0.35)
-            async with s.acquire("a"):  # touching refreshes the TTL (no save needed: a retried step saves nothing)
+            async with s.acquire("a"):  # reading refreshes the TTL (a retry or a 409 commits nothing)
                 pass
             assert (await s.peek("a")).last_seen == pytest.approx(time.time(), abs=0.1)
             await asyncio.sleep(0.35)  # b idle 0.7 s > 0.6 s; a idle 0.35 s
@@ -147,114 +287,64 @@ def test_the_cap_holds_across_replicas_and_frees_on_delete_and_expiry(prefix):
     asyncio.run(main())
 
 
-def test_one_episode_is_serialized_across_replicas_while_others_proceed(prefix):
-    async def main():
-        a, b = _store(prefix), _store(prefix)
-        try:
-            await a.create(_state("x"))
-            await a.create(_state("y"))
-            order: list[str] = []
-            # Events, not sleeps, order the steps, so a loaded machine cannot reorder them; the one
-            # sleep gives b's blocked acquire time to (wrongly) get in if the lock did not hold.
-            a_in, b_trying, y_done = asyncio.Event(), asyncio.Event(), asyncio.Event()
-
-            async def hold_on_a():
-                async with a.acquire("x") as st:
-                    order.append("a in")
-                    a_in.set()
-                    await asyncio.wait_for(b_trying.wait(), 10)
-                    await asyncio.wait_for(y_done.wait(), 10)
-                    await asyncio.sleep(0.1)
-                    st.next_step = 1
-                    await a.save(st)
-                    order.append("a out")
-
-            async def then_on_b():
-                await a_in.wait()
-                b_trying.set()
-                async with b.acquire("x") as st:
-                    order.append(f"b in, sees step {st.next_step}")  # the first holder's write, not a stale read
-
-            async def other_episode():
-                await a_in.wait()
-                async with b.acquire("y"):
-                    order.append("y")
-                y_done.set()
-
-            await asyncio.gather(hold_on_a(), then_on_b(), other_episode())
-            assert order == ["a in", "y", "a out", "b in, sees step 1"]
-        finally:
-            await a.close()
-            await b.close()
-
-    asyncio.run(main())
-
-
-def _lock_holder(prefix: str, episode_id: str) -> bytes | None:
-    """The token in the episode's lock key, None when unlocked (a blocking call: nothing else runs meanwhile)."""
+# ------------------------------------------------------------------------------ the format before the packed one
+def _write_old_format(prefix: str, state: EpisodeState, ttl_ms: int = 60_000) -> None:
     with redis.Redis.from_url(REDIS_URL) as r:
-        return r.get(f"{prefix}:lock:{episode_id}")
+        r.set(f"{prefix}:ep:{state.episode_id}", state.to_bytes(), px=ttl_ms)
+        r.zadd(f"{prefix}:live", {state.episode_id: time.time() * 1000 + ttl_ms})
 
 
-def test_save_commits_and_unlocks_in_one_round_trip(prefix):
+def test_old_format_episodes_are_converted_on_first_touch_and_go_on(prefix):
     async def main():
-        # a lease far longer than the hang guard below: only an unlock lets the other replica in in time
-        a, b = _store(prefix, lock_ms=120_000), _store(prefix, lock_ms=120_000)
+        rng = np.random.default_rng(3)
+        old = _state("old")
+        for t in range(K + 2):  # an old server's episode, its ring wrapped
+            _push(old.ring, rng, t)
+        old.next_step, old.rtg, old.total_reward = K + 2, 3.25, 6.75
+        old.last_request_hash, old.last_response = "cd" * 32, {"action": [0.125], "step": K + 1, "returns_to_go": 3.25}
+        mine = _state("mine")
+        mine.extra = {"owner": "key-a"}
+        _write_old_format(prefix, old)
+        _write_old_format(prefix, mine)
+        s = _store(prefix)
         try:
-            await a.create(_state("x"))
-            async with a.acquire("x") as st:
-                assert _lock_holder(prefix, "x") is not None
-                st.next_step = 1
-                await a.save(st)
-                assert _lock_holder(prefix, "x") is None  # the save's round trip removed the lock key
-                # so another replica gets the episode now, not after the lease
-
-                async def other_replica() -> None:
-                    async with b.acquire("x") as other:
-                        assert other.next_step == 1
-
-                await asyncio.wait_for(other_replica(), 30)  # 30 s: a hang guard
-                with pytest.raises(RuntimeError, match="saved already"):
-                    await a.save(st)  # one save per block: the lock is no longer held
+            with redis.Redis.from_url(REDIS_URL) as r:
+                assert (await s.peek("old")).next_step == K + 2  # read as it is: a read-only call converts nothing
+                assert r.type(f"{prefix}:ep:old") == b"string"
+                async with s.acquire("old") as st:  # the first step converts it
+                    for x, y in zip(st.ring.arrays(), old.ring.arrays()):
+                        assert x.tobytes() == y.tobytes()
+                    assert (st.next_step, st.rtg, st.total_reward, st.last_response) == (K + 2, 3.25, 6.75, old.last_response)
+                assert r.type(f"{prefix}:ep:old") == b"hash"
+                assert 0 < r.pttl(f"{prefix}:ep:old") <= 60_000
+                await _commit_step(s, "old", 99)
+                assert (await s.peek("old")).next_step == K + 3
+                # another key's old-format episode: not found, and left exactly as it was
+                with pytest.raises(EpisodeNotFound):
+                    async with s.acquire("mine", "key-b"):
+                        pass
+                assert r.type(f"{prefix}:ep:mine") == b"string"
+                assert (await s.delete("mine", "key-a")).episode_id == "mine"
         finally:
-            await a.close()
-            await b.close()
+            await s.close()
 
     asyncio.run(main())
 
 
-def test_a_dead_holders_lock_lapses_and_a_late_holder_cannot_write(prefix):
+def test_an_old_replicas_lock_is_waited_for_before_converting(prefix):
     async def main():
-        a, b = _store(prefix, lock_ms=600), _store(prefix, lock_ms=600)
-        try:
-            await a.create(_state("x"))
-            held = a.acquire("x")
-            stale = await held.__aenter__()  # and never leaves the block: as if its replica were killed
-            dead_token = _lock_holder(prefix, "x")
-            assert dead_token is not None
-
-            async def second_replica() -> None:
-                async with b.acquire("x") as st:
-                    st.next_step = 5
-                    await b.save(st)
-
-            task = asyncio.create_task(second_replica())
-            seen_waiting = 0
-            # while the dead holder's lease is alive (its token in the lock key), the other replica waits
-            while _lock_holder(prefix, "x") == dead_token:
-                assert not task.done(), "got the episode while another request's lease was alive"
-                seen_waiting += 1
-                await asyncio.sleep(0.01)
-            assert seen_waiting > 0
-            await asyncio.wait_for(task, 30)  # then it gets it (the lease lapsed); 30 s: a hang guard
-            stale.next_step = 99
-            with pytest.raises(StoreUnavailable, match="lease"):
-                await a.save(stale)  # fenced: the lock is no longer its token
-            assert (await a.peek("x")).next_step == 5
-            await held.__aexit__(None, None, None)  # releasing a lapsed lock frees nobody else's
-        finally:
-            await a.close()
-            await b.close()
+        _write_old_format(prefix, _state("held"))
+        with redis.Redis.from_url(REDIS_URL) as r:
+            r.set(f"{prefix}:lock:held", "old-token", px=300)  # an old replica mid-step (or killed mid-step)
+            s = _store(prefix, lock_ms=1000)
+            try:
+                task = asyncio.create_task(s.peek("held"))  # read-only: never waits
+                assert (await task).next_step == 0
+                async with s.acquire("held") as st:  # waits for the old lease, then converts
+                    assert st.next_step == 0
+                assert r.type(f"{prefix}:ep:held") == b"hash" and not r.exists(f"{prefix}:lock:held")
+            finally:
+                await s.close()
 
     asyncio.run(main())
 
@@ -335,3 +425,29 @@ def test_an_unreachable_redis_answers_503_and_the_process_stays_alive(live_serve
             c.stream("abc").step(OBS0, 0.0, 0)
         assert (e.value.status, e.value.code) == (503, "store_unavailable")
         assert h.get("/healthz").status_code == 200
+
+
+def test_the_step_rules_answer_as_the_in_process_store_does_over_one_request_sequence(live_server_factory, smoke_bundle_dir: Path,
+                                                                                     prefix):
+    # the commit script's compare-and-set against the in-process store's lock: the same requests, the same answers
+    mem = live_server_factory(models_dir=smoke_bundle_dir.parent)
+    red = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_prefix=prefix)
+
+    def body(t: int, reward: float = 0.25) -> dict:
+        return {"observation": [0.5, -0.25 + 0.01 * t, 0.0, 0.1], "reward": reward, "step": t}
+
+    sequence = [body(0), body(0), body(0, 1.0), body(2), body(1), body(1), body(0), body(1, 0.5), body(2), body(5), body(3),
+                {"observation": [0.5, 0.0, 0.0], "reward": 0.0, "step": 4}, body(4, 1e9), body(4), body(4)]
+    answers = []
+    for srv in (mem, red):
+        with httpx.Client(base_url=srv.url) as h:
+            eid = h.post("/v1/episodes", json={}).json()["episode_id"]
+            got = []
+            for b in sequence:
+                r = h.post(f"/v1/episodes/{eid}/step", json=b)
+                got.append((r.status_code, r.json()))
+            status = h.get(f"/v1/episodes/{eid}").json()
+            got.append((status["steps"], status["total_reward"], status["returns_to_go"]))
+            answers.append(got)
+    assert [a[0] for a in answers[0][:-1]] == [200, 200, 409, 409, 200, 200, 409, 409, 200, 409, 200, 422, 422, 200, 200]
+    assert answers[1] == answers[0]  # every status and body, word for word, and where the episode ends up

@@ -1,14 +1,28 @@
 """int8 copies of policy bundles, and the offline graph measurements behind ``docs/onnx.md``.
 
-:func:`quantize_bundle` writes a copy of a bundle (SPEC §4) whose ``policy.onnx`` is quantized with
-onnxruntime's *dynamic* quantization: weights are stored as int8 and activations are quantized per
-call (``DynamicQuantizeLinear`` → ``MatMulInteger``), so no calibration data is needed. The copy is a
-complete bundle of its own: new sha256s, ``quantization: "int8-dynamic"`` on the quantized files, a
-new name and version, and an ``evaluation`` that says it was *not* scored yet (the fp32 score does
-not carry over; :func:`record_bundle_score` measures and writes the int8 one).
+:func:`quantize_bundle` writes a copy of a bundle (docs/design.md, the policy bundle) whose ``policy.onnx`` is int8. Two
+methods, both onnxruntime's own quantizer:
+
+- ``"static"`` (the default, ``quantization: "int8-static"``): ``quantize_static`` in QDQ format,
+  weights QInt8 with per-channel scales, activations QUInt8 with **scales fixed at export**,
+  calibrated (MinMax) on windows of the bundle's own dataset (:func:`dataset_windows`), MatMul
+  outputs left float; then each quantized MatMul and its bias become one onnxruntime
+  ``MatMulIntegerToFloat`` (:func:`fuse_int8_matmuls`). Every quantize step is a fixed elementwise
+  map and the int8 products accumulate exactly in int32, so a row's result cannot depend on the
+  other rows of its batch: an episode's int8 action is **bit-identical** alone and in any batch mix
+  (checked at export by :func:`batch_invariance`, and in ``tests/test_quantize.py``). A server may
+  batch such a bundle like an fp32 one.
+- ``"dynamic"`` (``quantization: "int8-dynamic"``): ``quantize_dynamic``; no calibration, but
+  ``DynamicQuantizeLinear`` scales each activation tensor by its own range, and that tensor spans
+  the batch, so an episode's int8 action depends (by up to ~0.05 on the trained policy) on which
+  episodes are batched with it. Kept for comparison (``benchmarks/bench_model_latency.py --int8``).
+
+The copy is a complete bundle of its own: new sha256s, the ``quantization`` label on the quantized
+files, a new name and version, and an ``evaluation`` that says it was *not* scored yet (the fp32 score
+does not carry over; :func:`record_bundle_score` measures and writes the int8 one).
 
 Choices, each measured (numbers and commands in ``docs/onnx.md``; ``benchmarks/bench_model_latency.py
---quant`` reruns them):
+--quant`` / ``--int8`` rerun them):
 
 - only the transformer blocks' Linear layers (MatMul with a weight of at least 32×32, see
   :func:`weight_matmuls`): that is where the time goes. The thin layers (token embeddings with 1–4
@@ -16,37 +30,42 @@ Choices, each measured (numbers and commands in ``docs/onnx.md``; ``benchmarks/b
   action error by 2.5–3.5 (random windows 0.18 vs 0.051); ORT's default op set also takes the
   timestep ``Gather``.
 - per-channel weight scales (``per_channel=True``): the same graph and speed as per-tensor, and a
-  smaller error on the trained policy (on-policy max 0.037 vs 0.049). The normalized score moved
-  by less than one standard error for every recipe tried (fp32 19.55, this one 19.85, 100 episodes).
+  smaller error on the trained policy.
 - no ``quant_pre_process``: its symbolic shape inference and folding produced the same quantized
   graph (same ops, same actions to the bit) for these exports, which already carry full shapes.
 - only ``policy.onnx``: the plan encoder is a 5→128→128→4 MLP whose cost is dominated by per-call
   overhead, so quantizing it adds error (in z, which every later token sees) and saves nothing;
   the plan decoder is not on the acting path.
 
-One property to know before serving int8: ``DynamicQuantizeLinear`` scales each activation tensor by
-its own range, and that tensor spans the batch, so an episode's int8 action depends (by up to ~0.05
-on the trained policy) on which episodes are batched with it; fp32 actions are bit-identical either way.
-
-Torch is not imported here: quantizing and scoring a bundle need only onnxruntime (and the env).
+Torch is not imported here: quantizing and scoring a bundle need only onnxruntime (and the env;
+static calibration also reads the dataset).
 """
 
 from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from dtpro_core.bundle import MANIFEST, Bundle, load_bundle, sha256_file
+from dtpro_core.errors import UserError
 from dtpro_core.manifest import Manifest
 
 QUANT_OP_TYPES: tuple[str, ...] = ("MatMul",)
 MIN_WEIGHT_DIM = 32  # thinner weights (token embeddings, action head) stay fp32: error, no speed
 INT8_SUFFIX = "-int8"
+QuantMethod = Literal["static", "dynamic"]
+QUANT_LABEL: dict[str, str] = {"static": "int8-static", "dynamic": "int8-dynamic"}
+CALIBRATION_WINDOWS = 512  # dataset windows whose activation ranges fix the static scales
+CALIBRATION_BATCH = 64
+
+
+class CalibrationDataMissing(UserError, FileNotFoundError):
+    """Static int8 needs the bundle's dataset (its windows fix the activation scales) and it is not there."""
 
 
 def weight_matmuls(path: str | Path) -> dict[str, tuple[int, int]]:
@@ -85,20 +104,27 @@ def quantize_onnx(
     src: str | Path,
     dst: str | Path,
     *,
+    method: QuantMethod = "static",
+    calibration: Iterable[dict[str, np.ndarray]] | None = None,
     op_types: Sequence[str] | None = QUANT_OP_TYPES,
     min_weight_dim: int = MIN_WEIGHT_DIM,
     per_channel: bool = True,
     preprocess: bool = False,
 ) -> Path:
-    """Dynamic int8 quantization of one ONNX file (weights QInt8); ``op_types=None`` = ORT's default set.
+    """int8 quantization of one ONNX file (weights QInt8); ``op_types=None`` = ORT's default set.
 
+    ``method="static"``: QDQ ``quantize_static``, activation scales calibrated (MinMax) on the
+    ``calibration`` feeds (required) and fixed in the file, so results do not depend on the batch.
+    ``method="dynamic"``: ``quantize_dynamic``, activation scales computed per call over the batch.
     Only MatMul/Gemm nodes whose constant weight is at least ``min_weight_dim`` wide in both dims
     are quantized (0 = every node of ``op_types``): see :func:`weight_matmuls`.
     ``preprocess`` runs ``quant_pre_process`` (shape inference + ORT basic optimizations) first,
     as onnxruntime recommends; it is kept optional because for our exports it changes nothing.
     """
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization import QuantType
 
+    if method not in QUANT_LABEL:
+        raise ValueError(f"quantize_onnx: method must be static|dynamic, got {method!r}")
     src, dst = Path(src), Path(dst)
     model_in = src
     if preprocess:
@@ -111,17 +137,156 @@ def quantize_onnx(
         nodes = [n for n, dims in weight_matmuls(model_in).items() if min(dims) >= min_weight_dim]
         if not nodes:
             raise ValueError(f"quantize_onnx: {src.name} has no weight of at least {min_weight_dim}x{min_weight_dim}")
-    quantize_dynamic(
-        str(model_in),
-        str(dst),
-        op_types_to_quantize=list(op_types) if op_types is not None else None,
-        nodes_to_quantize=nodes,
-        per_channel=per_channel,
-        weight_type=QuantType.QInt8,
-    )
+    common = {"op_types_to_quantize": list(op_types) if op_types is not None else None, "nodes_to_quantize": nodes,
+              "per_channel": per_channel, "weight_type": QuantType.QInt8}
+    if method == "dynamic":
+        from onnxruntime.quantization import quantize_dynamic
+
+        quantize_dynamic(str(model_in), str(dst), **common)
+    else:
+        from onnxruntime.quantization import CalibrationMethod, QuantFormat, quantize_static
+
+        if calibration is None:
+            raise ValueError("quantize_onnx: static quantization needs calibration feeds")
+        # MatMul outputs stay float (no requantization after each Linear: less error, and no Q/DQ pass)
+        quantize_static(str(model_in), str(dst), _FeedReader(calibration), quant_format=QuantFormat.QDQ,
+                        activation_type=QuantType.QUInt8, calibrate_method=CalibrationMethod.MinMax,
+                        extra_options={"OpTypesToExcludeOutputQuantization": ["MatMul"]}, **common)
+        fuse_int8_matmuls(dst)
     if preprocess:
         model_in.unlink(missing_ok=True)
     return dst
+
+
+def fuse_int8_matmuls(path: str | Path) -> int:
+    """Rewrite each ``DequantizeLinear(x_q) · DequantizeLinear(W_q) [+ bias]`` of a static QDQ graph into one
+    onnxruntime ``com.microsoft.MatMulIntegerToFloat(x_q, W_q, scales, zero points, bias)``; returns the count.
+
+    onnxruntime fuses the MatMul itself at load, but leaves the bias ``Add`` as a separate pass over the
+    activations; folded in, the static graph runs as fast as the dynamic one (measured: 0.81–0.86× fp32
+    on the trained bundle vs 0.90–0.95× unfused, docs/onnx.md). The arithmetic is the same
+    (bit-identical outputs); the file then needs onnxruntime, which every bundle does anyway.
+    """
+    import onnx
+    from onnx import helper
+
+    model = onnx.load(str(path))
+    g = model.graph
+    inits = {i.name for i in g.initializer}
+    producer = {o: n for n in g.node for o in n.output}
+    consumers: dict[str, list[Any]] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    drop: set[int] = set()
+    fused: dict[int, Any] = {}
+    for n in g.node:
+        if n.op_type != "MatMul":
+            continue
+        a, w = producer.get(n.input[0]), producer.get(n.input[1])
+        if a is None or w is None or a.op_type != "DequantizeLinear" or w.op_type != "DequantizeLinear" or w.input[0] not in inits:
+            continue
+        inputs, out = [a.input[0], w.input[0], a.input[1], w.input[1], a.input[2], w.input[2]], n.output[0]
+        after = consumers.get(out, [])
+        if len(after) == 1 and after[0].op_type == "Add":
+            bias = [i for i in after[0].input if i != out]
+            if len(bias) == 1 and bias[0] in inits:
+                inputs.append(bias[0])
+                out = after[0].output[0]
+                drop.add(id(after[0]))
+        fused[id(n)] = helper.make_node("MatMulIntegerToFloat", inputs, [out], name=n.name + "_int8", domain="com.microsoft")
+        drop.add(id(w))
+    for n in g.node:  # an activation DequantizeLinear goes once no un-fused node reads it
+        if n.op_type == "DequantizeLinear" and id(n) not in drop:
+            readers = consumers.get(n.output[0], [])
+            if readers and all(id(r) in fused for r in readers):
+                drop.add(id(n))
+    nodes = [fused.get(id(n), n) for n in g.node if id(n) not in drop]
+    del g.node[:]
+    g.node.extend(nodes)
+    if not any(o.domain == "com.microsoft" for o in model.opset_import):
+        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
+    onnx.save(model, str(path))
+    return len(fused)
+
+
+class _FeedReader:
+    """onnxruntime's ``CalibrationDataReader`` protocol (``get_next`` → a feed dict, or None at the end)."""
+
+    def __init__(self, feeds: Iterable[dict[str, np.ndarray]]) -> None:
+        self._it = iter(feeds)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._it, None)
+
+
+def dataset_windows(bundle: Bundle, data_dir: str | Path | None = None, n_windows: int = CALIBRATION_WINDOWS,
+                    batch: int = CALIBRATION_BATCH, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Policy feeds from the bundle's own dataset: ``n_windows`` left-padded K-step windows, in batches.
+
+    Each window is what the server holds at some step t of a dataset episode: the normalized states,
+    scaled returns-to-go and (DT-Pro) the bundle's own plans z of steps t-K+1..t, the actions before
+    t (the action slot of step t is 0, not yet chosen), zeros and mask 0 before the episode start.
+    The features are the bundle's (:class:`dtpro_core.features.Normalizer`, ``Bundle.plan``), so the
+    calibrated ranges are those the served model sees. ``data_dir`` defaults to the training
+    config's; the dataset is found by the manifest's ``dataset_id``.
+    """
+    from dtpro_core.features import Normalizer
+    from training.data.errors import DatasetError
+    from training.data.loading import load_dataset
+
+    m = bundle.manifest
+    where = Path(data_dir) if data_dir is not None else Path(str(m.training_config.get("data_dir", "datasets")))
+    try:
+        ds = load_dataset(m.dataset_id, where)
+    except DatasetError as exc:
+        raise CalibrationDataMissing(f"static int8 calibrates on the bundle's dataset {m.dataset_id!r}: {exc} "
+                                     "(pass its folder with --calibration-data DIR, or quantize dynamically: --method dynamic, "
+                                     "dtpro export --int8-method dynamic)") from None
+    norm = Normalizer.from_dict(m.model_dump())
+    states = norm.states(ds.observations)
+    rtg = norm.rtg(ds.returns_to_go())
+    starts, ends = ds.episode_bounds()
+    ep_start = np.repeat(starts, ends - starts)
+    t_in_ep = np.minimum(np.arange(ds.n_steps) - ep_start, m.max_timestep - 1)
+    width = max(m.plan_dim, 1)
+    plans = np.zeros((ds.n_steps, width), np.float32)
+    if m.plan_dim:
+        for i in range(0, ds.n_steps, 4096):
+            plans[i : i + 4096] = bundle.plan(states[i : i + 4096], rtg[i : i + 4096, None])
+    actions = ds.actions.astype(np.float32)
+    rng = np.random.default_rng(seed)
+    k = m.context_length
+    feeds = []
+    for lo in range(0, n_windows, batch):
+        end = rng.integers(0, ds.n_steps, size=min(batch, n_windows - lo))
+        idx = end[:, None] - (k - 1) + np.arange(k)[None, :]
+        mask = idx >= ep_start[end][:, None]
+        idx = np.where(mask, idx, end[:, None])
+        mf = mask.astype(np.float32)
+        act = actions[idx] * mf[..., None]
+        act[:, -1] = 0.0
+        feeds.append({"rtg": (rtg[idx] * mf)[..., None], "states": states[idx] * mf[..., None],
+                      "plans": plans[idx] * mf[..., None], "actions": act,
+                      "timesteps": t_in_ep[idx] * mask, "attention_mask": mf})
+    return feeds
+
+
+def batch_invariance(bundle: Bundle, feeds: Sequence[dict[str, np.ndarray]], group: int = 7) -> dict[str, Any]:
+    """Whether each row's action is bit-identical alone, in its full batch and in batches of ``group``.
+
+    Returns the worst |Δ| found and the row count; 0.0 means batch-invariant on this CPU and these
+    windows (static int8 and fp32: yes; dynamic int8: no).
+    """
+    worst, rows = 0.0, 0
+    for w in feeds:
+        n = next(iter(w.values())).shape[0]
+        full = bundle.act(**w)
+        alone = np.concatenate([bundle.act(**{k: v[i : i + 1] for k, v in w.items()}) for i in range(n)])
+        mixed = np.concatenate([bundle.act(**{k: v[i : i + group] for k, v in w.items()}) for i in range(0, n, group)])
+        worst = max(worst, float(np.abs(full - alone).max()), float(np.abs(full - mixed).max()))
+        rows += n
+    return {"max_abs_diff": worst, "rows": rows, "batch_invariant": worst == 0.0, "group": group}
 
 
 def quantize_bundle(
@@ -129,6 +294,9 @@ def quantize_bundle(
     dst_dir: str | Path,
     name: str | None = None,
     *,
+    method: QuantMethod = "static",
+    data_dir: str | Path | None = None,
+    calibration_windows: int = CALIBRATION_WINDOWS,
     files: Sequence[str] = ("policy",),
     op_types: Sequence[str] | None = QUANT_OP_TYPES,
     min_weight_dim: int = MIN_WEIGHT_DIM,
@@ -137,58 +305,88 @@ def quantize_bundle(
 ) -> Path:
     """Write ``dst_dir`` (replacing it): a verified int8 copy of the bundle at ``src_dir``.
 
+    ``method``: ``"static"`` (batch-invariant, calibrated on ``calibration_windows`` windows of the
+    bundle's dataset found in ``data_dir``, default the training config's) or ``"dynamic"``.
     ``files`` names the manifest entries to quantize (``policy``, ``plan_encoder``, ``plan_decoder``);
     the others are copied unchanged and stay ``quantization: "none"``. ``name`` defaults to the
     source's name + ``-int8``; the version becomes ``<source version>-int8`` so a client that caches
     by (name, version) never confuses the two. The copy is checked with :func:`load_bundle` before it
-    replaces ``dst_dir``, so a half-written bundle is never left where a server would find it.
+    replaces ``dst_dir``, so a half-written bundle is never left where a server would find it; a
+    static copy is also checked to be batch-invariant (bit-exact) on its calibration windows.
     """
     src, dst = Path(src_dir), Path(dst_dir)
     if src.resolve() == dst.resolve():
         raise ValueError("quantize_bundle: dst_dir must differ from src_dir (the fp32 bundle is kept)")
-    load_bundle(src)  # refuse to derive anything from a bundle that does not verify
+    if method not in QUANT_LABEL:
+        raise ValueError(f"quantize_bundle: method must be static|dynamic, got {method!r}")
+    fp32 = load_bundle(src)  # refuse to derive anything from a bundle that does not verify
     raw = json.loads((src / MANIFEST).read_text())
+    for key in files:
+        spec = raw.get(key)
+        if spec is None:
+            raise ValueError(f"quantize_bundle: {src} has no {key!r} file to quantize")
+        if spec.get("quantization", "none") != "none":
+            raise ValueError(f"quantize_bundle: {src}/{spec['file']} is already {spec['quantization']}")
+    # the policy's feeds; a quantized plan encoder (not the default) is calibrated on the dataset states
+    feeds = dataset_windows(fp32, data_dir, calibration_windows) if method == "static" else None
     tmp = dst.with_name(dst.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(src, tmp)
     try:
         for key in files:
-            spec = raw.get(key)
-            if spec is None:
-                raise ValueError(f"quantize_bundle: {src} has no {key!r} file to quantize")
-            if spec.get("quantization", "none") != "none":
-                raise ValueError(f"quantize_bundle: {src}/{spec['file']} is already {spec['quantization']}")
+            spec = raw[key]
             path = tmp / spec["file"]
-            quantize_onnx(
-                src / spec["file"], path, op_types=op_types, min_weight_dim=min_weight_dim, per_channel=per_channel, preprocess=preprocess
-            )
+            quantize_onnx(src / spec["file"], path, method=method, calibration=_calibration_for(key, fp32, feeds),
+                          op_types=op_types, min_weight_dim=min_weight_dim, per_channel=per_channel, preprocess=preprocess)
             spec["sha256"] = sha256_file(path)
-            spec["quantization"] = "int8-dynamic"
+            spec["quantization"] = QUANT_LABEL[method]
         source = {"name": raw["name"], "version": raw["version"], "evaluation": raw.get("evaluation", {})}
         raw["name"] = name or raw["name"] + INT8_SUFFIX
         raw["version"] = raw["version"] + INT8_SUFFIX
+        quant: dict[str, Any] = {
+            "method": f"onnxruntime.quantization.quantize_{method}",
+            "weight_type": "QInt8",
+            "files": list(files),
+            "op_types": list(op_types) if op_types is not None else "default",
+            "min_weight_dim": min_weight_dim,
+            "per_channel": per_channel,
+            "preprocess": preprocess,
+        }
+        if method == "static":
+            quant |= {"format": "QDQ, MatMul outputs float, MatMul+bias fused to com.microsoft.MatMulIntegerToFloat",
+                      "activation_type": "QUInt8", "calibrate_method": "MinMax",
+                      "calibration": f"{calibration_windows} windows of dataset {fp32.manifest.dataset_id!r}, seed 0"}
         raw["evaluation"] = {
             "status": "not evaluated (int8 copy; see quantized_from for the fp32 score)",
             "quantized_from": source,
-            "quantization": {
-                "method": "onnxruntime.quantization.quantize_dynamic",
-                "weight_type": "QInt8",
-                "files": list(files),
-                "op_types": list(op_types) if op_types is not None else "default",
-                "min_weight_dim": min_weight_dim,
-                "per_channel": per_channel,
-                "preprocess": preprocess,
-            },
+            "quantization": quant,
         }
         Manifest.model_validate(raw)
         (tmp / MANIFEST).write_text(json.dumps(raw, indent=2) + "\n")
-        load_bundle(tmp)  # hashes, names and shapes check out
+        int8 = load_bundle(tmp)  # hashes, names and shapes check out
+        if feeds is not None:
+            # the property the label promises, checked on this CPU before the bundle is published
+            inv = batch_invariance(int8, feeds[:2])
+            if not inv["batch_invariant"]:
+                raise RuntimeError(f"quantize_bundle: static int8 {tmp.name} is not batch-invariant on this CPU "
+                                   f"(max |Δ| {inv['max_abs_diff']:.3g} over {inv['rows']} rows); not published")
+            raw["evaluation"]["quantization"]["batch_invariance_checked"] = inv
+            (tmp / MANIFEST).write_text(json.dumps(raw, indent=2) + "\n")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # never leave a half-made bundle behind
         raise
     shutil.rmtree(dst, ignore_errors=True)
     tmp.replace(dst)
     return dst
+
+
+def _calibration_for(key: str, fp32: Bundle, feeds: list[dict[str, np.ndarray]] | None) -> list[dict[str, np.ndarray]] | None:
+    """The calibration feeds of one bundle file: the policy's windows, or the plan encoder's inputs."""
+    if feeds is None or key == "policy":
+        return feeds
+    if key == "plan_encoder":
+        return [{"states": w["states"][:, -1], "rtg": w["rtg"][:, -1]} for w in feeds]
+    raise ValueError(f"quantize_bundle: static int8 of {key!r} is not supported (only policy, plan_encoder)")
 
 
 # ---------------------------------------------------------------------------- measurement helpers
@@ -333,7 +531,7 @@ def optimize_policy_onnx(src: str | Path, dst: str | Path, *, embed_dim: int = 0
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m training.quantize SRC DST [--name N] [--score EPISODES]``."""
+    """``python -m training.quantize SRC DST [--name N] [--method static|dynamic] [--score EPISODES]``."""
     import argparse
     import sys
 
@@ -341,9 +539,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("src", type=Path, help="the fp32 bundle folder")
     ap.add_argument("dst", type=Path, help="where the int8 bundle goes (replaced)")
     ap.add_argument("--name", default=None, help="bundle name (default: <source name>-int8)")
+    ap.add_argument("--method", choices=("static", "dynamic"), default="static",
+                    help="static (default): activation scales fixed at export, batch-invariant; dynamic: per-call scales")
+    ap.add_argument("--calibration-data", type=Path, default=None, metavar="DIR",
+                    help="folder holding the bundle's dataset (static; default: the training config's data_dir)")
     ap.add_argument("--score", type=int, default=0, metavar="EPISODES", help="also evaluate it and record the score")
     args = ap.parse_args(argv)
-    out = quantize_bundle(args.src, args.dst, args.name)
+    try:
+        out = quantize_bundle(args.src, args.dst, args.name, method=args.method, data_dir=args.calibration_data)
+    except UserError as exc:
+        raise SystemExit(f"error: {exc}") from None
     print(f"wrote {out}")
     if args.score > 0:
         cmd = " ".join(["python -m training.quantize", *(sys.argv[1:] if argv is None else argv)])

@@ -4,6 +4,11 @@ Over /v1 (``protocol="v1"``), or over the Open Inference Protocol (``"v2"``, lea
 create sends nothing (the episode is a sequence id chosen here), step 0 carries ``sequence_start``,
 and end sends the last observation again with the next index and ``sequence_end`` (its action is
 not used), which is how a Triton client closes a sequence whose last step it learns only afterwards.
+
+``kind="window"`` is the client of a *stateless* model server (the LitServe peer of
+``benchmarks/bench_loadtest.py``): the episode lives here, and every step POSTs the whole window
+(the last K raw observations and returns-to-go, the K−1 actions before the current step) to
+``/predict``; K, the target return and the reward scale come from the server's ``GET /info``.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from urllib.parse import quote, urlsplit
 from clients.loadtest import v2_wire
 from clients.loadtest.lean_http import ClientCounters, ConnectionLost, LeanHttp
 
-ClientKind = Literal["lean", "httpx", "ws"]
+ClientKind = Literal["lean", "httpx", "ws", "window"]
 Protocol = Literal["v1", "v2"]
 
 # v2 sequence ids: a random 48-bit base per process, then a counter (unique across generator processes by chance only)
@@ -48,7 +53,10 @@ class EpisodeApi:
         self._v2_model: str | None = None
         self._v2_target: float | None = None
         self._v2_last: dict[str, tuple[list[float], int]] = {}
-        self.http = LeanHttp(url, api_key, timeout_s, counters=counters) if kind in ("lean", "ws") else None
+        self.http = LeanHttp(url, api_key, timeout_s, counters=counters) if kind in ("lean", "ws", "window") else None
+        # window: the model's metadata (from /info) and each episode's window, kept client-side
+        self._window_meta: dict[str, Any] | None = None
+        self._windows: dict[str, dict[str, Any]] = {}
         self.httpx = shared_httpx
         u = urlsplit(url)
         self._ws_base = f"{'wss' if u.scheme == 'https' else 'ws'}://{u.netloc}"
@@ -164,7 +172,32 @@ class EpisodeApi:
         n = r.header(v2_wire.HEADER_LENGTH.lower().encode())
         return v2_wire.parse_step_response(r.body, int(n) if n is not None else None)
 
+    async def _create_window(self, target_return: float | None) -> dict[str, Any]:
+        if self._window_meta is None:
+            self._window_meta = (await self._call("GET", "/info", None, 200, idempotent=True))["model"]
+        eid = str(next(_SEQUENCE_IDS))
+        target = float(target_return if target_return is not None else self._window_meta["default_target_return"])
+        self._windows[eid] = {"rtg": target, "observations": [], "returns_to_go": [], "actions": []}
+        return {"episode_id": eid}
+
+    async def _step_window(self, episode_id: str, observation: list[float], reward: float, step: int) -> dict[str, Any]:
+        meta, w = self._window_meta, self._windows[episode_id]
+        assert meta is not None
+        k = int(meta["context_length"])
+        # R̂_t as the server would keep it: the target at step 0, then minus each reward (scaled)
+        rtg = w["rtg"] - reward * float(meta["reward_scale"]) if step > 0 else w["rtg"]
+        # the new window; committed only once answered, so a resent step (503, reset) is the same request
+        obs = (w["observations"] + [observation])[-k:]
+        rtgs = (w["returns_to_go"] + [rtg])[-k:]
+        acts = w["actions"][-(len(obs) - 1):] if len(obs) > 1 else []
+        out = await self._call("POST", "/predict", {"observations": obs, "returns_to_go": rtgs, "actions": acts, "step": step},
+                               200, idempotent=True)
+        w.update(observations=obs, returns_to_go=rtgs, actions=(acts + [out["action"]])[-k:], rtg=rtg)
+        return {"action": out["action"], "step": step, "returns_to_go": rtg}
+
     async def create(self, model: str | None, target_return: float | None) -> dict[str, Any]:
+        if self.kind == "window":
+            return await self._create_window(target_return)
         if self.protocol == "v2":
             # nothing to send: step 0 (sequence_start) creates the episode; v2 names the model in every path
             if model is None:
@@ -179,12 +212,16 @@ class EpisodeApi:
         if self.protocol == "v2":
             self._v2_last[episode_id] = (observation, step)
             return await self._infer_v2(episode_id, observation, reward, step, start=step == 0)
+        if self.kind == "window":
+            return await self._step_window(episode_id, observation, reward, step)
         body = {"observation": observation, "reward": reward, "step": step}
         if self.kind == "ws":
             return await self._step_ws(episode_id, body)
         return await self._call("POST", f"/v1/episodes/{episode_id}/step", body, 200, idempotent=True)
 
     async def end(self, episode_id: str) -> dict[str, Any]:
+        if self.kind == "window":
+            return {"episode_id": episode_id, "steps": len(self._windows.pop(episode_id, {}).get("actions", []))}
         if self.protocol == "v2":
             last = self._v2_last.pop(episode_id, None)
             if last is None:  # no step was answered: there is no episode to end

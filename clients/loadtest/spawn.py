@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -26,7 +27,9 @@ class SpawnedServer:
     yields; on exit terminates it (SIGTERM, then SIGKILL after ``stop_timeout_s``).
 
     ``cmd`` defaults to our app under uvicorn (httptools + uvloop when installed, no access log);
-    ``env`` adds ``DTPRO_*`` settings.
+    ``env`` adds ``DTPRO_*`` settings. The server runs in a session of its own and on exit whatever
+    is left of its process group is killed too, so a server that forks helpers (Ray, LitServe's
+    workers) leaves nothing behind.
     """
 
     def __init__(self, env: dict[str, str] | None = None, cmd: list[str] | None = None, port: int | None = None,
@@ -50,7 +53,7 @@ class SpawnedServer:
         import httpx
 
         out = subprocess.DEVNULL if self.quiet else None
-        self.proc = subprocess.Popen(self.cmd, cwd=self.cwd, env=self.env, stdout=out, stderr=None)
+        self.proc = subprocess.Popen(self.cmd, cwd=self.cwd, env=self.env, stdout=out, stderr=None, start_new_session=True)
         deadline = time.monotonic() + self.ready_timeout_s
         while True:
             if self.proc.poll() is not None:
@@ -66,14 +69,18 @@ class SpawnedServer:
             time.sleep(0.1)
 
     def __exit__(self, *exc: object) -> None:
-        if self.proc is None or self.proc.poll() is not None:
+        if self.proc is None:
             return
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=self.stop_timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=self.stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        # its session's leftovers (helper processes it forked and did not stop); the group id is its pid
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
 
 
 @contextlib.contextmanager

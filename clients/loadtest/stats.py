@@ -44,9 +44,45 @@ def proc_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _ppid_map() -> dict[int, int]:
+    """``{pid: parent pid}`` of every process /proc lets us read."""
+    out: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                out[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    return out
+
+
+def proc_tree_cpu_s(pid: int) -> tuple[float, int] | None:
+    """User + system CPU seconds of a process and all its live descendants, and how many processes that is.
+
+    A server that runs in several processes (LitServe's API server and inference worker, Ray's GCS,
+    raylet, proxy and replica, a multi-worker uvicorn) is charged for all of them. A descendant that
+    exited during a window takes its CPU with it (it is no longer in /proc), so a window that long
+    outlives process churn is the fair one; the servers here keep their processes.
+    """
+    own = proc_cpu_s(pid)
+    if own is None:
+        return None
+    children: dict[int, list[int]] = {}
+    for child, parent in _ppid_map().items():
+        children.setdefault(parent, []).append(child)
+    total, n, todo = own, 1, list(children.get(pid, []))
+    while todo:
+        p = todo.pop()
+        used = proc_cpu_s(p)
+        if used is not None:
+            total, n = total + used, n + 1
+        todo.extend(children.get(p, []))
+    return total, n
+
+
 @dataclass
 class CpuWindow:
-    """CPU used by this process (and optionally a server process) over a wall-clock window."""
+    """CPU used by this process (and optionally a server's whole process tree) over a wall-clock window."""
 
     server_pid: int | None = None
     wall0: float = 0.0
@@ -55,7 +91,8 @@ class CpuWindow:
 
     def start(self) -> CpuWindow:
         self.wall0, self.own0 = time.perf_counter(), own_cpu_s()
-        self.server0 = proc_cpu_s(self.server_pid) if self.server_pid else None
+        tree = proc_tree_cpu_s(self.server_pid) if self.server_pid else None
+        self.server0 = tree[0] if tree else None
         return self
 
     def stop(self, steps: int) -> dict[str, Any]:
@@ -68,10 +105,10 @@ class CpuWindow:
             "client_cpu_us_per_step": 1e6 * own / steps if steps else math.nan,
         }
         if self.server_pid and self.server0 is not None:
-            srv = proc_cpu_s(self.server_pid)
-            if srv is not None:
-                used = srv - self.server0
-                out.update({"server_cpu_s": used, "server_cores": used / wall, "server_share_of_machine": used / wall / ncpu,
+            tree = proc_tree_cpu_s(self.server_pid)
+            if tree is not None:
+                used = tree[0] - self.server0
+                out.update({"server_processes": tree[1], "server_cpu_s": used, "server_cores": used / wall, "server_share_of_machine": used / wall / ncpu,
                             "server_cpu_us_per_step": 1e6 * used / steps if steps else math.nan})
         return out
 
