@@ -15,8 +15,9 @@ handler, which does the same work by hand:
    schema errors become the same 422 ``validation_error`` as FastAPI's, through its handler;
 5. ``EpisodeService.step``, and its ``StepResponse`` serialized straight to JSON.
 
-Measured (``benchmarks/bench_loadtest.py --profile``, app called in-process, model stubbed): the
-FastAPI route cost 363-383 µs of CPU per step, this one 223-230 µs (docs/serving-performance.md).
+Measured when it was written (``benchmarks/bench_loadtest.py --profile``, app called in-process, model
+stubbed): the FastAPI route cost 363-383 µs of CPU per step, this one 223-230 µs, on another machine.
+Today's measurements of the whole step path are in docs/serving-performance.md.
 
 The class refuses an endpoint with dependencies other than those two, so that a dependency added to
 the router later cannot be skipped silently.

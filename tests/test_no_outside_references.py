@@ -16,9 +16,7 @@ OUTSIDE = re.compile(r"\bSPEC\b|\b[Ii]ssues? \d+")
 # Paths being rewritten by other work at the time this test was written; their references are to
 # be pointed at docs/design.md (the mapping is in the closing note of that change) and the path
 # removed from this list. The list must end empty.
-NOT_YET_DONE: tuple[str, ...] = (
-    "docs/serving-performance.md",
-)
+NOT_YET_DONE: tuple[str, ...] = ()
 # This file names the patterns it looks for.
 SELF = Path(__file__).relative_to(ROOT).as_posix()
 

@@ -424,10 +424,13 @@ def write_all(rows: Sequence[Row], doc: Path, figures_dir: Path, datasets: Seque
 
 
 def draw_all_figures(rows: Sequence[Row], figures_dir: str | Path, datasets: Sequence[str] | None = None) -> list[Path]:
-    """The per-seed dot plots of the headline and the ablation figures, from clean rows."""
+    """The per-seed dot plots of the headline, the ablation figures and the budget figures, from clean rows."""
+    from training.budget_study import draw_budget_figures
+
     clean = split_clean(rows)[0]
     datasets = study_datasets(clean) if datasets is None else datasets
-    written = draw_seed_plots(rows, figures_dir) + draw_figures(clean, list(datasets), figures_dir)
+    written = (draw_seed_plots(rows, figures_dir) + draw_figures(clean, list(datasets), figures_dir)
+               + draw_budget_figures(clean, list(datasets), figures_dir))
     # a dataset that left the headline (its default changed) must not keep a dot plot that looks current
     for old in Path(figures_dir).glob("results-*.png"):
         if old not in written:
