@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import record  # noqa: E402  (benchmarks/record.py: the header every record carries)
+from loadbench.asgi_call import asgi_call  # noqa: E402
 
 from serving.app import create_app  # noqa: E402
 from serving.settings import ServerSettings  # noqa: E402
@@ -36,33 +37,6 @@ from serving.settings import ServerSettings  # noqa: E402
 
 def _cpu_s() -> float:
     return time.process_time()  # CPU of all the process's threads, in ns steps (os.times counts 10 ms ticks)
-
-
-async def _call(app: Any, method: str, path: str, body: bytes = b"", headers: list | None = None) -> tuple[int, bytes]:
-    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
-             "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
-             "headers": [(b"host", b"x"), (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                         *(headers or [])],
-             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80), "state": {}}
-    sent = False
-    out: dict[str, Any] = {"status": 0, "body": b""}
-
-    async def receive() -> dict:
-        nonlocal sent
-        if not sent:
-            sent = True
-            return {"type": "http.request", "body": body, "more_body": False}
-        await asyncio.sleep(3600)
-        return {"type": "http.disconnect"}
-
-    async def send(msg: dict) -> None:
-        if msg["type"] == "http.response.start":
-            out["status"] = msg["status"]
-        elif msg["type"] == "http.response.body":
-            out["body"] += msg.get("body", b"")
-
-    await app(scope, receive, send)
-    return out["status"], out["body"]
 
 
 class _Episodes:
@@ -75,7 +49,7 @@ class _Episodes:
 
     async def create(self, n: int) -> None:
         for _ in range(n):
-            status, body = await _call(self.app, "POST", "/v1/episodes", b"{}")
+            status, body = await asgi_call(self.app, "POST", "/v1/episodes", b"{}")
             assert status == 201, body
             eid = json.loads(body)["episode_id"]
             self.ids.append(eid)
@@ -83,7 +57,7 @@ class _Episodes:
 
     async def step(self, eid: str) -> None:
         t = self.next[eid]
-        status, body = await _call(self.app, "POST", f"/v1/episodes/{eid}/step",
+        status, body = await asgi_call(self.app, "POST", f"/v1/episodes/{eid}/step",
                                    json.dumps({"observation": self.obs, "reward": 0.0, "step": t}).encode())
         assert status == 200, body
         self.next[eid] = t + 1
@@ -112,7 +86,7 @@ class _Episodes:
         body = json.dumps({"observation": self.obs, "reward": 0.0, "step": "0"}).encode()
         c0 = _cpu_s()
         for _ in range(k):
-            status, _ = await _call(self.app, "POST", f"/v1/episodes/{eid}/step", body)
+            status, _ = await asgi_call(self.app, "POST", f"/v1/episodes/{eid}/step", body)
             assert status == 422
         return 1e6 * (_cpu_s() - c0) / k
 

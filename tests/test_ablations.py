@@ -119,7 +119,8 @@ def test_ablation_tables_and_figures_render_from_a_fixture_ledger(tmp_path, caps
     assert "22.0 ± 2.8" in capsys.readouterr().out
     assert f"![{DATASET}-n_subgoals](figs/{DATASET}-n_subgoals.png)" in doc.read_text()
     pngs = sorted(p.name for p in figs.glob("*.png"))
-    assert pngs == [f"{DATASET}-n_subgoals.png", f"{DATASET}-subgoal_noise_share.png"]
+    # the 16,000-step rows are in no study table, but they are the second point of the budget figure
+    assert pngs == [f"budget-{DATASET}.png", f"{DATASET}-n_subgoals.png", f"{DATASET}-subgoal_noise_share.png"]
     assert all((figs / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
 
 

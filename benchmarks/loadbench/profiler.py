@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from clients import loadtest as lt
+from loadbench.asgi_call import asgi_call
 from serving.routes import Service  # module level: FastAPI resolves the string annotations here
 from serving.schemas import StepRequest, StepResponse
 
@@ -136,29 +137,7 @@ def profile_app(models_dir: Path, model_name: str, n: int = 2000, stub_model: bo
         return await service.step(episode_id, body)
 
     async def call(method: str, path: str, body: bytes = b"") -> tuple[int, bytes]:
-        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
-                 "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
-                 "headers": [(b"host", b"x"), (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
-                 "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80), "state": {}}
-        sent = False
-        out: dict[str, Any] = {"status": 0, "body": b""}
-
-        async def receive() -> dict:
-            nonlocal sent
-            if not sent:
-                sent = True
-                return {"type": "http.request", "body": body, "more_body": False}
-            await asyncio.sleep(3600)
-            return {"type": "http.disconnect"}
-
-        async def send(msg: dict) -> None:
-            if msg["type"] == "http.response.start":
-                out["status"] = msg["status"]
-            elif msg["type"] == "http.response.body":
-                out["body"] += msg.get("body", b"")
-
-        await app(scope, receive, send)
-        return out["status"], out["body"]
+        return await asgi_call(app, method, path, body)
 
     async def main() -> dict[str, float]:
         async with app.router.lifespan_context(app):
