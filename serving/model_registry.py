@@ -26,6 +26,26 @@ class RegistryError(RuntimeError):
     """The models folder cannot be served (missing, empty, a bad bundle, unknown default)."""
 
 
+# A models folder may name its own default in this file (one bundle name, one line; ``#`` comments and blank
+# lines ignored), so that adding a bundle never silently changes which model a request without a name gets.
+DEFAULT_MODEL_FILE = "default_model.txt"
+
+
+def _default_from_file(root: Path) -> str | None:
+    """The bundle name written in ``root/default_model.txt``; None if there is no such file."""
+    path = root / DEFAULT_MODEL_FILE
+    if not path.is_file():
+        return None
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RegistryError(f"{path}: cannot be read as UTF-8 text ({exc})") from None
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    if len(lines) != 1:
+        raise RegistryError(f"{path}: must hold exactly one bundle name (found {len(lines)} non-comment lines)")
+    return lines[0]
+
+
 def _float_or_none(v: object) -> float | None:
     if isinstance(v, bool) or not isinstance(v, int | float):
         return None
@@ -116,6 +136,8 @@ class ModelRegistry:
     def discover(models_dir: Path, default: str | None = None) -> tuple[list[Path], str]:
         """The bundle folders of ``models_dir`` (sorted) and the default's name; cheap (no ONNX loaded).
 
+        The default is, first found: ``default`` (the ``default_model`` setting), the name in the folder's
+        ``default_model.txt``, the first bundle by name (the only one, in a folder of one).
         :class:`RegistryError` if the folder is missing or has no bundle, or the default is not among them.
         """
         root = Path(models_dir)
@@ -127,6 +149,11 @@ class ModelRegistry:
         names = [p.name for p in folders]
         if default is not None and default not in names:
             raise RegistryError(f"default model {default!r} is not among the bundles in {root}: {names}")
+        if default is None:
+            default = _default_from_file(root)
+            if default is not None and default not in names:
+                raise RegistryError(f"{root / DEFAULT_MODEL_FILE} names {default!r}, which is not among the bundles "
+                                    f"in {root}: {names}")
         return folders, default if default is not None else names[0]
 
     @classmethod

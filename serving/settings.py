@@ -27,7 +27,7 @@ class ServerSettings(BaseSettings):
     models_dir: Path | None = Field(
         None, description="folder of policy bundles, one per subfolder with a manifest.json; unset: <repo>/exported_models"
     )
-    default_model: str | None = Field(None, description="model used when a request names none; unset: the only (or first by name) bundle")
+    default_model: str | None = Field(None, description="model used when a request names none; unset: the name in <models_dir>/default_model.txt, else the first bundle by name")
     max_episodes: int = Field(1024, ge=1, description="cap on live episodes; beyond it POST /v1/episodes answers 503 + Retry-After")
     episode_ttl_s: float = Field(600.0, gt=0, description="an episode idle this long expires (its id then answers 404)")
     sweep_interval_s: float = Field(30.0, gt=0, description="how often the background sweep evicts expired episodes")
