@@ -4,7 +4,9 @@ It checks the image's install where no container engine runs (tests/test_contain
 and runs the image itself where one does): the same sources (the Dockerfile's COPY lines) and the same ``pip install ".[serve]"``, into a new
 venv that sees nothing of the dev one; then ``torch`` must not be importable there, and that venv's
 ``dtpro serve`` must start on a free loopback port, turn ready and answer an episode's steps.
-Takes about a minute (pip uses the local package mirror).
+Takes about a minute (pip uses the local package mirror), so it runs only where no engine runs: where
+one does (CI, which installs podman), the container tests build the image itself and check the same
+two things in it (no torch; it serves), and this venv would only repeat them while the images build.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ import venv
 from pathlib import Path
 
 import httpx
+import pytest
+from containers import engine_available
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILE = ROOT / "docker" / "serve.Dockerfile"
@@ -42,6 +46,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.skipif(engine_available() is None,
+                    reason="a container engine runs here: tests/test_containers.py builds the serving image and "
+                           "checks it has no torch and serves a bundle")
 def test_the_serving_install_has_no_torch_and_serves_a_bundle(tmp_path: Path, smoke_bundle_dir: Path):
     text = DOCKERFILE.read_text()
     assert 'pip install --no-cache-dir -c constraints.txt ".[serve]"' in text  # what is replayed here
