@@ -4,6 +4,9 @@
 # fused layout, standardized z. Its old rows are from the first (separate, linear z) design and dirty trees.
 # Needs the dataset: `dtpro data make hopper-medium-delayed` (from behaviour_policies/hopper; or --make-data).
 # fp32 so that rows from any machine are one variant. Seeds fixed before the first run.
+# Since session 11 an fp32 run's critic is fp32 too (critic_numerics: run); DT-Pro rows trained before
+# that (their critic in bf16 whatever bf16 said) are the critic_numerics=bf16 variant, e.g. f3797b284eaf
+# for seed 0, and this study's DT-Pro trials now hash anew (seed 0: 0288a59598e0). DT rows are unchanged.
 #   dtpro sweep studies/hopper_delayed.yaml --make-data
 name: hopper_delayed
 preset: cpu

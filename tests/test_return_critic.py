@@ -36,7 +36,8 @@ def test_critic_recovers_the_reward_timing_that_uniform_spreading_misses():
     states, actions, starts, ends, returns, truth = _delayed_problem()
     cfg = CriticConfig(context_length=10, embed_dim=32, n_layers=1, n_heads=2, dropout=0.0, max_timestep=64,
                        steps=400, batch_episodes=32, lr=3e-3)
-    model = train_critic(states, actions, starts, ends, returns, rtg_scale=10.0, cfg=cfg, seed=0, log=lambda _: None)
+    model = train_critic(states, actions, starts, ends, returns, rtg_scale=10.0, cfg=cfg, seed=0, log=lambda _: None,
+                         bf16=False)  # fp32: what an fp32 run's critic trains in (critic_numerics: run)
     est = predict_rtg(model, states, actions, starts, ends, returns, rtg_scale=10.0)
     np.testing.assert_allclose(est[starts], returns, atol=1e-6)  # R̃_0 is the episode return exactly
     rmse = float(np.sqrt(np.mean((est - truth) ** 2)))
@@ -60,3 +61,44 @@ def test_unknown_rtg_source_is_refused(bad):
 
     with pytest.raises(ValueError, match="rtg_source"):
         build_config(dataset="hopper-medium-delayed", overrides=[f"rtg_source={bad}"])
+
+
+def test_the_critic_trains_in_the_numerics_it_is_given():
+    """bf16=False is a plain fp32 run (repeatable bit for bit); bf16=True trains other weights."""
+    states, actions, starts, ends, returns, _ = _delayed_problem(n_eps=20)
+    cfg = CriticConfig(context_length=8, embed_dim=16, n_layers=1, n_heads=2, dropout=0.0, max_timestep=64,
+                       steps=3, batch_episodes=8)
+
+    def weights(bf16: bool) -> list[torch.Tensor]:
+        m = train_critic(states, actions, starts, ends, returns, rtg_scale=10.0, cfg=cfg, seed=0, log=lambda _: None,
+                         bf16=bf16)
+        return [p.detach().clone() for p in m.parameters()]
+
+    fp32, again, bf16 = weights(False), weights(False), weights(True)
+    assert all(torch.equal(a, b) for a, b in zip(fp32, again))
+    assert not all(torch.equal(a, b) for a, b in zip(fp32, bf16))
+
+
+def test_critic_numerics_follow_bf16_and_enter_the_hash_only_where_they_change_the_run():
+    from training.config import TrainConfig, build_config
+
+    def h(dataset: str, *sets: str, method: str = "dtpro") -> str:
+        return build_config(dataset=dataset, preset="cpu", method=method, overrides=list(sets)).hash()
+
+    delayed = "hopper-medium-delayed"  # rtg_source: critic (its config file)
+    cfg = build_config(dataset=delayed, preset="cpu", overrides=["bf16=false"])
+    assert cfg.critic_numerics == "run" and cfg.critic_bf16(False) is False and cfg.critic_bf16(True) is True
+    assert build_config(dataset=delayed, overrides=["critic_numerics=bf16"]).critic_bf16(False) is True
+    # an fp32 DT-Pro with the critic: the new fp32 critic is another variant than the old bf16 one
+    assert h(delayed, "bf16=false") != h(delayed, "bf16=false", "critic_numerics=bf16")
+    # where the critic is bf16 either way, or not trained at all, the key changes nothing and hashes as before
+    assert h(delayed, "bf16=true") == h(delayed, "bf16=true", "critic_numerics=bf16")
+    assert h(delayed, "bf16=false", method="dt") == h(delayed, "bf16=false", "critic_numerics=bf16", method="dt")
+    assert h("maze2d-medium-dense", "bf16=false") == h("maze2d-medium-dense", "bf16=false", "critic_numerics=bf16")
+    # a saved config from before the key (no critic_numerics) is the old bf16 critic, with its old hash
+    old = {k: v for k, v in build_config(dataset=delayed, preset="cpu", overrides=["bf16=false"]).to_dict().items()
+           if k != "critic_numerics"}
+    assert TrainConfig.from_saved(old).critic_numerics == "bf16"
+    assert TrainConfig.from_saved(old).hash() == h(delayed, "bf16=false", "critic_numerics=bf16")
+    with pytest.raises(ValueError, match="critic_numerics"):
+        build_config(dataset=delayed, overrides=["critic_numerics=fp16"])

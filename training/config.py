@@ -33,6 +33,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 Method = Literal["dtpro", "dt"]
 SubgoalMethod = Literal["rtg", "random", "fixed"]
 RtgSource = Literal["dataset", "critic", "uniform"]
+CriticNumerics = Literal["run", "bf16"]
 Bf16Setting = bool | Literal["auto"]
 
 
@@ -59,7 +60,8 @@ HASH_NEUTRAL: dict[str, Any] = {
 
 # What a saved config (config.json, a ledger row) meant by a key it does not hold: the default of the
 # time before the key existed (bf16 was on by default before it became "auto").
-LEGACY_DEFAULTS: dict[str, Any] = {"bf16": True, "attn_dropout": -1.0, "resid_dropout": -1.0}
+LEGACY_DEFAULTS: dict[str, Any] = {"bf16": True, "attn_dropout": -1.0, "resid_dropout": -1.0,
+                                   "critic_numerics": "bf16"}
 
 # Keys that say where, how fast or how verbosely a run ran, not what it learned: never hashed.
 NOT_HASHED = ("run_dir", "data_dir", "num_threads", "device", "compile", "log_every", "checkpoint_every",
@@ -100,6 +102,10 @@ class TrainConfig:
     critic_embed: int = 64  # critic width (2 layers, 4 heads, K = context_length)
     critic_layers: int = 2
     critic_lr: float = 3e-4
+    # the critic's numerics: "run" = the run's resolved bf16 (fp32 when bf16 is off), "bf16" = bf16
+    # autocast whatever bf16 says (the behaviour before this key, kept for old rows: on a CPU without
+    # native bf16 it made a critic step 6.9x an fp32 one, and an "fp32" row's critic was bf16)
+    critic_numerics: CriticNumerics = "run"
 
     # ---- plan coding (stage 1)
     plan_dim: Positive = 16  # z dimension: 16 for MuJoCo, 4 for Maze2d (App. C.4)
@@ -187,12 +193,24 @@ class TrainConfig:
             d["bf16"] = resolve_numerics(self).bf16
         for k in NOT_HASHED:
             d.pop(k, None)
+        if not self.critic_bf16_differs(d["bf16"]):  # same numerics either way: the hash it had before
+            d.pop("critic_numerics", None)
         for k, neutral in HASH_NEUTRAL.items():  # switches added later: at their neutral value, as before
             if d.get(k) == neutral:
                 d.pop(k)
         if not include_seed:
             d.pop("seed")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+    def critic_bf16(self, bf16: bool) -> bool:
+        """Whether the critic trains under bf16 autocast, given the run's resolved ``bf16``."""
+        return bf16 or self.critic_numerics == "bf16"
+
+    def critic_bf16_differs(self, bf16: bool) -> bool:
+        """Whether ``critic_numerics`` changes what this run trains: only a DT-Pro run that trains the
+        critic, in fp32, with the new "run" (an fp32 critic where the old code had a bf16 one)."""
+        return (self.method == "dtpro" and self.rtg_source == "critic" and not bf16
+                and self.critic_numerics == "run")
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")

@@ -439,7 +439,8 @@ def relabel_rtg(cfg: TrainConfig, ds: OfflineDataset, data: PreparedData, run_di
             log.line(f"[critic] loaded {path}")
         else:
             model = train_critic(data.states, data.actions, starts, ends, returns, cfg.rtg_scale, ccfg, cfg.seed,
-                                 log=log.line, log_every=cfg.log_every, device=device)
+                                 log=log.line, log_every=cfg.log_every, device=device,
+                                 bf16=cfg.critic_bf16(bool(cfg.bf16)))
             tmp = path.with_name(path.name + ".partial")
             torch.save({"model": model.state_dict()}, tmp)
             tmp.replace(path)

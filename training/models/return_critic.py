@@ -109,10 +109,12 @@ def _episode_sums(shares: torch.Tensor, mask: torch.Tensor, owner: torch.Tensor,
 
 def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, ends: np.ndarray,
                  returns: np.ndarray, rtg_scale: float, cfg: CriticConfig, seed: int,
-                 log=print, log_every: int = 200, device: torch.device | None = None) -> ReturnDecompositionDT:
+                 log=print, log_every: int = 200, device: torch.device | None = None,
+                 bf16: bool = True) -> ReturnDecompositionDT:
     """Fit the critic on normalised ``states``, ``actions`` and the episodes' ``returns`` (reward units).
 
-    On ``device`` (default CPU); bf16 autocast as always (the critic is trained in bf16 on every device)."""
+    On ``device`` (default CPU); under bf16 autocast when ``bf16`` (the run's ``critic_numerics`` decides:
+    before that key the critic was trained in bf16 on every device), in fp32 otherwise."""
     device = device or torch.device("cpu")
     torch.manual_seed(seed)
     rng = np.random.default_rng([seed, 3])
@@ -130,7 +132,7 @@ def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, en
             grp["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.steps // 10))
         eps = rng.integers(0, n_eps, size=min(cfg.batch_episodes, n_eps))
         s, a, ts, m, owner = (x.to(device) for x in tiles.batch(eps))
-        with torch.autocast(device.type, dtype=torch.bfloat16):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             shares = model(s, a, ts)
         sums = _episode_sums(shares.float(), m.float(), owner, len(eps))
         e = torch.from_numpy(eps).to(device)
