@@ -102,3 +102,19 @@ def test_critic_numerics_follow_bf16_and_enter_the_hash_only_where_they_change_t
     assert TrainConfig.from_saved(old).hash() == h(delayed, "bf16=false", "critic_numerics=bf16")
     with pytest.raises(ValueError, match="critic_numerics"):
         build_config(dataset=delayed, overrides=["critic_numerics=fp16"])
+
+
+def test_tables_tell_the_old_bf16_critic_apart_only_where_it_differs():
+    from training.ablations import config_diff
+    from training.config import build_config
+
+    def saved(dataset: str, *sets: str) -> tuple[dict, dict]:
+        """(as a row from before the key saved it, the current config as a table's reference)"""
+        ref = build_config(dataset=dataset, preset="cpu", overrides=list(sets)).to_dict()
+        return {k: v for k, v in ref.items() if k != "critic_numerics"}, ref
+
+    old, ref = saved("maze2d-medium-dense", "bf16=false")  # no critic: an old row is today's variant
+    assert "critic_numerics" not in config_diff(old, ref)
+    old, ref = saved("hopper-medium-delayed", "bf16=false")  # fp32 DT-Pro with the critic: it is not
+    assert "critic_numerics" in config_diff(old, ref)
+    assert "critic_numerics" not in config_diff(ref, ref)

@@ -35,7 +35,7 @@ DTPRO_ONLY = {
     "encoder_hidden", "encoder_layers", "decoder_embed", "decoder_layers", "decoder_heads", "plan_dropout",
     "decoder_queries", "contrastive_weight", "temperature", "stage1_steps", "stage1_batch_size", "stage1_lr",
     "stage1_weight_decay", "stage1_warmup_steps", "plan_token_mode", "plan_embed", "standardize_plans",
-    "plan_drop_prob", "method",
+    "plan_drop_prob", "critic_numerics", "method",
 }
 
 
@@ -93,7 +93,14 @@ def numerics_label(numerics: dict[str, Any], reference: dict[str, Any]) -> str:
 
 def _full(cfg: dict[str, Any]) -> dict[str, Any]:
     """A row's config with the keys it predates filled in as they behaved then."""
-    return {**HASH_NEUTRAL, **LEGACY_DESIGN, **cfg}
+    full = {**HASH_NEUTRAL, **LEGACY_DESIGN, **cfg}
+    # the critic's numerics matter only for an fp32 DT-Pro that trains the critic (TrainConfig.hash);
+    # elsewhere both values train the same model, so they compare as the default
+    if full.get("method") == "dtpro" and full.get("rtg_source") == "critic" and full.get("bf16") is False:
+        full["critic_numerics"] = cfg.get("critic_numerics", "bf16")  # a row from before the key: bf16
+    else:
+        full["critic_numerics"] = "run"
+    return full
 
 
 def config_diff(cfg: dict[str, Any], reference: dict[str, Any], ignore: set[str] = IGNORED) -> set[str]:
