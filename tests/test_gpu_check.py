@@ -15,13 +15,15 @@ SMALL = ["embed_dim=16", "n_layers=1", "n_heads=2", "decoder_embed=16", "decoder
 
 
 def test_gpu_check_cuts_the_budget_to_fit_and_records_rows_with_the_device(tiny_dataset_dir, tmp_path):
+    # 40 s: enough for the probes (and the two evaluations they project) on a loaded 2-core machine
+    # (20 s was not, with two training lanes beside the suite), small against the full smoke-size budget
     out = tmp_path / "out"
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}", "DTPRO_GIT_REV": "abc1234"}
     sets = [a for kv in SMALL for a in ("--set", kv)]
     proc = subprocess.run(
         ["bash", str(ROOT / "scripts" / "gpu_check.sh"), "run", str(out), "--dataset", "maze2d-umaze-dense",
          "--data-dir", str(tiny_dataset_dir), "--preset", "cpu", "--device", "cpu", "--probe-steps", "20",
-         "--eval-episodes", "1", "--budget-s", "20", *sets],
+         "--eval-episodes", "1", "--budget-s", "40", *sets],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
