@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from training.config import HASH_NEUTRAL, build_config
+from training.config import HASH_NEUTRAL, build_config, critic_numerics_matter
 from training.ledger import LEGACY_DESIGN, latest_per_seed, mean_pm
 
 # Keys that say where, how fast or how verbosely a run ran, not what it learned (device and compile
@@ -96,7 +96,7 @@ def _full(cfg: dict[str, Any]) -> dict[str, Any]:
     full = {**HASH_NEUTRAL, **LEGACY_DESIGN, **cfg}
     # the critic's numerics matter only for an fp32 DT-Pro that trains the critic (TrainConfig.hash);
     # elsewhere both values train the same model, so they compare as the default
-    if full.get("method") == "dtpro" and full.get("rtg_source") == "critic" and full.get("bf16") is False:
+    if critic_numerics_matter(full.get("method", ""), full.get("rtg_source", ""), full.get("bf16")):
         full["critic_numerics"] = cfg.get("critic_numerics", "bf16")  # a row from before the key: bf16
     else:
         full["critic_numerics"] = "run"

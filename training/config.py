@@ -63,6 +63,12 @@ HASH_NEUTRAL: dict[str, Any] = {
 LEGACY_DEFAULTS: dict[str, Any] = {"bf16": True, "attn_dropout": -1.0, "resid_dropout": -1.0,
                                    "critic_numerics": "bf16"}
 
+def critic_numerics_matter(method: str, rtg_source: str, bf16: bool) -> bool:
+    """Whether ``critic_numerics`` can change what a run trains: only a DT-Pro that trains the critic
+    in fp32 (elsewhere both values give a bf16 critic, or no critic at all)."""
+    return method == "dtpro" and rtg_source == "critic" and bf16 is False
+
+
 # Keys that say where, how fast or how verbosely a run ran, not what it learned: never hashed.
 NOT_HASHED = ("run_dir", "data_dir", "num_threads", "device", "compile", "log_every", "checkpoint_every",
               "eval_every", "extra")
@@ -209,8 +215,7 @@ class TrainConfig:
     def critic_bf16_differs(self, bf16: bool) -> bool:
         """Whether ``critic_numerics`` changes what this run trains: only a DT-Pro run that trains the
         critic, in fp32, with the new "run" (an fp32 critic where the old code had a bf16 one)."""
-        return (self.method == "dtpro" and self.rtg_source == "critic" and not bf16
-                and self.critic_numerics == "run")
+        return critic_numerics_matter(self.method, self.rtg_source, bf16) and self.critic_numerics == "run"
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
