@@ -19,6 +19,7 @@ instead (tests/services.py), because .ci/run installs podman. ``-m 'not containe
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 import uuid
@@ -145,16 +146,33 @@ def _steps_answered(engine: Engine, container: str) -> float:
 
 
 def _reload_nginx(engine: Engine, lb: str) -> None:
-    """``nginx -s reload`` in the lb container. Right after a container (re)joins the network, podman's
-    DNS (aardvark-dns 1.4) has been seen to answer "not found" for a moment, and nginx then refuses
-    the new config (the old one keeps serving): so the reload is retried for up to 20 s."""
-    deadline = time.monotonic() + 20
+    """``nginx -s reload`` in the lb container, retried for up to 120 s. nginx resolves ``server``
+    through the network's DNS at the gateway; under netavark < 1.9 a restarted replica could change
+    the bridge's (the gateway's) MAC, and the lb's stale ARP entry then lost every DNS packet for up
+    to about a minute: the reload stalled ~40 s and failed ("host not found in upstream"). compose.sh
+    pins the bridge MAC on `up` (asserted in the test), so this normally succeeds at once; the long
+    deadline keeps a slow DNS answer from failing the test."""
+    deadline = time.monotonic() + 120
     while True:
+        t0 = time.monotonic()
         out = engine.cmd("exec", lb, "nginx", "-s", "reload", check=False)
         if out.returncode == 0:
             return
+        print(f"nginx -s reload failed after {time.monotonic() - t0:.1f} s: {out.stderr.strip()[-200:]}")
         assert time.monotonic() < deadline, f"nginx -s reload: {out.stdout}{out.stderr}"
         time.sleep(1)
+
+
+def _bridge_mac_pinned(engine: Engine, project: str) -> bool | None:
+    """Whether the project's podman bridge has an explicitly set MAC (the kernel keeps it as
+    containers come and go); None where that cannot be seen (Docker, rootless podman)."""
+    if engine.name != "podman" or os.geteuid() != 0:
+        return None
+    nets = engine.cmd("network", "ls", "--filter", f"label=io.podman.compose.project={project}",
+                      "--format", "{{.Name}}").stdout.split()
+    ifcs = [engine.cmd("network", "inspect", n, "--format", "{{.NetworkInterface}}").stdout.strip() for n in nets]
+    kinds = [Path(f"/sys/class/net/{i}/addr_assign_type").read_text().strip() for i in ifcs]
+    return bool(kinds) and all(k == "3" for k in kinds)  # NET_ADDR_SET
 
 
 def test_compose_without_api_keys_refuses_to_start(engine: Engine):
@@ -167,6 +185,7 @@ def test_the_compose_stack_finishes_an_episode_through_nginx_with_a_replica_kill
     project, url, env = stack
     servers = engine.project_containers(project, "server")
     assert len(servers) == 2, servers
+    assert _bridge_mac_pinned(engine, project) in (True, None), "compose.sh up did not pin the bridge MAC"
     ref = reference(DEFAULT_BUNDLE, 5)
     n = len(ref.actions)
     got: list = []
