@@ -7,7 +7,7 @@
 # Since session 11 an fp32 run's critic is fp32 too (critic_numerics: run); DT-Pro rows trained before
 # that (their critic in bf16 whatever bf16 said) are the critic_numerics=bf16 variant, e.g. f3797b284eaf
 # for seed 0, and this study's DT-Pro trials now hash anew (seed 0: 0288a59598e0). DT rows are unchanged.
-# Seeds 3 and 4 were added in session 12, before either was run, because three seeds at DT-Pro's
+# Seeds 3 to 6 were added in session 12, before any of them was run, because three seeds at DT-Pro's
 # spread (std 36) decide nothing; every seed's row is reported.
 #   dtpro sweep studies/hopper_delayed.yaml --make-data
 name: hopper_delayed
@@ -17,4 +17,4 @@ grid:
   - datasets: [hopper-medium-delayed]
     methods: [dtpro, dt]
     variants: [{}]
-    seeds: [0, 1, 2, 3, 4]
+    seeds: [0, 1, 2, 3, 4, 5, 6]
