@@ -112,9 +112,7 @@ class LiveServer:
         self._sock.close()
 
 
-@pytest.fixture(scope="session")
-def live_server_factory() -> Iterator[Callable[..., LiveServer]]:
-    """``start(**settings) -> LiveServer``; every server started is stopped at the end of the session."""
+def _server_factory() -> Iterator[Callable[..., LiveServer]]:
     started: list[LiveServer] = []
 
     def start(**settings: object) -> LiveServer:
@@ -125,6 +123,19 @@ def live_server_factory() -> Iterator[Callable[..., LiveServer]]:
     yield start
     for srv in started:
         srv.stop()
+
+
+@pytest.fixture(scope="session")
+def live_server_factory() -> Iterator[Callable[..., LiveServer]]:
+    """``start(**settings) -> LiveServer``; every server started is stopped at the end of the session."""
+    yield from _server_factory()
+
+
+@pytest.fixture
+def own_server_factory() -> Iterator[Callable[..., LiveServer]]:
+    """As ``live_server_factory``, but its servers stop when the test ends: for a server on a Redis that
+    the test owns (or none), which would otherwise log a failed episode sweep every 30 s to the end."""
+    yield from _server_factory()
 
 
 @pytest.fixture(scope="session")

@@ -52,11 +52,11 @@ def _post(url: str, body: dict) -> httpx.Response:
 
 
 # ------------------------------------------------------------------------------ 5. stall and resume
-def test_after_a_redis_pause_no_episode_is_locked_out_by_a_gone_request(live_server_factory, smoke_bundle_dir: Path, own_redis):
+def test_after_a_redis_pause_no_episode_is_locked_out_by_a_gone_request(own_server_factory, smoke_bundle_dir: Path, own_redis):
     # a lease far longer than the client's hang guard below: a step locked out by a gone request
     # would wait for the whole lease and fail that guard, so no timing is asserted
     lock_ms = 120_000
-    srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_lock_ms=lock_ms,
+    srv = own_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_lock_ms=lock_ms,
                               redis_timeout_s=0.5, worker_threads=2)
     n = 4
     eids = [httpx.post(f"{srv.url}/v1/episodes", json={}).json()["episode_id"] for _ in range(n)]
@@ -150,11 +150,11 @@ class ReplyDroppingRelay:
         self._srv.close()
 
 
-def test_a_503_after_the_write_landed_says_so_and_the_resend_is_answered_once(live_server_factory, smoke_bundle_dir: Path,
+def test_a_503_after_the_write_landed_says_so_and_the_resend_is_answered_once(own_server_factory, smoke_bundle_dir: Path,
                                                                                own_redis):
     relay = ReplyDroppingRelay(own_redis.port)
     try:
-        srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=f"redis://127.0.0.1:{relay.port}/0",
+        srv = own_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=f"redis://127.0.0.1:{relay.port}/0",
                                   redis_timeout_s=0.5)
         with httpx.Client(base_url=srv.url, timeout=30) as h:
             faulty, clean = (h.post("/v1/episodes", json={}).json()["episode_id"] for _ in range(2))
@@ -201,14 +201,14 @@ def _settled_stats(adm) -> tuple[int, dict[str, int]]:
     return last
 
 
-def test_create_readyz_and_metrics_on_a_paused_redis_answer_with_one_attempt_each(live_server_factory, smoke_bundle_dir: Path,
+def test_create_readyz_and_metrics_on_a_paused_redis_answer_with_one_attempt_each(own_server_factory, smoke_bundle_dir: Path,
                                                                                  own_redis):
     # "once, not once per retry": each of the three calls gives up at redis_timeout_s and is not resent
     # (a resend of a command that timed out would run again when Redis comes back; a reconnect-retry
     # would open another connection). Redis's own counters after the resume say what each request
     # did while it was paused. (Before the store's own deadlines the retries of connect + read made these calls take
     # ~9 timeouts each.)
-    srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_timeout_s=0.5)
+    srv = own_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=own_redis.url, redis_timeout_s=0.5)
     with httpx.Client(base_url=srv.url, timeout=60) as h, redis.Redis(port=own_redis.port, socket_timeout=30) as adm:
         assert h.get("/readyz").status_code == 200  # the timeout above only guards against a hang
         assert h.post("/v1/episodes", json={}).status_code == 201

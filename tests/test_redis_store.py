@@ -408,8 +408,8 @@ def test_step_rules_cap_and_expiry_over_http_with_two_replicas(live_server_facto
         assert ha.get("/readyz").json()["live_episodes"] == 0
 
 
-def test_an_unreachable_redis_answers_503_and_the_process_stays_alive(live_server_factory, smoke_bundle_dir: Path):
-    srv = live_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=f"redis://127.0.0.1:{_free_port()}/0",
+def test_an_unreachable_redis_answers_503_and_the_process_stays_alive(own_server_factory, smoke_bundle_dir: Path):
+    srv = own_server_factory(models_dir=smoke_bundle_dir.parent, store="redis", redis_url=f"redis://127.0.0.1:{_free_port()}/0",
                               redis_timeout_s=0.5)
     with httpx.Client(base_url=srv.url) as h:
         assert h.get("/healthz").status_code == 200  # alive

@@ -451,12 +451,12 @@ def test_binary_bodies_that_do_not_add_up_are_refused_naming_the_problem(http):
 
 
 # ------------------------------------------------------------------------------ store outage, metrics
-def test_a_redis_outage_is_a_503_in_the_v2_shape_and_the_sequence_goes_on(live_server_factory, srv):
+def test_a_redis_outage_is_a_503_in_the_v2_shape_and_the_sequence_goes_on(own_server_factory, srv):
     from test_replicas import OwnRedis
 
     own = OwnRedis().start()
     try:
-        rsrv = live_server_factory(models_dir=MODELS, default_model=DTPRO, api_keys=[KEY], store="redis", redis_url=own.url,
+        rsrv = own_server_factory(models_dir=MODELS, default_model=DTPRO, api_keys=[KEY], store="redis", redis_url=own.url,
                                    redis_timeout_s=0.3)
         c = tritonclient_http.InferenceServerClient(rsrv.url.removeprefix("http://"), network_timeout=30)
         steps = [[0.5, -0.25 + 0.01 * t, 0.0, 0.1] for t in range(3)]
