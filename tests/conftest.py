@@ -8,8 +8,10 @@ serving tests compare). Training imports torch; serving code under test does not
 
 from __future__ import annotations
 
+import ast
 import shutil
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -21,6 +23,28 @@ from serving.settings import ServerSettings  # light; torch etc. are imported in
 
 DATASET = "maze2d-umaze-dense"
 HORIZON = 300
+
+
+def _retry_ast_mismatch(parse: Callable[..., ast.AST]) -> Callable[..., ast.AST]:
+    """CPython 3.11 before 3.11.8 keeps the AST constructor's recursion counter per interpreter, not per
+    call (cpython#106905): when two threads build ASTs at once (here: this thread's assertion rewriting
+    or failure report, and a live server's thread formatting a traceback, which calls ast.parse on
+    3.11), one of them can fail with "SystemError: AST constructor recursion depth mismatch", and a
+    failure inside pytest's own report is an INTERNALERROR that ends the session. Every call starts the
+    counter afresh, so the same call again succeeds: retry it (a few times), for this test process only."""
+    def parse_retrying(*args: object, **kwargs: object) -> ast.AST:
+        for attempt in range(5):
+            try:
+                return parse(*args, **kwargs)
+            except SystemError as exc:
+                if "recursion depth mismatch" not in str(exc) or attempt == 4:
+                    raise
+        raise AssertionError("unreachable")
+    return parse_retrying
+
+
+if (3, 11) <= sys.version_info[:3] < (3, 11, 8):
+    ast.parse = _retry_ast_mismatch(ast.parse)
 
 
 @pytest.fixture(scope="session")
