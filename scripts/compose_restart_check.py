@@ -41,14 +41,11 @@ def main() -> None:
         lb = eng.project_containers(project, "lb")[0]
 
         def bridge() -> str:
-            if eng.name != "podman" or os.geteuid() != 0:
+            bridges = eng.project_bridges(project)
+            if bridges is None:
                 return "bridge not visible here"
-            net = eng.cmd("network", "ls", "--filter", f"label=io.podman.compose.project={project}",
-                          "--format", "{{.Name}}").stdout.split()[0]
-            ifc = eng.cmd("network", "inspect", net, "--format", "{{.NetworkInterface}}").stdout.strip()
-            sysfs = Path("/sys/class/net") / ifc
-            kind = (sysfs / "addr_assign_type").read_text().strip()
-            return f"bridge {ifc} {(sysfs / 'address').read_text().strip()} ({'set' if kind == '3' else 'kernel-chosen'})"
+            return ", ".join(f"bridge {ifc} {mac} ({'set' if pinned else 'kernel-chosen'})"
+                             for ifc, (mac, pinned) in bridges.items())
 
         print(f"up: {bridge()}", flush=True)
         for r in range(args.rounds):

@@ -33,13 +33,13 @@ def _retry_ast_mismatch(parse: Callable[..., ast.AST]) -> Callable[..., ast.AST]
     failure inside pytest's own report is an INTERNALERROR that ends the session. Every call starts the
     counter afresh, so the same call again succeeds: retry it (a few times), for this test process only."""
     def parse_retrying(*args: object, **kwargs: object) -> ast.AST:
-        for attempt in range(5):
+        for _ in range(4):
             try:
                 return parse(*args, **kwargs)
             except SystemError as exc:
-                if "recursion depth mismatch" not in str(exc) or attempt == 4:
+                if "recursion depth mismatch" not in str(exc):
                     raise
-        raise AssertionError("unreachable")
+        return parse(*args, **kwargs)  # the fifth try raises what it raises
     return parse_retrying
 
 

@@ -124,6 +124,21 @@ class Engine:
                        "--filter", f"label=com.docker.compose.service={service}", "--format", "{{.Names}}")
         return sorted(n for n in out.stdout.split() if n)
 
+    def project_bridges(self, project: str) -> dict[str, tuple[str, bool]] | None:
+        """The Linux bridges of a compose project's networks: interface -> (MAC, whether the MAC was set
+        explicitly, i.e. kept by the kernel as containers come and go; docker/compose.sh pins it);
+        None where the host cannot see them (Docker's own networks, rootless podman)."""
+        if self.name != "podman" or os.geteuid() != 0:
+            return None
+        nets = self.cmd("network", "ls", "--filter", f"label=io.podman.compose.project={project}",
+                        "--format", "{{.Name}}").stdout.split()
+        bridges = {}
+        for net in nets:
+            sysfs = Path("/sys/class/net") / self.cmd("network", "inspect", net, "--format", "{{.NetworkInterface}}").stdout.strip()
+            bridges[sysfs.name] = ((sysfs / "address").read_text().strip(),
+                                   (sysfs / "addr_assign_type").read_text().strip() == "3")  # NET_ADDR_SET
+        return bridges
+
     def cleanup(self) -> None:
         for name in self.started:
             self.cmd("rm", "-f", name, check=False)

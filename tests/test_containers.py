@@ -19,7 +19,6 @@ instead (tests/services.py), because .ci/run installs podman. ``-m 'not containe
 from __future__ import annotations
 
 import json
-import os
 import threading
 import time
 import uuid
@@ -163,18 +162,6 @@ def _reload_nginx(engine: Engine, lb: str) -> None:
         time.sleep(1)
 
 
-def _bridge_mac_pinned(engine: Engine, project: str) -> bool | None:
-    """Whether the project's podman bridge has an explicitly set MAC (the kernel keeps it as
-    containers come and go); None where that cannot be seen (Docker, rootless podman)."""
-    if engine.name != "podman" or os.geteuid() != 0:
-        return None
-    nets = engine.cmd("network", "ls", "--filter", f"label=io.podman.compose.project={project}",
-                      "--format", "{{.Name}}").stdout.split()
-    ifcs = [engine.cmd("network", "inspect", n, "--format", "{{.NetworkInterface}}").stdout.strip() for n in nets]
-    kinds = [Path(f"/sys/class/net/{i}/addr_assign_type").read_text().strip() for i in ifcs]
-    return bool(kinds) and all(k == "3" for k in kinds)  # NET_ADDR_SET
-
-
 def test_compose_without_api_keys_refuses_to_start(engine: Engine):
     out = engine.compose(f"dtpro-test-{uuid.uuid4().hex[:8]}", "config", env={"DTPRO_API_KEYS": ""}, check=False)
     assert out.returncode != 0
@@ -185,7 +172,9 @@ def test_the_compose_stack_finishes_an_episode_through_nginx_with_a_replica_kill
     project, url, env = stack
     servers = engine.project_containers(project, "server")
     assert len(servers) == 2, servers
-    assert _bridge_mac_pinned(engine, project) in (True, None), "compose.sh up did not pin the bridge MAC"
+    bridges = engine.project_bridges(project)
+    assert bridges is None or (bridges and all(pinned for _, pinned in bridges.values())), \
+        f"compose.sh up did not pin the bridge MAC: {bridges}"
     ref = reference(DEFAULT_BUNDLE, 5)
     n = len(ref.actions)
     got: list = []

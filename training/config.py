@@ -63,6 +63,7 @@ HASH_NEUTRAL: dict[str, Any] = {
 LEGACY_DEFAULTS: dict[str, Any] = {"bf16": True, "attn_dropout": -1.0, "resid_dropout": -1.0,
                                    "critic_numerics": "bf16"}
 
+
 def critic_numerics_matter(method: str, rtg_source: str, bf16: bool) -> bool:
     """Whether ``critic_numerics`` can change what a run trains: only a DT-Pro that trains the critic
     in fp32 (elsewhere both values give a bf16 critic, or no critic at all)."""
