@@ -37,8 +37,8 @@ class _Recording:
         self.actor, self.rtg, self.z = actor, [], []
         self.context_length, self.max_timestep, self.plan_dim = actor.context_length, actor.max_timestep, actor.plan_dim
 
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
-        z = self.actor.plan(states_norm, rtg_scaled)
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray, timesteps: np.ndarray | None = None) -> np.ndarray:
+        z = self.actor.plan(states_norm, rtg_scaled, timesteps)
         self.rtg.append(np.asarray(rtg_scaled, np.float64).ravel())
         self.z.append(np.asarray(z, np.float64))
         return z
@@ -54,10 +54,10 @@ class _ClampedPlans:
         self.actor, self.cap, self.bucket, self.calls = actor, cap_scaled, bucket, 0
         self.context_length, self.max_timestep, self.plan_dim = actor.context_length, actor.max_timestep, actor.plan_dim
 
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray, timesteps: np.ndarray | None = None) -> np.ndarray:
         cap = self.cap[min(self.calls // self.bucket, len(self.cap) - 1)]
         self.calls += 1
-        return self.actor.plan(states_norm, np.minimum(rtg_scaled, cap).astype(np.float32))
+        return self.actor.plan(states_norm, np.minimum(rtg_scaled, cap).astype(np.float32), timesteps)
 
     def act(self, **kw) -> np.ndarray:
         return self.actor.act(**kw)

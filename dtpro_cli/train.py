@@ -90,11 +90,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from training.evaluate import env_id_of, evaluate_actor, reference_scores, suite_reference
-    from training.torch_actor import TorchActor
     from training.trainer import load_run
 
     art = load_run(args.run_dir)
-    actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None, plan_stats=art.plan_stats)
+    actor = art.actor()
     target = args.target_return if args.target_return is not None else art.target_return
     out, _ = evaluate_actor(
         actor, art.normalizer, env_id_of(art.dataset, art.cfg), args.episodes or art.cfg.eval_episodes,

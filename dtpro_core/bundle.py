@@ -143,11 +143,17 @@ class Bundle:
     def plan_dim(self) -> int:
         return self.manifest.plan_dim
 
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray, timesteps: np.ndarray | None = None) -> np.ndarray:
         """The fresh latent plans z_t, standardized with the manifest's plan_mean/plan_std: what the
-        policy was trained on. (B, obs_dim), (B, 1) -> (B, plan_dim)."""
+        policy was trained on. (B, obs_dim), (B, 1), (B,) -> (B, plan_dim). ``timesteps`` (clamped, as
+        in the window) feed a bundle whose plan query is value-based; the paper's query ignores them."""
         assert self.encoder is not None, "plain-DT bundles have no plan encoder"
-        z = self.encoder.run(None, {"states": states_norm.astype(np.float32), "rtg": rtg_scaled.astype(np.float32)})[0]
+        feeds = {"states": states_norm.astype(np.float32, copy=False), "rtg": rtg_scaled.astype(np.float32, copy=False)}
+        if self.manifest.plan_query != "paper":
+            if timesteps is None:
+                raise ValueError(f"bundle {self.path.name}: plan query {self.manifest.plan_query!r} needs the timesteps")
+            feeds["timesteps"] = np.asarray(timesteps, np.int64).reshape(-1)
+        z = self.encoder.run(None, feeds)[0]
         if self._plan_mean is None:
             return z
         return ((z - self._plan_mean) / self._plan_std).astype(np.float32, copy=False)

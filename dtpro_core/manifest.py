@@ -33,6 +33,15 @@ class OnnxFile(BaseModel):
     quantization: Literal["none", "int8-static", "int8-dynamic"] = "none"
 
 
+# What the plan encoder is asked with at run time (training/models/plan_query.py; docs/decisions.md,
+# "The plan query"): the paper's R̂_t, or an in-support return from a value net folded into
+# plan_encoder.onnx, which then takes the step's timestep as a third input. A bundle naming any other
+# mode is refused at load: this server does not know how to feed it.
+PlanQuery = Literal["paper", "value", "min_value"]
+PLAN_QUERY_INPUTS: dict[str, list[str]] = {"paper": ["states", "rtg"], "value": ["states", "rtg", "timesteps"],
+                                           "min_value": ["states", "rtg", "timesteps"]}
+
+
 class Manifest(BaseModel):
     """Validated ``manifest.json``. Unknown keys are refused so a typo cannot pass silently."""
 
@@ -65,6 +74,7 @@ class Manifest(BaseModel):
     # Absent in bundles from before it (format 1 still): identity, as those policies were trained.
     plan_mean: list[float] | None = None
     plan_std: list[float] | None = None
+    plan_query: PlanQuery = "paper"  # absent in bundles from before it: the paper's query, as they were run
     action_low: list[float]
     action_high: list[float]
     default_target_return: float
@@ -92,6 +102,11 @@ class Manifest(BaseModel):
             problems.append("action_low must be <= action_high")
         if self.method == "dtpro" and (self.plan_encoder is None or self.plan_dim == 0):
             problems.append("a dtpro bundle needs plan_encoder and plan_dim > 0")
+        if self.plan_encoder is not None:
+            names = [t.name for t in self.plan_encoder.inputs]
+            if names != PLAN_QUERY_INPUTS[self.plan_query]:
+                problems.append(f"plan_query={self.plan_query!r} needs plan_encoder inputs "
+                                f"{PLAN_QUERY_INPUTS[self.plan_query]}, the manifest lists {names}")
         if (self.plan_mean is None) != (self.plan_std is None):
             problems.append("plan_mean and plan_std come together (both or neither)")
         if self.plan_mean is not None and self.plan_std is not None:

@@ -6,8 +6,9 @@ code, not of two implementations kept in step by hand.
 
 Per step t of an episode (docs/design.md, "Evaluation" and "Episodes"):
   1. R̂_t = target_return − Σ_{i<t} r_i   (reward units; scaled only when fed to a network)
-  2. z_t = std(f_θ(norm(S_t), R̂_t / rtg_scale)) — one-step replanning (DT-Pro only), standardized
-     with the dataset's z mean/std
+  2. z_t = std(f_θ(norm(S_t), q_t)) — one-step replanning (DT-Pro only), standardized with the
+     dataset's z mean/std; the query q_t is R̂_t / rtg_scale (the paper's) or, for a bundle whose
+     plan query says so, a value net's in-support return from (S_t, t), folded into the encoder
   3. append (R̂_t, S_t, z_t, a_t = 0, t) to the window of the last K steps
   4. a_t = policy(window)  (reads the token its layout names, e.g. S_t + z_t), clipped to the action bounds
   5. write a_t into the window's last slot
@@ -31,8 +32,9 @@ class Actor(Protocol):
     max_timestep: int
     plan_dim: int  # 0 for plain DT
 
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
-        """(B, obs_dim), (B, 1) -> z (B, plan_dim), standardized: what the policy consumes."""
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray, timesteps: np.ndarray | None = None) -> np.ndarray:
+        """(B, obs_dim), (B, 1), (B,) -> z (B, plan_dim), standardized: what the policy consumes.
+        ``timesteps`` (the step's clamped timestep) is needed by the value-based plan queries only."""
 
     def act(
         self,
@@ -67,7 +69,7 @@ class ReplacedPlans:
         self.rng = np.random.default_rng(seed)
         self.context_length, self.max_timestep, self.plan_dim = actor.context_length, actor.max_timestep, actor.plan_dim
 
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray, timesteps: np.ndarray | None = None) -> np.ndarray:
         b = states_norm.shape[0]
         if self.source == "zeroed":
             return np.zeros((b, self.plan_dim), np.float32)
@@ -168,8 +170,9 @@ def run_episodes(
     while alive.any():
         states_norm = normalizer.states(obs)
         rtg_scaled = normalizer.rtg(rtg)[:, None]
-        plans = actor.plan(states_norm, rtg_scaled) if actor.plan_dim else None
-        window.push(rtg_scaled, states_norm, plans, np.full(b, min(t, actor.max_timestep - 1)))
+        timesteps = np.full(b, min(t, actor.max_timestep - 1), np.int64)
+        plans = actor.plan(states_norm, rtg_scaled, timesteps) if actor.plan_dim else None
+        window.push(rtg_scaled, states_norm, plans, timesteps)
         action = actor.act(**window.arrays())
         action = np.clip(action, action_low, action_high).astype(np.float32)
         window.set_last_action(action)

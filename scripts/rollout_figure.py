@@ -22,7 +22,6 @@ import numpy as np
 from dtpro_core.scoring import normalized_score
 from training.evaluate import env_id_of, evaluate_actor, reference_scores
 from training.plan_figure import draw_maze
-from training.torch_actor import TorchActor
 from training.trainer import load_run
 
 
@@ -34,8 +33,8 @@ class _PathRecorder:
         self.context_length, self.max_timestep, self.plan_dim = actor.context_length, actor.max_timestep, actor.plan_dim
         self.states: list[np.ndarray] = []
 
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
-        return self.actor.plan(states_norm, rtg_scaled)
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray, timesteps: np.ndarray | None = None) -> np.ndarray:
+        return self.actor.plan(states_norm, rtg_scaled, timesteps)
 
     def act(self, **window: np.ndarray) -> np.ndarray:
         self.states.append(window["states"][:, -1].copy())
@@ -65,8 +64,7 @@ def main() -> int:
         if env_id not in MAZE2D_DATASETS:
             print(f"error: {run} is on {env_id!r}; this figure draws Maze2d layouts", file=sys.stderr)
             return 2
-        rec = _PathRecorder(TorchActor(art.policy, art.coder.encoder if art.coder is not None else None,
-                                       plan_stats=art.plan_stats))
+        rec = _PathRecorder(art.actor())
         refs = reference_scores(art.dataset)
         out, res = evaluate_actor(rec, art.normalizer, env_id, args.episodes or art.cfg.eval_episodes,
                                   art.cfg.eval_seed if args.eval_seed is None else args.eval_seed,

@@ -26,7 +26,6 @@ import numpy as np
 
 from training.evaluate import env_id_of, evaluate_actor, reference_scores
 from training.ledger import git_rev
-from training.torch_actor import TorchActor
 from training.trainer import load_run
 
 
@@ -48,7 +47,7 @@ def main() -> int:
     total = len(args.runs) * len(args.targets or [0])
     for run in args.runs:
         art = load_run(run)
-        actor = TorchActor(art.policy, art.coder.encoder if art.coder is not None else None, plan_stats=art.plan_stats)
+        actor = art.actor()
         eval_seed = art.cfg.eval_seed if args.eval_seed is None else args.eval_seed
         for target in args.targets or [art.target_return]:
             out, _ = evaluate_actor(actor, art.normalizer, env_id_of(art.dataset, art.cfg),

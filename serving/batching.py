@@ -228,7 +228,7 @@ class MicroBatcher:
         model = self.model
         b = model.bundle
         if model.manifest.plan_dim:
-            z = b.plan(bufs.s_now[:n], bufs.r_now[:n])
+            z = b.plan(bufs.s_now[:n], bufs.r_now[:n], bufs.timesteps[:n, -1])
             bufs.plans[:n, -1] = z
         else:
             z = np.zeros((n, model.plan_width), np.float32)

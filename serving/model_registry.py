@@ -91,7 +91,8 @@ class LoadedModel:
         Returns ``(z_t, a_t)``: the fresh latent plan (zeros for plain DT) and the clipped action.
         """
         if self.manifest.plan_dim:
-            z = self.bundle.plan(state_norm[None, :], np.full((1, 1), rtg_scaled, np.float32))[0]
+            z = self.bundle.plan(state_norm[None, :], np.full((1, 1), rtg_scaled, np.float32),
+                                 np.full(1, timestep, np.int64))[0]
         else:
             z = np.zeros(self.plan_width, np.float32)
         window = ring.window_with(float(rtg_scaled), state_norm, z, timestep)

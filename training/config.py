@@ -24,6 +24,7 @@ from typing import Annotated, Any, Literal, get_origin
 from pydantic import AfterValidator, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 from pydantic.dataclasses import dataclass
 
+from dtpro_core.manifest import PlanQuery
 from training.errors import ConfigError, RunNotFoundError  # noqa: F401 (re-exported: callers import both from here)
 from training.models.choices import DEFAULT_ATTN_IMPL, AttnImpl, DecoderQueries, PlanEmbed, PlanTokenLayout
 
@@ -55,6 +56,9 @@ HASH_NEUTRAL: dict[str, Any] = {
     "plan_drop_prob": 0.0, "subgoal_noise_share": 0.0, "subgoal_noise_std": 1.0, "stage1_seed": -1,
     "attn_dropout": -1.0, "resid_dropout": -1.0,
     "env": None,  # the evaluation env taken from the data: rows before it keep their hash
+    # the run-time plan query (training/models/plan_query.py): "paper" trains no value net
+    "plan_query": "paper", "value_expectile": 0.9, "value_steps": 3_000, "value_hidden": 256, "value_lr": 1e-3,
+    "value_batch_size": 1_024,
 }
 
 
@@ -132,6 +136,16 @@ class TrainConfig:
     stage1_weight_decay: float = 1e-4
     stage1_warmup_steps: int = 1_000  # linear LR warm-up
 
+    # ---- the run-time plan query (training/models/plan_query.py; docs/decisions.md, "The plan query")
+    plan_query: PlanQuery = "paper"  # what the encoder is asked with at run time: "paper" R̂_t = target − Σr
+    #                    (§4.3), "value" V_τ(S_t, t), "min_value" min(R̂_t, V_τ(S_t, t)); training z is
+    #                    always the data's own (hindsight) R_t
+    value_expectile: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.9  # τ of V_τ: an upper expectile of the data's RTG (IQL)
+    value_steps: Positive = 3_000  # optimiser steps of the V_τ fit (after plan coding; skipped for "paper")
+    value_hidden: Positive = 256  # V_τ MLP width (2 hidden layers)
+    value_lr: Annotated[float, Field(gt=0.0)] = 1e-3  # Adam
+    value_batch_size: Positive = 1_024
+
     # ---- policy (stage 2)
     context_length: Positive = 20  # K, steps in the window (Table 4)
     embed_dim: int = 128  # Table 4
@@ -176,6 +190,8 @@ class TrainConfig:
         for width, heads in (("embed_dim", "n_heads"), ("decoder_embed", "decoder_heads")):
             if getattr(self, width) % getattr(self, heads):
                 raise ValueError(f"{width}={getattr(self, width)} must be divisible by {heads}={getattr(self, heads)}")
+        if self.plan_query != "paper" and self.method != "dtpro":
+            raise ValueError(f"plan_query={self.plan_query!r} needs method='dtpro' (plain DT has no plan encoder)")
         return self
 
     # ------------------------------------------------------------------ helpers

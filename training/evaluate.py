@@ -135,17 +135,42 @@ def evaluate_run(
     plan_source: str = "real",
     plan_pool: np.ndarray | None = None,
     progress: bool = False,
+    plan_query: str | None = None,
+    value=None,
+    coverage_index=None,
 ) -> dict[str, Any]:
     """Evaluate a torch policy on the run's evaluation seeds. ``plan_source`` "zeroed"/"shuffled"
-    replaces z (:class:`dtpro_core.rollout.ReplacedPlans`; ``plan_pool``: standardized dataset z)."""
+    replaces z (:class:`dtpro_core.rollout.ReplacedPlans`; ``plan_pool``: standardized dataset z).
+    ``plan_query`` (default: the run's) picks the encoder's run-time query, ``value`` its V_τ
+    (training/models/plan_query.py); with a ``coverage_index`` (training/plan_coverage.py) a real-z
+    evaluation also reports where its queries fell against the data (``out["coverage"]``)."""
+    import torch
+
+    from training.models.plan_query import QueriedPlanEncoder
+    from training.plan_coverage import RecordingPlanner, coverage
     from training.torch_actor import TorchActor
 
-    actor: Actor = TorchActor(policy, coder.encoder if coder is not None else None, plan_stats=plan_stats)
+    mode = plan_query or cfg.plan_query
+    planner = None
+    if coder is not None:
+        planner = QueriedPlanEncoder(coder.encoder, mode, value if mode != "paper" else None).eval()
+    actor: Actor = TorchActor(policy, planner, plan_stats=plan_stats)
+    recorder = None
     if plan_source != "real":
         actor = ReplacedPlans(actor, plan_source, plan_pool, seed=cfg.seed)
-    out, _ = evaluate_actor(
+    elif coverage_index is not None and planner is not None:
+        actor = recorder = RecordingPlanner(actor)
+    out, res = evaluate_actor(
         actor, norm, env_id_of(ds, cfg), cfg.eval_episodes, cfg.eval_seed, target, reference_scores(ds, cfg),
         suite=suite_reference(ds, cfg),
-        progress_label=f"eval, {plan_source} z" if progress and coder is not None else ("eval" if progress else None),
+        progress_label=(f"eval, {plan_source} z, {mode} query" if progress and coder is not None
+                        else ("eval" if progress else None)),
     )
+    if recorder is not None and planner is not None:
+        steps = recorder.steps(res.lengths)
+        dev = next(planner.parameters()).device
+        with torch.no_grad():
+            q = planner.query(torch.from_numpy(steps["states"]).to(dev), torch.from_numpy(steps["rtg"][:, None]).to(dev),
+                              torch.from_numpy(steps["timesteps"]).to(dev)).cpu().numpy()
+        out["coverage"] = coverage(coverage_index, steps, q, cfg.rtg_scale, seed=cfg.seed)
     return out

@@ -70,6 +70,17 @@ class _Encoder(torch.nn.Module):
         return self.encoder(states, rtg)
 
 
+class _QueriedEncoder(torch.nn.Module):
+    """plan_encoder.onnx of a value-based plan query: V_τ(s, t) and the query folded in before f_θ."""
+
+    def __init__(self, planner: torch.nn.Module):
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, states: torch.Tensor, rtg: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+        return self.planner(states, rtg, timesteps)
+
+
 class _Decoder(torch.nn.Module):
     def __init__(self, decoder: torch.nn.Module):
         super().__init__()
@@ -140,11 +151,18 @@ def export_bundle(
         }
     }
     if art.coder is not None:
-        enc = _Encoder(art.coder.encoder.eval())
-        export_onnx(enc, (torch.zeros(b, obs_dim), torch.zeros(b, 1)), ["states", "rtg"], ["plan"], tmp / "plan_encoder.onnx")
+        enc_inputs = [_spec("states", ["batch", obs_dim], "float32"), _spec("rtg", ["batch", 1], "float32")]
+        if cfg.plan_query == "paper":  # the graph every bundle before the plan query had
+            enc = _Encoder(art.coder.encoder.eval())
+            export_onnx(enc, (torch.zeros(b, obs_dim), torch.zeros(b, 1)), ["states", "rtg"], ["plan"], tmp / "plan_encoder.onnx")
+        else:
+            enc = _QueriedEncoder(art.planner())
+            export_onnx(enc, (torch.zeros(b, obs_dim), torch.zeros(b, 1), torch.zeros(b, dtype=torch.int64)),
+                        ["states", "rtg", "timesteps"], ["plan"], tmp / "plan_encoder.onnx")
+            enc_inputs.append(_spec("timesteps", ["batch"], "int64"))
         files["plan_encoder"] = {
             "file": "plan_encoder.onnx",
-            "inputs": [_spec("states", ["batch", obs_dim], "float32"), _spec("rtg", ["batch", 1], "float32")],
+            "inputs": enc_inputs,
             "outputs": [_spec("plan", ["batch", plan_dim], "float32")],
         }
         if include_decoder:
@@ -188,6 +206,7 @@ def export_bundle(
         **{k2: v for k2, v in art.normalizer.to_dict().items()},
         # z standardization, applied by the server to the encoder's output (absent: identity)
         **(art.plan_stats.to_dict() if art.plan_stats is not None and plan_dim else {}),
+        **({"plan_query": cfg.plan_query} if cfg.plan_query != "paper" else {}),  # absent = the paper's (older bundles)
         "action_low": [float(x) for x in action_low],
         "action_high": [float(x) for x in action_high],
         "default_target_return": float(art.target_return),

@@ -36,6 +36,41 @@ def preflight(cfg: TrainConfig, quiet: bool = False) -> dict[str, Any]:
     return out
 
 
+def _scores(ev: dict[str, Any]) -> dict[str, Any]:
+    return {"normalized_score": ev.get("normalized_score_mean"), "return_mean": ev["return_mean"],
+            **({"success_rate": ev["success_rate"]} if "success_rate" in ev else {})}
+
+
+def plan_query_diagnostics(art: Any, cfg: TrainConfig, ev: dict[str, Any], index: Any, quiet: bool) -> dict[str, Any]:
+    """The row's ``diagnostics.plan_query``: its mode, and per evaluated query mode the score and the
+    coverage of its queries (training/plan_coverage.py). A run with a value net is also evaluated with
+    the other modes on the same seeds, a paired comparison with everything else held fixed (the
+    query changes nothing in training: training/models/plan_query.py)."""
+    from training.models.plan_query import PLAN_QUERIES
+
+    out: dict[str, Any] = {"mode": cfg.plan_query, "scores": {cfg.plan_query: _scores(ev)}, "coverage": {}}
+    if "coverage" in ev:
+        out["coverage"][cfg.plan_query] = ev.pop("coverage")
+    for mode in PLAN_QUERIES if art.value is not None else ():
+        if mode == cfg.plan_query:
+            continue
+        t = time.perf_counter()
+        other = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return, art.plan_stats,
+                             progress=not quiet, plan_query=mode, value=art.value, coverage_index=index)
+        art.wall_s[f"eval_query_{mode}_s"] = time.perf_counter() - t
+        out["scores"][mode] = _scores(other)
+        if "coverage" in other:
+            out["coverage"][mode] = other["coverage"]
+        if not quiet and other.get("normalized_score_mean") is not None:
+            print(f"[eval] {mode} plan query: normalized {other['normalized_score_mean']:.1f}", flush=True)
+    if not quiet:
+        for mode, c in out["coverage"].items():
+            print(f"[coverage] {mode} query: percentile among the data's RTG p50 {c['pct_global']['p50']:.1f}, among "
+                  f"the nearest (state, t) p50 {c['pct_near_state_time']['p50']:.1f}; above the local max on "
+                  f"{c['share_above_near_state_time_max']:.0%} of steps", flush=True)
+    return out
+
+
 def train_and_record(
     cfg: TrainConfig,
     write_ledger: bool = True,
@@ -65,15 +100,21 @@ def train_and_record(
     art = train(cfg, quiet=quiet)
     cfg = art.cfg  # with bf16 resolved for the device it trained on: the hash names the numerics
     t = time.perf_counter()
+    index = None
+    if cfg.method == "dtpro" and art.data is not None:
+        from training.plan_coverage import CoverageIndex
+
+        index = CoverageIndex(art.data, art.plans)
     ev = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return, art.plan_stats,
-                      progress=not quiet)
+                      progress=not quiet, value=art.value, coverage_index=index)
     art.wall_s["eval_s"] = time.perf_counter() - t
     plan_ablation: dict[str, Any] = {}
     if cfg.method == "dtpro":
+        art.diagnostics["plan_query"] = plan_query_diagnostics(art, cfg, ev, index, quiet)
         for source in ("zeroed", "shuffled"):
             t = time.perf_counter()
             ab = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, cfg, art.target_return,
-                              art.plan_stats, plan_source=source, plan_pool=art.plans, progress=not quiet)
+                              art.plan_stats, plan_source=source, plan_pool=art.plans, progress=not quiet, value=art.value)
             art.wall_s[f"eval_{source}_s"] = time.perf_counter() - t
             plan_ablation[source] = {"normalized_score": ab.get("normalized_score_mean"), "return_mean": ab["return_mean"],
                                      "success_rate": ab.get("success_rate")}
@@ -91,6 +132,8 @@ def train_and_record(
         method = f"{cfg.method}-{cfg.subgoal_method}-subgoals"
     if cfg.method == "dtpro" and cfg.rtg_source != "dataset":
         method += f"-{cfg.rtg_source}-rtg"
+    if cfg.plan_query != "paper":
+        method += f"-{cfg.plan_query.replace('_', '-')}-query"
     result: dict[str, Any] = {
         "dataset": eval_env["data_name"],
         "method": method,

@@ -253,7 +253,7 @@ def dataset_windows(bundle: Bundle, data_dir: str | Path | None = None, n_window
     plans = np.zeros((ds.n_steps, width), np.float32)
     if m.plan_dim:
         for i in range(0, ds.n_steps, 4096):
-            plans[i : i + 4096] = bundle.plan(states[i : i + 4096], rtg[i : i + 4096, None])
+            plans[i : i + 4096] = bundle.plan(states[i : i + 4096], rtg[i : i + 4096, None], t_in_ep[i : i + 4096])
     actions = ds.actions.astype(np.float32)
     rng = np.random.default_rng(seed)
     k = m.context_length
@@ -385,7 +385,9 @@ def _calibration_for(key: str, fp32: Bundle, feeds: list[dict[str, np.ndarray]] 
     if feeds is None or key == "policy":
         return feeds
     if key == "plan_encoder":
-        return [{"states": w["states"][:, -1], "rtg": w["rtg"][:, -1]} for w in feeds]
+        with_t = fp32.manifest.plan_query != "paper"  # a value-based query's encoder takes the timestep too
+        return [{"states": w["states"][:, -1], "rtg": w["rtg"][:, -1], **({"timesteps": w["timesteps"][:, -1]} if with_t else {})}
+                for w in feeds]
     raise ValueError(f"quantize_bundle: static int8 of {key!r} is not supported (only policy, plan_encoder)")
 
 
@@ -444,8 +446,8 @@ class ShadowActor:
         self.plan_dim = primary.plan_dim
         self.diffs: list[np.ndarray] = []
 
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
-        return self.primary.plan(states_norm, rtg_scaled)
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray, timesteps: np.ndarray | None = None) -> np.ndarray:
+        return self.primary.plan(states_norm, rtg_scaled, timesteps)
 
     def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
         args = (rtg, states, plans, actions, timesteps, attention_mask)

@@ -1,7 +1,8 @@
 """The torch implementation of :class:`dtpro_core.rollout.Actor` (eval mode, no grad).
 
-``plan`` returns the z the policy consumes: the encoder's output, standardized with the run's
-dataset z statistics when it has them.
+``plan`` returns the z the policy consumes: the encoder's output for the run's plan query
+(:class:`training.models.plan_query.QueriedPlanEncoder`; a bare encoder is the paper's query),
+standardized with the run's dataset z statistics when it has them.
 """
 
 from __future__ import annotations
@@ -12,18 +13,21 @@ import torch
 from dtpro_core.features import PlanStandardizer
 from training.models.decision_transformer import DecisionTransformer
 from training.models.plan_coder import PlanEncoder
+from training.models.plan_query import QueriedPlanEncoder
 
 
 class TorchActor:
     def __init__(
         self,
         policy: DecisionTransformer,
-        encoder: PlanEncoder | None,
+        encoder: PlanEncoder | QueriedPlanEncoder | None,
         skip_final_layer: bool = True,
         plan_stats: PlanStandardizer | None = None,
     ):
         self.policy = policy.eval()
         self.plan_stats = plan_stats
+        if isinstance(encoder, PlanEncoder):
+            encoder = QueriedPlanEncoder(encoder, "paper")
         self.encoder = encoder.eval() if encoder is not None else None
         self.context_length = policy.context_length
         self.max_timestep = policy.max_timestep
@@ -36,9 +40,10 @@ class TorchActor:
         return torch.from_numpy(a).to(self.device)
 
     @torch.no_grad()
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray) -> np.ndarray:
+    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray, timesteps: np.ndarray | None = None) -> np.ndarray:
         assert self.encoder is not None
-        z = self.encoder(self._t(states_norm), self._t(rtg_scaled)).cpu().numpy()
+        t = None if timesteps is None else self._t(np.ascontiguousarray(timesteps, np.int64))
+        z = self.encoder(self._t(states_norm), self._t(rtg_scaled), t).cpu().numpy()
         return z if self.plan_stats is None else self.plan_stats(z)
 
     @torch.no_grad()

@@ -9,6 +9,7 @@ run ends with the same weights as an uninterrupted one. The run directory holds:
   plans.npy        z for every dataset step from the frozen encoder (computed once, raw)
   plan_stats.json  the dataset's z mean/std (the policy sees standardized z) and the per-subgoal
                    decode errors with real vs shuffled z
+  value.pt         V_τ(s, t) of the run-time plan query (plan_query "value" / "min_value" only)
   stage2.pt        policy + optimiser + RNG state
   metrics.jsonl    one line per logged step and per evaluation
   result.json      final evaluation and wall time per stage (also appended to the ledger)
@@ -36,6 +37,7 @@ from training.device import autocast, device_info, resolve_device, resolve_numer
 from training.device import native_bf16 as _native_bf16
 from training.models.decision_transformer import DecisionTransformer, PolicyConfig
 from training.models.plan_coder import PlanCoder, subgoal_decode_errors
+from training.models.plan_query import QueriedPlanEncoder, ReturnValue, fit_value
 from training.plan_search import build_subgoal_dataset
 from training.sequence_data import DeviceBatches, PreparedData, sample_plan_batch
 from training.subgoal_noise import add_subgoal_noise
@@ -55,6 +57,21 @@ class RunArtifacts:
     wall_s: dict[str, float] = field(default_factory=dict)
     losses: dict[str, list[float]] = field(default_factory=dict)
     diagnostics: dict[str, Any] = field(default_factory=dict)  # e.g. RTG relabelling error
+    value: ReturnValue | None = None  # V_τ of the plan query (None: plan_query "paper", or plain DT)
+    data: PreparedData | None = None  # the network-unit arrays (coverage diagnostics); None from load_run
+
+    def planner(self, plan_query: str | None = None) -> QueriedPlanEncoder | None:
+        """The run's plan encoder behind its run-time query (``plan_query`` overrides); None for DT."""
+        if self.coder is None:
+            return None
+        mode = plan_query or self.cfg.plan_query
+        return QueriedPlanEncoder(self.coder.encoder, mode, self.value if mode != "paper" else None).eval()
+
+    def actor(self, plan_query: str | None = None):
+        """A :class:`training.torch_actor.TorchActor` acting as this run's bundle would."""
+        from training.torch_actor import TorchActor
+
+        return TorchActor(self.policy, self.planner(plan_query), plan_stats=self.plan_stats)
 
 
 class Logger:
@@ -302,6 +319,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
     coder = None
     plans = None
     plan_stats = None
+    value = None
     diagnostics: dict[str, Any] = {}
     if cfg.method == "dtpro":
         plan_rtg = rtg
@@ -365,6 +383,10 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         for p in coder.parameters():
             p.requires_grad_(False)
         coder.eval()
+        if cfg.plan_query != "paper":
+            t = time.perf_counter()
+            value = fit_or_load_value(cfg, data, run_dir, s1, device, log)
+            wall["value_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
     torch.manual_seed(cfg.seed)
@@ -386,7 +408,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
 
         def eval_hook(step: int) -> None:
             if step % cfg.eval_every == 0 and step < cfg.stage2_steps:
-                res = evaluate_run(policy, coder, norm, ds, cfg, target, plan_stats)
+                res = evaluate_run(policy, coder, norm, ds, cfg, target, plan_stats, value=value)
                 log.record({"stage": "eval", "step": step, **res})
                 log.line(f"[eval] step {step}: normalized {res.get('normalized_score_mean', float('nan')):.1f}")
                 policy.train()
@@ -396,7 +418,36 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
         policy_step, run_dir / "stage2.pt", rng2, log, cfg, on_checkpoint=eval_hook,
     )
     wall["stage2_s"] = time.perf_counter() - t
-    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, plan_stats, plans, wall, losses, diagnostics)
+    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, plan_stats, plans, wall, losses, diagnostics,
+                        value=value, data=data)
+
+
+def fit_or_load_value(cfg: TrainConfig, data: PreparedData, run_dir: Path, seed: int,
+                      device: torch.device | str, log: Logger) -> ReturnValue:
+    """V_τ(s, t) for the plan query, fitted on the data's own RTG (what the encoder was trained on) and
+    saved as value.pt; a resumed run loads it. A few seconds: no intermediate checkpoints."""
+    path = run_dir / "value.pt"
+    if path.is_file():
+        value = load_value(path, cfg, data.states.shape[1], device)
+        log.line(f"[value] loaded {path}")
+        return value
+    value = fit_value(data.states, data.rtg, data.timesteps, cfg.max_timestep, expectile=cfg.value_expectile,
+                      steps=cfg.value_steps, hidden=cfg.value_hidden, lr=cfg.value_lr,
+                      batch_size=cfg.value_batch_size, seed=seed, device=device, log=log.line,
+                      log_every=max(cfg.log_every, 1) * 5)
+    tmp = path.with_name(path.name + ".partial")
+    torch.save({"model": value.state_dict()}, tmp)
+    tmp.replace(path)
+    return value
+
+
+def load_value(path: Path, cfg: TrainConfig, obs_dim: int, device: torch.device | str) -> ReturnValue:
+    value = ReturnValue(obs_dim, cfg.max_timestep, cfg.value_hidden).to(device)
+    value.load_state_dict(torch.load(path, weights_only=False, map_location=device)["model"])
+    value.eval()
+    for p in value.parameters():
+        p.requires_grad_(False)
+    return value
 
 
 def _base_dataset_rtg(cfg: TrainConfig, ds: OfflineDataset) -> np.ndarray | None:
@@ -438,7 +489,9 @@ def relabel_rtg(cfg: TrainConfig, ds: OfflineDataset, data: PreparedData, run_di
             model.load_state_dict(torch.load(path, weights_only=False, map_location=device or "cpu")["model"])
             log.line(f"[critic] loaded {path}")
         else:
-            model = train_critic(data.states, data.actions, starts, ends, returns, cfg.rtg_scale, ccfg, cfg.seed,
+            # the critic is part of stage 1 (plan search runs on its RTG): it takes stage 1's seed
+            s1 = cfg.seed if cfg.stage1_seed < 0 else cfg.stage1_seed
+            model = train_critic(data.states, data.actions, starts, ends, returns, cfg.rtg_scale, ccfg, s1,
                                  log=log.line, log_every=cfg.log_every, device=device,
                                  bf16=cfg.critic_bf16(bool(cfg.bf16)))
             tmp = path.with_name(path.name + ".partial")
@@ -472,7 +525,7 @@ def load_run(run_dir: str | Path, device: torch.device | str = "cpu") -> RunArti
     norm = Normalizer(stats.state_mean, stats.state_std, cfg.rtg_scale)
     target = cfg.target_return or float(stats.episode_returns.max())
     coder = None
-    plan_stats = plans = None
+    plan_stats = plans = value = None
     if cfg.method == "dtpro":
         coder = build_plan_coder(cfg, ds.obs_dim).to(device)
         coder.load_state_dict(torch.load(run_dir / "stage1.pt", weights_only=False, map_location=device)["model"])
@@ -483,7 +536,9 @@ def load_run(run_dir: str | Path, device: torch.device | str = "cpu") -> RunArti
                       else PlanStandardizer.identity(cfg.plan_dim))
         if (run_dir / "plans.npy").is_file():
             plans = plan_stats(np.load(run_dir / "plans.npy"))
+        if cfg.plan_query != "paper":
+            value = load_value(run_dir / "value.pt", cfg, ds.obs_dim, device)
     policy = build_policy(cfg, ds.obs_dim, ds.act_dim).to(device)
     policy.load_state_dict(torch.load(run_dir / "stage2.pt", weights_only=False, map_location=device)["model"])
     policy.eval()
-    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, plan_stats, plans)
+    return RunArtifacts(cfg, run_dir, ds, norm, policy, coder, target, plan_stats, plans, value=value)

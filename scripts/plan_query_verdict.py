@@ -1,0 +1,159 @@
+"""Apply the rule of studies/plan_query.yaml to the ledger, as written there, and print its tables.
+
+    python scripts/plan_query_verdict.py                    # markdown to stdout
+    python scripts/plan_query_verdict.py --json out.json    # and the numbers
+
+Per dataset: the three query modes' scores over the study's seeds (each row was evaluated with all
+three on the same evaluation seeds: a paired design), the paired differences against the paper's
+query with a one-sided paired t-test, P(improvement), the two-sided 95% t interval, the win / lose
+calls of the rule, DT's rows on the same dataset beside them, and the coverage of each query.
+A dataset with fewer than the study's seeds is listed as incomplete and decides nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.stats
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from training import ledger, results  # noqa: E402
+from training import statistics as st  # noqa: E402
+from training.config import build_config  # noqa: E402
+
+STUDY = ROOT / "studies" / "plan_query.yaml"
+CANDIDATES = ("value", "min_value")
+ALPHA, MIN_P_IMPROVEMENT = 0.05, 0.7
+
+
+def study_cells(study: dict[str, Any]) -> list[tuple[str, list[int]]]:
+    return [(d, list(b["seeds"])) for b in study["grid"] for d in b["datasets"]]
+
+
+def study_variant(study: dict[str, Any], dataset: str) -> str:
+    sets = [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in study["set"].items()]
+    cfg = build_config(dataset=dataset, preset=study["preset"], method="dtpro", overrides=sets)
+    return cfg.hash(include_seed=False)
+
+
+def dataset_verdict(rows: list[dict[str, Any]], dt_rows: list[dict[str, Any]], seeds: list[int]) -> dict[str, Any]:
+    by_seed = {r["seed"]: r for r in rows}  # the newest row of each seed (ledger order)
+    have = [s for s in seeds if s in by_seed]
+    out: dict[str, Any] = {"seeds_planned": seeds, "seeds_done": have, "complete": len(have) == len(seeds)}
+    if len(have) < 2:
+        return out
+    pq = [by_seed[s]["diagnostics"]["plan_query"] for s in have]
+    score = {m: np.array([p["scores"][m]["normalized_score"] for p in pq]) for m in ("paper", *CANDIDATES)}
+    out["scores"] = {m: v.round(3).tolist() for m, v in score.items()}
+    out["zeroed_z"] = [by_seed[s]["normalized_score_zeroed_z"] for s in have]
+    out["shuffled_z"] = [by_seed[s]["normalized_score_shuffled_z"] for s in have]
+    dt = np.array([r["normalized_score"] for r in dt_rows])
+    out["dt"] = {"n": int(dt.size), "mean": float(dt.mean()) if dt.size else None,
+                 "std": st.sample_std(dt) if dt.size > 1 else None}
+    for m in ("paper", *CANDIDATES):
+        x = score[m]
+        entry: dict[str, Any] = {"mean": float(x.mean()), "std": st.sample_std(x)}
+        if m != "paper":
+            d = x - score["paper"]
+            n = d.size
+            half = scipy.stats.t.ppf(0.975, n - 1) * d.std(ddof=1) / np.sqrt(n) if d.std(ddof=1) > 0 else 0.0
+            p_one = float(scipy.stats.ttest_rel(x, score["paper"], alternative="greater").pvalue) if d.std(ddof=1) > 0 else float("nan")
+            pi = st.probability_of_improvement(x, score["paper"])
+            ci = (float(d.mean() - half), float(d.mean() + half))
+            entry |= {"delta_mean": float(d.mean()), "delta_ci95": ci, "paired_p_one_sided": p_one,
+                      "p_improvement": pi, "wins": bool(p_one < ALPHA and pi > MIN_P_IMPROVEMENT),
+                      "loses": bool(ci[1] < 0)}
+        if dt.size > 1:
+            c = st.compare(x, dt)
+            entry["vs_dt"] = {"difference": c.difference, "difference_ci": c.difference_ci, "welch_p": c.welch_p,
+                              "p_improvement": c.p_improvement}
+        cov = [p["coverage"].get(m) for p in pq if p["coverage"].get(m)]
+        if cov:
+            entry["coverage"] = {
+                "pct_global_p50": float(np.median([c["pct_global"]["p50"] for c in cov])),
+                "pct_near_state_p50": float(np.median([c["pct_near_state"]["p50"] for c in cov])),
+                "pct_near_state_time_p50": float(np.median([c["pct_near_state_time"]["p50"] for c in cov])),
+                "share_above_near_state_time_max": float(np.median([c["share_above_near_state_time_max"] for c in cov])),
+                "share_above_data_max": float(np.median([c["share_above_data_max"] for c in cov])),
+                "query_p50_reward_units": float(np.median([c["query_reward_units"]["p50"] for c in cov])),
+            }
+        out[m] = entry
+    return out
+
+
+def verdict(all_rows: list[dict[str, Any]], study: dict[str, Any]) -> dict[str, Any]:
+    clean = results.split_clean(all_rows)[0]
+    per: dict[str, Any] = {}
+    for dataset, seeds in study_cells(study):
+        variant = study_variant(study, dataset)
+        rows = [r for r in clean if r["dataset"] == dataset and r.get("variant") == variant]
+        dt_variant = results.default_variant(dataset, "dt")
+        dt_rows = [r for r in clean if r["dataset"] == dataset and r["method"] == "dt" and r.get("variant") == dt_variant]
+        per[dataset] = dataset_verdict(rows, dt_rows, seeds) | {"variant": variant, "dt_variant": dt_variant}
+    complete = all(v["complete"] for v in per.values())
+    qualified = [c for c in CANDIDATES if complete and any(v[c]["wins"] for v in per.values())
+                 and not any(v[c]["loses"] for v in per.values())]
+    best = max(qualified, key=lambda c: sum(v[c]["delta_mean"] for v in per.values())) if qualified else None
+    return {"datasets": per, "complete": complete, "qualified": qualified,
+            "default": (best or "paper") if complete else None}
+
+
+def _f(x: float | None, signed: bool = False) -> str:
+    return "–" if x is None else (f"{x:+.1f}" if signed else f"{x:.1f}")
+
+
+def render(v: dict[str, Any]) -> str:
+    lines = ["| dataset | seeds | DT | paper query | value | min_value | value − paper [95% CI], p, P(impr.) | "
+             "min_value − paper [95% CI], p, P(impr.) | zeroed z | shuffled z |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for d, x in v["datasets"].items():
+        if "paper" not in x:
+            lines.append(f"| {d} | {len(x['seeds_done'])}/{len(x['seeds_planned'])} | | | | | | | | |")
+            continue
+        cells = [f"{_f(x[m]['mean'])} ± {_f(x[m]['std'])}" for m in ("paper", *CANDIDATES)]
+        diffs = [f"{_f(x[c]['delta_mean'], True)} [{_f(x[c]['delta_ci95'][0], True)}, {_f(x[c]['delta_ci95'][1], True)}], "
+                 f"{x[c]['paired_p_one_sided']:.3f}, {x[c]['p_improvement']:.2f}"
+                 f"{' **wins**' if x[c]['wins'] else ''}{' **loses**' if x[c]['loses'] else ''}" for c in CANDIDATES]
+        dt = f"{_f(x['dt']['mean'])} ± {_f(x['dt']['std'])} (n={x['dt']['n']})" if x["dt"]["n"] else "–"
+        lines.append(f"| {d} | {len(x['seeds_done'])}/{len(x['seeds_planned'])} | {dt} | " + " | ".join(cells + diffs)
+                     + f" | {_f(float(np.mean(x['zeroed_z'])))} | {_f(float(np.mean(x['shuffled_z'])))} |")
+    lines += ["", "Coverage (median over seeds of each run's figure; percentiles of the query among the data's "
+              "returns-to-go; training/plan_coverage.py):", "",
+              "| dataset | query | query p50 (reward units) | pct among all data | pct near S_t | pct near (S_t, t) | "
+              "above the local (S_t, t) max | above the data max |", "|---|---|---|---|---|---|---|---|"]
+    for d, x in v["datasets"].items():
+        for m in ("paper", *CANDIDATES):
+            c = x.get(m, {}).get("coverage")
+            if c:
+                lines.append(f"| {d} | {m} | {c['query_p50_reward_units']:.1f} | {c['pct_global_p50']:.1f} | "
+                             f"{c['pct_near_state_p50']:.1f} | {c['pct_near_state_time_p50']:.1f} | "
+                             f"{c['share_above_near_state_time_max']:.0%} | {c['share_above_data_max']:.0%} |")
+    lines += ["", ("**Verdict (the study's rule):** default plan query = `" + v["default"] + "`"
+                   + (f" (qualified: {', '.join(v['qualified'])})" if v["qualified"] else " (no candidate qualified)"))
+              if v["complete"] else "**Verdict:** not yet: the study is incomplete (the rule needs every seed of every dataset)."]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--ledger", default=str(ROOT / ledger.LEDGER))
+    ap.add_argument("--json", default=None, help="also write the numbers here")
+    args = ap.parse_args()
+    study = yaml.safe_load(STUDY.read_text())
+    v = verdict(ledger.load(Path(args.ledger)), study)
+    print(render(v))
+    if args.json:
+        Path(args.json).write_text(json.dumps(v, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
