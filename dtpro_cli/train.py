@@ -20,7 +20,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", default=None,
                    help="evaluation env id, e.g. maze2d-umaze-dense or hopper (default: the one the data names: "
                         "its sidecar, Minari env_spec, or D4RL/Minari name; docs/datasets.md)")
-    p.add_argument("--method", choices=("dtpro", "dt"), default=None,
+    p.add_argument("--method", choices=("dtpro", "dt", "dt-transformers"), default=None,
                    help="DT-Pro or the plain-DT baseline (default dtpro)")
     p.add_argument("--seed", type=int, default=None, help="default 0")
     p.add_argument("--device", default=None,

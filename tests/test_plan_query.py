@@ -181,3 +181,38 @@ def test_a_run_with_stage1_seed_trains_the_critic_of_the_run_with_that_seed(tiny
     assert same.keys() == other.keys()
     assert all(torch.equal(same[k], other[k]) for k in same)
     assert not all(torch.equal(same[k], own[k]) for k in same)
+
+
+def test_the_peer_dt_of_transformers_trains_in_our_loop_and_acts_through_our_evaluator(tiny_dataset_dir, tmp_path):
+    from transformers import DecisionTransformerModel
+
+    from training.evaluate import evaluate_run
+
+    cfg = build_config(dataset=DATASET, preset="smoke", method="dt-transformers", data_dir=str(tiny_dataset_dir),
+                       run_dir=str(tmp_path / "peer"), eval_episodes=1,
+                       overrides=["stage2_steps=60", "lr=0.001", "warmup_steps=5", "log_every=1", "checkpoint_every=30"])
+    art = train(cfg, quiet=True)
+    assert isinstance(art.policy.model, DecisionTransformerModel)  # their network, not ours
+    losses = art.losses["stage2"]
+    assert np.mean(losses[-10:]) < 0.8 * np.mean(losses[:10])  # it learns the data's actions
+    again = load_run(tmp_path / "peer")  # the checkpoint restores the same network
+    s, r, _ = _inputs(3)
+    window = {"rtg": np.repeat(r[:, None], 20, 1), "states": np.repeat(s[:, None], 20, 1),
+              "plans": np.zeros((3, 20, 1), np.float32), "actions": np.zeros((3, 20, 2), np.float32),
+              "timesteps": np.tile(np.arange(20), (3, 1)), "attention_mask": np.ones((3, 20), np.float32)}
+    np.testing.assert_allclose(art.actor().act(**window), again.actor().act(**window), atol=1e-6)
+    ev = evaluate_run(art.policy, None, art.normalizer, art.dataset, cfg, art.target_return)
+    assert ev["n_episodes"] == 1 and ev["length_mean"] == HORIZON and np.isfinite(ev["return_mean"])
+
+
+def test_a_row_trained_with_eval_every_carries_its_learning_curve_ending_at_its_score(tiny_dataset_dir, tmp_path):
+    from training.pipeline import train_and_record
+
+    cfg = build_config(dataset=DATASET, preset="smoke", method="dt", data_dir=str(tiny_dataset_dir),
+                       run_dir=str(tmp_path / "curve"), eval_episodes=1,
+                       overrides=["stage2_steps=6", "checkpoint_every=2", "eval_every=2"])
+    row = train_and_record(cfg, write_ledger=False, quiet=True)
+    curve = row["learning_curve"]
+    assert [p["step"] for p in curve] == [2, 4, 6]
+    assert curve[-1]["normalized_score"] == row["normalized_score"]  # the reported score is the last checkpoint's
+    assert len({p["return_mean"] for p in curve}) > 1  # the policy changed between evaluations

@@ -31,7 +31,7 @@ from training.models.choices import DEFAULT_ATTN_IMPL, AttnImpl, DecoderQueries,
 CONFIG_DIR = Path(__file__).parent / "configs"
 
 # The run-level choice fields (the model's own choices are training/models/choices.py's).
-Method = Literal["dtpro", "dt"]
+Method = Literal["dtpro", "dt", "dt-transformers"]  # the last: transformers' DT (training/models/peer_dt.py)
 SubgoalMethod = Literal["rtg", "random", "fixed"]
 RtgSource = Literal["dataset", "critic", "uniform"]
 CriticNumerics = Literal["run", "bf16"]
@@ -85,7 +85,8 @@ class TrainConfig:
     dataset: str = "maze2d-umaze-dense"  # dataset id (in data_dir) or a path to a .hdf5 / Minari folder
     data_dir: str = "datasets"  # where dataset ids are looked up (env DTPRO_DATA_DIR)
     env: str | None = None  # evaluation env id (dtpro_core.envs.registry); None = from the data (training/data/env_resolution.py)
-    method: Method = "dtpro"  # "dtpro" (plan token) or "dt" (the same policy with the plan token off)
+    method: Method = "dtpro"  # "dtpro" (plan token) or "dt" (the same policy with the plan token off);
+    #                           "dt-transformers": the peer DT of the transformers library, same sizes and loop
     seed: int = 0  # seeds torch, numpy sampling and evaluation resets
     stage1_seed: int = -1  # seed of plan search + plan coding alone; -1 = `seed` (a study of which stage
     #                        decides a seed's score: stage 1 of one seed under stage 2 of another)

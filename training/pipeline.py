@@ -36,6 +36,19 @@ def preflight(cfg: TrainConfig, quiet: bool = False) -> dict[str, Any]:
     return out
 
 
+def learning_curve(run_dir: Path, final_step: int, final: dict[str, Any]) -> list[dict[str, Any]]:
+    """The ``eval_every`` evaluations of a run (from its metrics.jsonl, so a resumed run keeps the ones
+    before its restart; the newest per step), then the last checkpoint's: the row's learning curve."""
+    points: dict[int, dict[str, Any]] = {}
+    path = Path(run_dir) / "metrics.jsonl"
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        rec = json.loads(line)
+        if rec.get("stage") == "eval" and rec.get("step", final_step) < final_step:
+            points[int(rec["step"])] = {"step": int(rec["step"]), **_scores(rec)}
+    points[final_step] = {"step": final_step, **_scores(final)}
+    return [points[k] for k in sorted(points)]
+
+
 def _scores(ev: dict[str, Any]) -> dict[str, Any]:
     return {"normalized_score": ev.get("normalized_score_mean"), "return_mean": ev["return_mean"],
             **({"success_rate": ev["success_rate"]} if "success_rate" in ev else {})}
@@ -170,6 +183,8 @@ def train_and_record(
     }
     if art.diagnostics:
         result["diagnostics"] = art.diagnostics
+    if cfg.eval_every:  # evaluated on the evaluation seeds along the way; the score is still the last checkpoint's
+        result["learning_curve"] = learning_curve(art.run_dir, cfg.stage2_steps, ev)
     (art.run_dir / "result.json").write_text(json.dumps({**result, "eval": ev}, indent=2) + "\n")
     if write_ledger and score is not None:
         ledger.append(result, path, rev=rev)

@@ -54,7 +54,7 @@ class GridBlock(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     datasets: list[str] = Field(min_length=1)
-    methods: list[Literal["dtpro", "dt"]] = Field(min_length=1)
+    methods: list[Literal["dtpro", "dt", "dt-transformers"]] = Field(min_length=1)
     variants: list[dict[str, Any]] = Field(default_factory=lambda: [{}], min_length=1)
     seeds: list[int] = Field(min_length=1)
 

@@ -238,6 +238,11 @@ def policy_config(cfg: TrainConfig, obs_dim: int, act_dim: int) -> PolicyConfig:
 
 
 def build_policy(cfg: TrainConfig, obs_dim: int, act_dim: int) -> DecisionTransformer:
+    if cfg.method == "dt-transformers":  # the peer baseline: another implementation, the same everything else
+        from training.models.peer_dt import PeerDecisionTransformer
+
+        return PeerDecisionTransformer(obs_dim, act_dim, cfg.context_length, cfg.max_timestep, cfg.embed_dim,  # type: ignore[return-value]
+                                       cfg.n_layers, cfg.n_heads, cfg.dropout)
     return DecisionTransformer(policy_config(cfg, obs_dim, act_dim))
 
 
