@@ -122,7 +122,10 @@ def _cmd_results(args: argparse.Namespace) -> int:
         print(f"{args.readme}: {'updated' if changed else 'already up to date'}", file=sys.stderr)
     if doc is not None:
         figures = Path(args.figures) if args.figures else doc.parent / "figures"
-        for path in results.write_all(rows, doc, figures, args.datasets, source=args.ledger):
+        from training.query_study import render_sections
+
+        for path in results.write_all(rows, doc, figures, args.datasets, source=args.ledger,
+                                      extra_sections=render_sections(rows)):
             print(f"wrote {path}", file=sys.stderr)
     elif args.figures:
         for path in results.draw_all_figures(rows, args.figures, args.datasets):

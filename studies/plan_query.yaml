@@ -12,7 +12,8 @@
 # seed s (a check that the training path did not change; reported, not part of the rule).
 # V_τ: expectile τ = 0.9, 3,000 Adam steps, fixed before the runs (never tuned on evaluation seeds).
 #
-# THE RULE (applied as written, whatever it says; scripts/plan_query_verdict.py computes it):
+# THE RULE (applied as written, whatever it says; training/query_study.py computes it, and
+# `dtpro results --readme README.md` puts it in docs/results.md):
 #   For each dataset d and candidate c in {value, min_value}, with δ_s = score_c(s) − score_paper(s)
 #   over the seeds of d (all ten, or the rule is not applied):
 #   - c WINS on d if the one-sided paired t-test of mean δ > 0 has p < 0.05 AND the probability of

@@ -216,3 +216,45 @@ def test_a_row_trained_with_eval_every_carries_its_learning_curve_ending_at_its_
     assert [p["step"] for p in curve] == [2, 4, 6]
     assert curve[-1]["normalized_score"] == row["normalized_score"]  # the reported score is the last checkpoint's
     assert len({p["return_mean"] for p in curve}) > 1  # the policy changed between evaluations
+
+
+def _study_rows(delta_value: dict[str, float], seeds=range(10), drop: tuple[str, int] | None = None) -> list[dict]:
+    """Ledger rows of studies/plan_query.yaml: paper ~ N(40, 5) per seed; value = paper + delta (+ noise);
+    min_value = paper exactly."""
+    from training.query_study import STUDY, study_cells, study_variant
+    from training.sweep import load_study
+
+    study = load_study(STUDY)
+    rng = np.random.default_rng(0)
+    rows = []
+    for dataset, _ in study_cells(study):
+        variant = study_variant(study, dataset)
+        for s in seeds:
+            if drop == (dataset, s):
+                continue
+            paper = 40 + 5 * rng.normal()
+            value = paper + delta_value[dataset] + rng.normal()
+            scores = {"paper": {"normalized_score": paper}, "value": {"normalized_score": value},
+                      "min_value": {"normalized_score": paper}}
+            rows.append({"dataset": dataset, "method": "dtpro-min-value-query", "seed": s, "variant": variant,
+                         "git_rev": "abc1234", "normalized_score": paper, "normalized_score_zeroed_z": 10.0,
+                         "normalized_score_shuffled_z": 9.0,
+                         "diagnostics": {"plan_query": {"mode": "min_value", "scores": scores, "coverage": {}}}})
+    return rows
+
+
+def test_the_plan_query_rule_is_applied_as_the_study_file_writes_it():
+    from training.query_study import STUDY, study_cells, verdict
+    from training.sweep import load_study
+
+    study = load_study(STUDY)
+    datasets = [d for d, _ in study_cells(study)]
+    everywhere = verdict(_study_rows(dict.fromkeys(datasets, 4.0)), study)
+    assert everywhere["default"] == "value" and everywhere["qualified"] == ["value"]
+    # wins on one dataset but loses on another: the paper's query stays
+    mixed = {d: 4.0 for d in datasets} | {datasets[-1]: -4.0}
+    v = verdict(_study_rows(mixed), study)
+    assert v["datasets"][datasets[0]]["value"]["wins"] and v["datasets"][datasets[-1]]["value"]["loses"]
+    assert v["default"] == "paper"
+    # a single seed missing anywhere: no verdict at all
+    assert verdict(_study_rows(dict.fromkeys(datasets, 4.0), drop=(datasets[1], 3)), study)["default"] is None

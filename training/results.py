@@ -345,9 +345,11 @@ def _comparison_columns(groups: dict[tuple[str, str, str], list[dict[str, Any]]]
 
 # ------------------------------------------------------------------------------- the doc
 def render_doc(rows: Sequence[Row], datasets: Sequence[str], figures: Sequence[Path] = (),
-               doc_dir: Path = Path("docs"), source: str = "benchmarks/ledger.jsonl") -> str:
-    """docs/results.md: the headline, every variant (with DT-Pro − DT where a DT counterpart exists),
-    the ablation and robustness studies, and the figures."""
+               doc_dir: Path = Path("docs"), source: str = "benchmarks/ledger.jsonl",
+               extra_sections: Sequence[str] = ()) -> str:
+    """docs/results.md: the headline, the studies' own sections (``extra_sections``: the plan query
+    and the peer DT, training/query_study.py), every variant (with DT-Pro − DT where a DT counterpart
+    exists), the ablation and robustness studies, and the figures."""
     clean, dirty = split_clean(rows)
     rel = [Path(os.path.relpath(p, doc_dir)).as_posix() for p in figures]
     seed_figs = [p for p in rel if Path(p).name.startswith("results-")]
@@ -361,6 +363,7 @@ def render_doc(rows: Sequence[Row], datasets: Sequence[str], figures: Sequence[P
         render_headline(rows),
         *[f"![{Path(p).stem}]({p})" for p in seed_figs],
         "Each dot is one seed's score; the diamond and its bar are the mean and its 95% bootstrap interval.",
+        *extra_sections,
         "## Every variant",
         render_table(clean, comparisons=True),
         "## Ablation and robustness studies (paper §5.3, App. D.2–D.3)",
@@ -412,14 +415,14 @@ def draw_seed_plots(rows: Sequence[Row], out_dir: str | Path) -> list[Path]:
 
 # --------------------------------------------------------------------------- everything
 def write_all(rows: Sequence[Row], doc: Path, figures_dir: Path, datasets: Sequence[str] | None = None,
-              source: str = "benchmarks/ledger.jsonl") -> list[Path]:
+              source: str = "benchmarks/ledger.jsonl", extra_sections: Sequence[str] = ()) -> list[Path]:
     """docs/results.md and its figures (the seed dot plots and the ablation figures); the paths written.
     ``datasets``: whose ablation studies to show (default: every dataset with a study row)."""
     clean = split_clean(rows)[0]
     datasets = study_datasets(clean) if datasets is None else datasets
     figs = draw_all_figures(rows, figures_dir, datasets)
     doc.parent.mkdir(parents=True, exist_ok=True)
-    doc.write_text(render_doc(rows, datasets, figs, doc_dir=doc.parent, source=source))
+    doc.write_text(render_doc(rows, datasets, figs, doc_dir=doc.parent, source=source, extra_sections=extra_sections))
     return [doc, *figs]
 
 

@@ -1,7 +1,10 @@
-"""Apply the rule of studies/plan_query.yaml to the ledger, as written there, and print its tables.
+"""The two studies of the plan's worth, their rules applied to the ledger as their study files write them.
 
-    python scripts/plan_query_verdict.py                    # markdown to stdout
-    python scripts/plan_query_verdict.py --json out.json    # and the numbers
+- ``studies/plan_query.yaml``: the run-time plan query (paper / value / min_value), paired per seed.
+- ``studies/peer_dt.yaml``: our DT against the transformers library's DT.
+
+``dtpro results`` puts both sections in docs/results.md;
+``python -m training.query_study [--json out.json]`` prints them (and writes the numbers).
 
 Per dataset: the three query modes' scores over the study's seeds (each row was evaluated with all
 three on the same evaluation seeds: a paired design), the paired differences against the paper's
@@ -14,33 +17,31 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import scipy.stats
-import yaml
+
+from training import ledger, results
+from training import statistics as st
+from training.config import build_config
+from training.sweep import Study, load_study
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from training import ledger, results  # noqa: E402
-from training import statistics as st  # noqa: E402
-from training.config import build_config  # noqa: E402
-
 STUDY = ROOT / "studies" / "plan_query.yaml"
+PEER_STUDY = ROOT / "studies" / "peer_dt.yaml"
 CANDIDATES = ("value", "min_value")
 ALPHA, MIN_P_IMPROVEMENT = 0.05, 0.7
 
 
-def study_cells(study: dict[str, Any]) -> list[tuple[str, list[int]]]:
-    return [(d, list(b["seeds"])) for b in study["grid"] for d in b["datasets"]]
+def study_cells(study: Study, method: str = "dtpro") -> list[tuple[str, list[int]]]:
+    return [(d, list(b.seeds)) for b in study.grid for d in b.datasets if method in b.methods]
 
 
-def study_variant(study: dict[str, Any], dataset: str) -> str:
-    sets = [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in study["set"].items()]
-    cfg = build_config(dataset=dataset, preset=study["preset"], method="dtpro", overrides=sets)
+def study_variant(study: Study, dataset: str, method: str = "dtpro") -> str:
+    sets = [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in study.set.items()]
+    cfg = build_config(dataset=dataset, preset=study.preset, method=method, overrides=sets)
     return cfg.hash(include_seed=False)
 
 
@@ -89,7 +90,7 @@ def dataset_verdict(rows: list[dict[str, Any]], dt_rows: list[dict[str, Any]], s
     return out
 
 
-def verdict(all_rows: list[dict[str, Any]], study: dict[str, Any]) -> dict[str, Any]:
+def verdict(all_rows: list[dict[str, Any]], study: Study) -> dict[str, Any]:
     clean = results.split_clean(all_rows)[0]
     per: dict[str, Any] = {}
     for dataset, seeds in study_cells(study):
@@ -142,16 +143,71 @@ def render(v: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def peer_verdict(all_rows: list[dict[str, Any]], study: Study) -> dict[str, Any]:
+    """studies/peer_dt.yaml's rule per dataset: our DT's default rows against the peer's."""
+    clean = ledger.latest_per_seed(results.split_clean(all_rows)[0])
+    out: dict[str, Any] = {}
+    for dataset, seeds in study_cells(study, "dt-transformers"):
+        peer_v = study_variant(study, dataset, "dt-transformers")
+        ours_v = results.default_variant(dataset, "dt")
+        peer = [r["normalized_score"] for r in clean if r["dataset"] == dataset and r.get("variant") == peer_v]
+        ours = [r["normalized_score"] for r in clean if r["dataset"] == dataset and r.get("variant") == ours_v]
+        entry: dict[str, Any] = {"peer_variant": peer_v, "dt_variant": ours_v, "seeds_planned": len(seeds),
+                                 "n_peer": len(peer), "n_dt": len(ours)}
+        if len(peer) >= 2 and len(ours) >= 2:
+            c = st.compare(peer, ours)
+            lo, hi = c.difference_ci
+            entry |= {"peer_mean": c.mean_x, "peer_std": c.std_x, "dt_mean": c.mean_y, "dt_std": c.std_y,
+                      "difference": c.difference, "difference_ci": c.difference_ci, "welch_p": c.welch_p,
+                      "p_improvement": c.p_improvement,
+                      "call": ("our DT is weak" if lo > 0 else "ours is stronger" if hi < 0 else "ours matches the peer")
+                      + ("" if len(peer) >= len(seeds) else " (so far: the study is incomplete)")}
+        out[dataset] = entry
+    return out
+
+
+def render_peer(v: dict[str, Any]) -> str:
+    lines = ["| dataset | n (peer / ours) | peer DT (transformers) | our DT | peer − ours [95% CI] | Welch p | "
+             "P(peer > ours) | the rule's call |", "|---|---|---|---|---|---|---|---|"]
+    for d, x in v.items():
+        if "difference" not in x:
+            lines.append(f"| {d} | {x['n_peer']}/{x['seeds_planned']} / {x['n_dt']} | | | | | | not yet |")
+            continue
+        lo, hi = x["difference_ci"]
+        lines.append(f"| {d} | {x['n_peer']} / {x['n_dt']} | {x['peer_mean']:.1f} ± {x['peer_std']:.1f} | "
+                     f"{x['dt_mean']:.1f} ± {x['dt_std']:.1f} | {x['difference']:+.1f} [{lo:+.1f}, {hi:+.1f}] | "
+                     f"{results.fmt_p(x['welch_p'])} | {x['p_improvement']:.2f} | {x['call']} |")
+    return "\n".join(lines)
+
+
+def render_sections(rows: list[dict[str, Any]]) -> list[str]:
+    """The two sections of docs/results.md (headings included), from the ledger's rows."""
+    return [
+        "## The run-time plan query (studies/plan_query.yaml)",
+        "Each row of this study is one DT-Pro training evaluated with three plan queries on the same "
+        "evaluation seeds: the paper's R̂_t, V_τ(S_t, t) and min(R̂_t, V_τ) (docs/decisions.md, \"The plan "
+        "query\"). Differences are paired per seed: one-sided paired t-test p, P(improvement) over the seed "
+        "scores, and a two-sided 95% t interval; **wins** and **loses** are the study file's rule, applied as written.",
+        render(verdict(rows, load_study(STUDY))),
+        "## The peer DT (studies/peer_dt.yaml)",
+        "Hugging Face's `DecisionTransformerModel` trained in our loop with our sizes, data and budget, "
+        "scored by our evaluator on the same seeds (training/models/peer_dt.py), against our DT's rows of "
+        "today's default; the call is the study file's rule.",
+        render_peer(peer_verdict(rows, load_study(PEER_STUDY))),
+    ]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ledger", default=str(ROOT / ledger.LEDGER))
     ap.add_argument("--json", default=None, help="also write the numbers here")
     args = ap.parse_args()
-    study = yaml.safe_load(STUDY.read_text())
-    v = verdict(ledger.load(Path(args.ledger)), study)
-    print(render(v))
+    rows = ledger.load(Path(args.ledger))
+    v = verdict(rows, load_study(STUDY))
+    peer = peer_verdict(rows, load_study(PEER_STUDY))
+    print("\n\n".join(render_sections(rows)))
     if args.json:
-        Path(args.json).write_text(json.dumps(v, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps({"plan_query": v, "peer_dt": peer}, indent=2) + "\n")
     return 0
 
 
