@@ -118,7 +118,9 @@ def _cmd_results(args: argparse.Namespace) -> int:
         print(render_ablations(clean, args.datasets or results.study_datasets(clean)))
     if args.readme:
         link = os.path.relpath(doc, Path(args.readme).parent).replace(os.sep, "/")
-        changed = ledger.update_readme(Path(args.readme), results.readme_block(rows, link))
+        from training.query_study import regimes, render_regimes
+
+        changed = ledger.update_readme(Path(args.readme), results.readme_block(rows, link, render_regimes(regimes(rows))))
         print(f"{args.readme}: {'updated' if changed else 'already up to date'}", file=sys.stderr)
     if doc is not None:
         figures = Path(args.figures) if args.figures else doc.parent / "figures"

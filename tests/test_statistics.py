@@ -162,6 +162,9 @@ def test_results_command_writes_the_headline_readme_the_doc_and_the_seed_plot(tm
     text = readme.read_text()
     block = text.split(ledger.README_START)[1].split(ledger.README_END)[0]
     assert f"| {DATASET} | 3 / 3 | 31.0 ± 1.0 | 42.0 ± 2.0 |" in block
+    # above it, the plain statement per regime (training/query_study.py), from the same rows
+    assert f"| maze, dense rewards | {DATASET} | 31.0 ± 1.0 (n=3) | – | 42.0 ± 2.0 (n=3) |" in block
+    assert block.index("Where DT-Pro helps, per regime") < block.index(f"| {DATASET} | 3 / 3 |")
     assert "| method |" not in block and "94.0" not in block  # one headline table, not every variant
     assert "[docs/results.md](docs/results.md)" in block and "old" not in text and text.endswith("tail\n")
     doc = (tmp_path / "docs" / "results.md").read_text()

@@ -180,9 +180,92 @@ def render_peer(v: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+# The regimes the README speaks of, each its datasets and the overrides of the CPU preset's default
+# design that make it (fp32 everywhere: results.DEFAULT_OVERRIDES).
+REGIMES: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
+    ("maze, dense rewards", ("maze2d-umaze-dense", "maze2d-medium-dense"), ()),
+    ("maze at 4x the policy budget", ("maze2d-medium-dense",), ("stage2_steps=16000",)),
+    ("locomotion, medium", ("hopper-medium", "walker2d-medium"), ()),
+    ("locomotion, medium-replay", ("hopper-medium-replay", "walker2d-medium-replay"), ()),
+    ("sparse (delayed) rewards", ("hopper-medium-delayed",), ()),
+)
+
+
+def _variant(dataset: str, method: str, overrides: tuple[str, ...]) -> str | None:
+    try:
+        cfg = build_config(dataset=dataset, preset=results.PRESET, method=method,
+                           overrides=[*results.DEFAULT_OVERRIDES, *overrides])
+    except Exception:  # a dataset without a config file still resolves; anything else: no such variant
+        return None
+    return cfg.hash(include_seed=False)
+
+
+def _rows_of(rows: list[dict[str, Any]], dataset: str, method: str, overrides: tuple[str, ...]) -> list[dict[str, Any]]:
+    v = _variant(dataset, method, overrides)
+    return [r for r in rows if r["dataset"] == dataset and r.get("variant") == v]
+
+
+def _cell(scores: list[float]) -> str:
+    return f"{np.mean(scores):.1f} ± {st.sample_std(scores):.1f} (n={len(scores)})" if len(scores) > 1 else (
+        f"{scores[0]:.1f} (n=1)" if scores else "–")
+
+
+def regimes(all_rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per regime and dataset: DT, the peer DT, DT-Pro (today's default, the paper's query) and DT-Pro
+    with the plan-query study's in-support queries (paired rows), with DT-Pro − DT and the call."""
+    clean = ledger.latest_per_seed(results.split_clean(all_rows)[0])
+    study = load_study(STUDY)
+    out = []
+    for regime, datasets, overrides in REGIMES:
+        for d in datasets:
+            dt, peer, dtpro = (_rows_of(clean, d, m, overrides) for m in ("dt", "dt-transformers", "dtpro"))
+            sv = study_variant(study, d) if not overrides and d in {x for x, _ in study_cells(study)} else None
+            q = [r for r in clean if sv and r["dataset"] == d and r.get("variant") == sv]
+            e: dict[str, Any] = {"regime": regime, "dataset": d,
+                                 "dt": [r["normalized_score"] for r in dt], "peer": [r["normalized_score"] for r in peer],
+                                 "dtpro": [r["normalized_score"] for r in dtpro],
+                                 "z_used": [r["normalized_score"] > max(r["normalized_score_zeroed_z"], r["normalized_score_shuffled_z"])
+                                            for r in dtpro if r.get("normalized_score_zeroed_z") is not None],
+                                 "min_value": [r["diagnostics"]["plan_query"]["scores"]["min_value"]["normalized_score"] for r in q],
+                                 "paired_paper": [r["diagnostics"]["plan_query"]["scores"]["paper"]["normalized_score"] for r in q]}
+            if len(e["dt"]) > 1 and len(e["dtpro"]) > 1:
+                c = st.compare(e["dtpro"], e["dt"])
+                lo, hi = c.difference_ci
+                e |= {"difference": c.difference, "difference_ci": c.difference_ci, "p_improvement": c.p_improvement,
+                      "welch_p": c.welch_p,
+                      "call": ("DT-Pro helps" if lo > 0 and c.welch_p < 0.05 else
+                               "DT-Pro hurts" if hi < 0 and c.welch_p < 0.05 else
+                               f"ties: no difference resolved at n = {c.n_y} / {c.n_x}")}
+            out.append(e)
+    return out
+
+
+def render_regimes(v: list[dict[str, Any]]) -> str:
+    lines = ["| regime | dataset | DT | peer DT (transformers) | DT-Pro (paper's query) | DT-Pro, min(R̂, V) query "
+             "[its paired paper-query score] | DT-Pro − DT [95% CI] | P(DT-Pro > DT) | z used (seeds) | here |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for e in v:
+        diff = (f"{e['difference']:+.1f} [{e['difference_ci'][0]:+.1f}, {e['difference_ci'][1]:+.1f}]"
+                if "difference" in e else "–")
+        pi = f"{e['p_improvement']:.2f}" if "difference" in e else "–"
+        mv = f"{_cell(e['min_value'])} [{np.mean(e['paired_paper']):.1f}]" if e["min_value"] else "–"
+        z = f"{sum(e['z_used'])}/{len(e['z_used'])}" if e["z_used"] else "–"
+        lines.append(f"| {e['regime']} | {e['dataset']} | {_cell(e['dt'])} | {_cell(e['peer'])} | {_cell(e['dtpro'])} | "
+                     f"{mv} | {diff} | {pi} | {z} | {e.get('call', 'not measured yet')} |")
+    return "\n".join(lines) + (
+        "\n\nScores: the normalized score of the last checkpoint, mean ± sample std over seeds (one row per seed, "
+        "clean commits, CPU preset, fp32). **here** is DT-Pro (today's default) against DT: *helps* / *hurts* "
+        "where both the 95% bootstrap interval of the difference excludes 0 and Welch's two-sided p < 0.05, "
+        "else *ties* (no difference resolved at that n). The min(R̂, V) column "
+        "is the plan-query study's rows (studies/plan_query.yaml), each also scored with the paper's query "
+        "on the same episodes (in brackets).")
+
+
 def render_sections(rows: list[dict[str, Any]]) -> list[str]:
     """The two sections of docs/results.md (headings included), from the ledger's rows."""
     return [
+        "## Where DT-Pro helps, per regime",
+        render_regimes(regimes(rows)),
         "## The run-time plan query (studies/plan_query.yaml)",
         "Each row of this study is one DT-Pro training evaluated with three plan queries on the same "
         "evaluation seeds: the paper's R̂_t, V_τ(S_t, t) and min(R̂_t, V_τ) (docs/decisions.md, \"The plan "

@@ -441,8 +441,10 @@ def draw_all_figures(rows: Sequence[Row], figures_dir: str | Path, datasets: Seq
     return written
 
 
-def readme_block(rows: Sequence[Row], details_link: str) -> str:
-    """What goes between the README's results markers: the headline and one line to the rest."""
-    return (render_headline(rows) + "\n\nEvery other dataset and variant, DT-Pro − DT for each, the ablation "
-            f"studies and the per-seed figures: [{details_link}]({details_link}).")
+def readme_block(rows: Sequence[Row], details_link: str, regimes: str = "") -> str:
+    """What goes between the README's results markers: ``regimes`` (where DT-Pro helps, per regime:
+    training/query_study.py), the headline and one line to the rest."""
+    lead = f"**Where DT-Pro helps, per regime**\n\n{regimes}\n\n**The default design, DT vs DT-Pro**\n\n" if regimes else ""
+    return (lead + render_headline(rows) + "\n\nEvery other dataset and variant, DT-Pro − DT for each, the plan-query "
+            f"and peer-DT studies, the ablation studies and the per-seed figures: [{details_link}]({details_link}).")
 
