@@ -141,6 +141,64 @@ def test_data_make_without_a_behaviour_policy_says_what_to_run(tmp_path, capsys)
     assert rc == 2 and "unknown dataset id 'walker2d-expert'" in capsys.readouterr().err
 
 
+def test_replay_snapshot_windows_go_to_the_nearest_snapshot():
+    from training.datagen.replay_snapshots import snapshot_windows
+
+    def spans(*args):
+        return [(w["start"], w["end"], w["actor"]) for w in snapshot_windows(*args)]
+
+    # SB3's warm-up is random; then each step takes the nearest snapshot, a tie (17,500) the later one
+    assert spans([10_000, 25_000, 50_000, 75_000], 10_000, 60_000) == [
+        (0, 10_000, "uniform-random"), (10_000, 17_500, "step_0010000.npz"), (17_500, 37_500, "step_0025000.npz"),
+        (37_500, 60_000, "step_0050000.npz")]  # 75,000 is past the run: it acts on nothing
+    assert spans([], 10_000, 750) == [(0, 750, "uniform-random")]  # stopped in the warm-up
+    with pytest.raises(ValueError, match="no snapshot at learning_starts=10000"):
+        snapshot_windows([25_000], 10_000, 60_000)
+
+
+def test_medium_replay_from_snapshots_resumes_bit_identically(tmp_path):
+    """The generator alone (no SB3): snapshots written by hand, windows as chunks, a kill after the first."""
+    from training.datagen import replay_snapshots as rs
+
+    snaps = tmp_path / "replay_snapshots"
+    snaps.mkdir()
+    for step, seed in ((50, 1), (150, 2)):
+        _random_actor(11, 3, seed=seed).save(snaps / rs.snapshot_name(step))
+    rs.write_index(snaps, {"env_name": "hopper", "sac_seed": 0}, learning_starts=50, total_steps=400,
+                   snapshot_every=100)
+    spec = get_spec("hopper-medium-replay")
+    full = gen.generate_medium_replay(spec, snaps, seed=3, progress=False, checkpoint_dir=tmp_path / "c")
+    assert full.n_steps == 400 and not np.any(full.terminals & full.timeouts)
+    assert (full.terminals | full.timeouts)[[49, 99, 399]].all()  # window ends: [0,50) [50,100) [100,400)
+    chunks = sorted((tmp_path / "c").glob("window*.npz"))
+    assert [c.name for c in chunks] == ["window0000-0-50.npz", "window0001-50-50.npz", "window0002-100-300.npz"]
+    for c in chunks[1:]:
+        c.unlink()
+    resumed = gen.generate_medium_replay(spec, snaps, seed=3, progress=False, checkpoint_dir=tmp_path / "c")
+    fresh = gen.generate_medium_replay(spec, snaps, seed=3, progress=False)
+    for name in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        assert np.array_equal(getattr(full, name), getattr(resumed, name)), name
+        assert np.array_equal(getattr(full, name), getattr(fresh, name)), name
+    assert np.all(np.abs(full.actions[:50]) <= 1.0)  # the warm-up window: uniform random actions
+
+
+def test_medium_replay_without_snapshots_or_buffer_says_what_is_missing(tmp_path, behaviour_dir, capsys):
+    from dtpro_cli.main import main
+
+    def make(*extra: str) -> str:
+        assert main(["data", "make", "hopper-medium-replay", "--out-dir", str(tmp_path / "d"), "--behaviour-dir",
+                     str(behaviour_dir), *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err  # one line
+        return err
+
+    err = make()
+    assert "neither replay_snapshots/index.json nor replay.npz" in err
+    assert "dtpro data behaviour hopper --out-dir DIR" in err
+    assert "hopper/replay_snapshots/index.json: no replay snapshot index" in make("--replay-source", "snapshots")
+    assert "hopper/replay.npz: no replay buffer" in make("--replay-source", "buffer")
+
+
 def test_delayed_dtpro_run_relabels_rtg_with_the_critic_and_records_it(tmp_path, behaviour_dir):
     from dtpro_cli.main import main
     from training.config import build_config

@@ -4,8 +4,12 @@
   trained by :mod:`training.datagen.behaviour_sac`), 1M steps as in D4RL. ``terminals`` marks a real
   termination (the hopper or walker fell), ``timeouts`` the 1000-step limit and the final cut; they
   are never both true.
-- ``<env>-medium-replay``: the SAC replay buffer up to the stop (``replay.npz`` beside the policy),
-  random warm-up steps included, as D4RL's.
+- ``<env>-medium-replay``: D4RL's is the SAC replay buffer up to the stop, random warm-up included.
+  Ours is regenerated from the actor snapshots the trainer saved during that run
+  (``replay_snapshots/`` beside the policy, :mod:`training.datagen.replay_snapshots`): each window of
+  the run's steps is replayed with seeded rollouts of the snapshot nearest in time (uniform random
+  actions for the warm-up), so it needs only committed files. The trainer's own buffer
+  (``replay.npz``, not committed) still works when no snapshots are there.
 - ``*-delayed``: the same data with DT's delayed-return relabelling
   (:func:`dtpro_core.envs.locomotion.delay_rewards`); evaluated on the :class:`DelayedReward` env.
 
@@ -33,6 +37,7 @@ from tqdm.auto import tqdm
 from dtpro_core.envs.locomotion import D4RL_REF_MIN, LocomotionSpec, delay_rewards, get_spec
 from training.data.d4rl_io import write_d4rl_hdf5
 from training.data.dataset import OfflineDataset
+from training.datagen import replay_snapshots as rs
 from training.datagen.chunks import save_chunk
 from training.datagen.sac_actor import SacActor
 
@@ -44,6 +49,8 @@ N_ENVS = 8
 REFERENCE_EPISODES = 100
 REFERENCE_SEED = 1_000_000
 _ARRAYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+REPLAY_SPAWN = 0x5245504C  # "REPL": medium-replay windows draw from streams apart from medium's chunks
+REPLAY_SOURCES = ("auto", "snapshots", "buffer")
 
 
 def _file_hash(path: Path) -> str:
@@ -152,11 +159,158 @@ def generate_medium(spec: LocomotionSpec, policy_path: Path, n_steps: int = DEFA
     return OfflineDataset(**arrays, metadata=meta, source=f"<generated {spec.base_id} seed={seed}>")
 
 
-def load_replay(spec: LocomotionSpec, replay_path: Path) -> OfflineDataset:
+class UniformRandomPolicy:
+    """SB3's warm-up actions (its ``action_space.sample()``: uniform in the action box), from our seeded rng."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+        self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(self.low, self.high, size=(len(obs), self.low.size)).astype(np.float32)
+
+
+def _rollout_window(policy: SacActor | UniformRandomPolicy, gym_id: str, ss: np.random.SeedSequence,
+                    n_steps: int, on_steps: Callable[[int], None]) -> dict[str, np.ndarray]:
+    """Exactly ``n_steps`` transitions of one env, episodes back to back as SAC collects them; the
+    episode running at the end is cut (timeout). One env, not lockstep ones: cutting a lockstep batch
+    at a fixed size drops the episodes still running, which are the long ones."""
+    reset_ss, noise_ss = ss.spawn(2)
+    reset_rng, noise_rng = np.random.default_rng(reset_ss), np.random.default_rng(noise_ss)
+    env = gym.make(gym_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    out = {"observations": np.empty((n_steps, obs_dim), np.float32), "actions": np.empty((n_steps, act_dim), np.float32),
+           "rewards": np.empty(n_steps, np.float32), "terminals": np.zeros(n_steps, bool),
+           "timeouts": np.zeros(n_steps, bool)}
+    try:
+        obs = env.reset(seed=int(reset_rng.integers(2**31)))[0]
+        for i in range(n_steps):
+            act = policy.act(obs[None], noise_rng)[0]
+            nobs, r, term, trunc, _ = env.step(act)
+            out["observations"][i], out["actions"][i], out["rewards"][i] = obs, act, r
+            out["terminals"][i], out["timeouts"][i] = bool(term), bool(trunc and not term)
+            if (term or trunc) and i + 1 < n_steps:
+                obs = env.reset(seed=int(reset_rng.integers(2**31)))[0]
+            else:
+                obs = nobs
+            if (i + 1) % 1000 == 0 or i + 1 == n_steps:
+                on_steps((i % 1000) + 1)
+    finally:
+        env.close()
+    if n_steps and not (out["terminals"][-1] or out["timeouts"][-1]):
+        out["timeouts"][-1] = True  # the window ends mid-episode: a cut
+    return out
+
+
+def _check_snapshots(snapshot_dir: Path, windows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every snapshot the windows need, present and unchanged (sha256 as in the index), else an error naming it."""
+    files = []
+    for w in windows:
+        if w["actor"] == rs.RANDOM_ACTIONS:
+            continue
+        path = snapshot_dir / w["actor"]
+        where = f"listed in {snapshot_dir / rs.INDEX_NAME} for steps {w['start']}-{w['end']}"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: replay snapshot missing ({where})")
+        sha = rs.sha256_file(path)
+        if sha != w.get("sha256"):
+            raise rs.SnapshotIndexError(f"{path}: sha256 {sha[:16]}... differs from the index's "
+                                        f"{str(w.get('sha256'))[:16]}... ({where}); not the file the trainer wrote")
+        files.append({"file": w["actor"], "sha256": sha, "start": w["start"], "end": w["end"]})
+    return files
+
+
+def generate_medium_replay(spec: LocomotionSpec, snapshot_dir: Path, n_steps: int | None = None, seed: int = 0,
+                           progress: bool = True, checkpoint_dir: Path | None = None) -> OfflineDataset:
+    """``medium-replay`` from committed replay snapshots (:mod:`training.datagen.replay_snapshots`).
+
+    Window k of the index is ``end - start`` transitions of its actor (stochastic), or of uniform
+    random actions for the warm-up, on one env seeded by ``SeedSequence(seed, spawn_key=(REPLAY_SPAWN, k))``;
+    windows are independent, so each is a resumable chunk. ``n_steps`` keeps the first ``n_steps``
+    transitions of the run (default: all of them).
+    """
+    snapshot_dir = Path(snapshot_dir)
+    index = rs.load_index(snapshot_dir, spec.env_name)
+    total = int(index["total_steps"])
+    n = total if n_steps is None else int(n_steps)
+    if not 1 <= n <= total:
+        raise rs.SnapshotIndexError(f"--steps {n}: the snapshots in {snapshot_dir} cover steps 1 to {total}")
+    windows = [{**w, "end": min(w["end"], n)} for w in index["windows"] if w["start"] < n]
+    files = _check_snapshots(snapshot_dir, windows)  # before any work: a missing file fails at once
+    probe = gym.make(spec.gym_id)
+    low, high = probe.action_space.low, probe.action_space.high
+    probe.close()
+    chunks: list[dict[str, np.ndarray]] = []
+    with tqdm(total=n, unit="step", unit_scale=True, desc=spec.base_id, disable=not progress,
+              dynamic_ncols=True) as bar:
+        for k, w in enumerate(windows):
+            length = w["end"] - w["start"]
+            random_actions = w["actor"] == rs.RANDOM_ACTIONS
+            actor_id = rs.RANDOM_ACTIONS if random_actions else next(f["sha256"] for f in files if f["start"] == w["start"])
+            key = {"generator_version": GENERATOR_VERSION, "kind": "medium-replay window", "actor": actor_id,
+                   "gym_id": spec.gym_id, "seed": seed, "window": k, "start": w["start"], "length": length}
+            path = None if checkpoint_dir is None else checkpoint_dir / f"window{k:04d}-{w['start']}-{length}.npz"
+            chunk = None if path is None else _load_chunk(path, key)
+            if chunk is not None:
+                bar.update(length)
+            else:
+                policy = (UniformRandomPolicy(low, high) if random_actions
+                          else SacActor.load(snapshot_dir / w["actor"]))
+                chunk = _rollout_window(policy, spec.gym_id, np.random.SeedSequence(seed, spawn_key=(REPLAY_SPAWN, k)),
+                                        length, bar.update)
+                if path is not None:
+                    save_chunk(path, key, chunk)
+            chunks.append(chunk)
+    arrays = {a: np.concatenate([c[a] for c in chunks]) for a in _ARRAYS}
+    index_path = snapshot_dir / rs.INDEX_NAME
+    meta = {"replay_source": "snapshots",
+            "replay_snapshots": {"dir": str(snapshot_dir), "index_sha256": rs.sha256_file(index_path),
+                                 "sac_seed": index.get("sac_seed"), "learning_starts": index.get("learning_starts"),
+                                 "snapshot_every": index.get("snapshot_every"), "run_total_steps": total,
+                                 "medium_stop_step": index.get("medium_stop_step"), "window_rule": index.get("window_rule"),
+                                 "files": files},
+            "action_sampling": "stochastic (squashed Gaussian); uniform random in the warm-up window",
+            "rollouts": "one env per window, episodes back to back, the episode running at a window's end cut (timeout)"}
+    return OfflineDataset(**arrays, metadata=meta, source=f"<generated {spec.base_id} from {snapshot_dir} seed={seed}>")
+
+
+def load_replay(spec: LocomotionSpec, replay_path: Path, n_steps: int | None = None) -> OfflineDataset:
+    """The SAC replay buffer as written by the trainer (``replay.npz``), its first ``n_steps`` if given."""
     with np.load(replay_path) as z:
         arrays = {a: z[a] for a in _ARRAYS}
-    return OfflineDataset(**arrays, metadata={"replay_file_sha256_16": _file_hash(replay_path)},
+    total = len(arrays["rewards"])
+    if n_steps is not None:
+        if not 1 <= n_steps <= total:
+            raise rs.SnapshotIndexError(f"--steps {n_steps}: {replay_path} holds steps 1 to {total}")
+        arrays = {a: v[:n_steps].copy() for a, v in arrays.items()}
+        if not (arrays["terminals"][-1] or arrays["timeouts"][-1]):
+            arrays["timeouts"][-1] = True  # cut mid-episode
+    return OfflineDataset(**arrays, metadata={"replay_source": "buffer", "replay_file_sha256_16": _file_hash(replay_path)},
                           source=f"<replay buffer {replay_path}>")
+
+
+def _medium_replay(spec: LocomotionSpec, bdir: Path, out: Path, n_steps: int | None, seed: int, progress: bool,
+                   replay_source: str) -> OfflineDataset:
+    """Pick the medium-replay input: the snapshots (preferred by ``auto``) or the trainer's replay buffer."""
+    if replay_source not in REPLAY_SOURCES:
+        raise ValueError(f"replay_source must be one of {REPLAY_SOURCES}, got {replay_source!r}")
+    snap_dir, replay_path = bdir / rs.SNAPSHOT_DIR, bdir / "replay.npz"
+    source = replay_source
+    if source == "auto":
+        if (snap_dir / rs.INDEX_NAME).is_file():
+            source = "snapshots"
+        elif replay_path.is_file():
+            source = "buffer"
+        else:
+            raise FileNotFoundError(f"{bdir}: neither {rs.SNAPSHOT_DIR}/{rs.INDEX_NAME} nor replay.npz for medium-replay; "
+                                    f"make them with `dtpro data behaviour {spec.env_name} --out-dir DIR`, then copy "
+                                    f"DIR/{rs.SNAPSHOT_DIR}/ to {bdir}/")
+    if source == "snapshots":
+        return generate_medium_replay(spec, snap_dir, n_steps, seed, progress,
+                                      out / ".chunks" / f"{spec.base_id}-seed{seed}")
+    if not replay_path.is_file():
+        raise FileNotFoundError(f"{replay_path}: no replay buffer; `dtpro data behaviour {spec.env_name}` writes it "
+                                "(not committed)")
+    return load_replay(spec, replay_path, n_steps)
 
 
 def compute_reference_scores(spec: LocomotionSpec, n_episodes: int = REFERENCE_EPISODES,
@@ -190,24 +344,26 @@ def compute_reference_scores(spec: LocomotionSpec, n_episodes: int = REFERENCE_E
 
 def make_dataset(dataset_id: str, out_dir: str | Path, behaviour_dir: str | Path = "behaviour_policies",
                  n_steps: int | None = None, seed: int = 0, progress: bool = True,
-                 reference_episodes: int = REFERENCE_EPISODES) -> Path:
-    """Write ``<out_dir>/<dataset_id>.hdf5`` + sidecar; what ``dtpro data make <locomotion id>`` runs."""
+                 reference_episodes: int = REFERENCE_EPISODES, replay_source: str = "auto") -> Path:
+    """Write ``<out_dir>/<dataset_id>.hdf5`` + sidecar; what ``dtpro data make <locomotion id>`` runs.
+
+    ``replay_source`` (medium-replay only): ``snapshots`` (``<behaviour_dir>/<env>/replay_snapshots/``),
+    ``buffer`` (``replay.npz``), or ``auto``, the snapshots when they exist, else the buffer.
+    """
     spec = get_spec(dataset_id)
     out = Path(out_dir)
     bdir = Path(behaviour_dir) / spec.env_name
-    policy_path, replay_path = bdir / "policy.npz", bdir / "replay.npz"
+    policy_path = bdir / "policy.npz"
     t0 = time.perf_counter()
     if spec.kind == "medium":
         if not policy_path.is_file():
-            raise FileNotFoundError(f"{policy_path}: no behaviour policy; train it with "
-                                    f"`dtpro data behaviour {spec.env_name}`")
+            raise FileNotFoundError(f"{policy_path}: no behaviour policy; train one with "
+                                    f"`dtpro data behaviour {spec.env_name} --out-dir DIR`, then copy "
+                                    f"DIR/policy.npz and DIR/policy.json to {bdir}/")
         ckpt = out / ".chunks" / f"{spec.base_id}-seed{seed}"
         ds = generate_medium(spec, policy_path, n_steps or DEFAULT_N_STEPS, seed, progress, ckpt)
-    else:  # medium-replay
-        if not replay_path.is_file():
-            raise FileNotFoundError(f"{replay_path}: no replay buffer; it is written when "
-                                    f"`dtpro data behaviour {spec.env_name}` finishes")
-        ds = load_replay(spec, replay_path)
+    else:
+        ds = _medium_replay(spec, bdir, out, n_steps, seed, progress, replay_source)
     reward_kind = "dense"
     if spec.delayed:
         ds = OfflineDataset(observations=ds.observations, actions=ds.actions,
