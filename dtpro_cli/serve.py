@@ -70,13 +70,17 @@ def _add_serving(sub: argparse._SubParsersAction) -> None:
         default = f.get_default(call_default_factory=True)
         shown = ",".join(default) if isinstance(default, list) else default
         shown = "none" if shown in (None, "") else shown
+        description = f.description or ""
+        if default is None and "; unset: " in description:
+            # the description says what unset resolves to: that is the default to show, once
+            description, shown = description.split("; unset: ", 1)
         choices = typing.get_args(f.annotation) if typing.get_origin(f.annotation) is typing.Literal else None
         # a bool flag alone means true (--allow-open); it also takes a value (--access-log false)
         flag = {"nargs": "?", "const": "true"} if f.annotation is bool else {}
         sv.add_argument(
             "--" + name.replace("_", "-"), dest=name, default=argparse.SUPPRESS, choices=choices,
             metavar=None if choices else name.upper(),
-            help=f"{f.description} (default: {shown}; env DTPRO_{name.upper()})", **flag,
+            help=f"{description} (default: {shown}; env DTPRO_{name.upper()})", **flag,
         )
 
     dr = add_command(sub, "drive", _cmd_drive, "run gymnasium evaluation episodes against a running server; print return and normalized score")

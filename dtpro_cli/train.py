@@ -15,24 +15,26 @@ from dtpro_cli.common import DEFAULT_DATA_DIR, add_command
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     # Defaults are None ("not given") so that a --config file's values are not overridden by flags the
     # user never typed; the effective defaults (maze2d-umaze-dense, dtpro, seed 0) are TrainConfig's.
-    p.add_argument("--dataset", default=None, help="dataset id in --data-dir, or a path (default maze2d-umaze-dense)")
-    p.add_argument("--data-dir", default=None, help=f"where dataset ids are looked up (default {DEFAULT_DATA_DIR})")
+    p.add_argument("--dataset", default=None, help="dataset id in --data-dir, a path, or a Minari id (default: maze2d-umaze-dense)")
+    p.add_argument("--data-dir", default=None, help=f"where dataset ids are looked up (default: {DEFAULT_DATA_DIR}; env DTPRO_DATA_DIR)")
     p.add_argument("--env", default=None,
                    help="evaluation env id, e.g. maze2d-umaze-dense or hopper (default: the one the data names: "
                         "its sidecar, Minari env_spec, or D4RL/Minari name; docs/datasets.md)")
     p.add_argument("--method", choices=("dtpro", "dt", "dt-transformers"), default=None,
-                   help="DT-Pro or the plain-DT baseline (default dtpro)")
-    p.add_argument("--seed", type=int, default=None, help="default 0")
+                   help="DT-Pro or the plain-DT baseline (default: dtpro)")
+    p.add_argument("--seed", type=int, default=None, help="the run's seed (default: 0)")
     p.add_argument("--device", default=None,
                    help="auto (CUDA when available, else CPU; the default), cpu, cuda or cuda:N")
-    p.add_argument("--preset", default=None, help="budget preset: cpu, paper, smoke (training/config.py)")
+    p.add_argument("--preset", default=None, help="budget preset: cpu, paper, smoke (training/config.py; default: none, the paper's budgets)")
     p.add_argument("--config", default=None, help="a JSON file of config overrides")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any TrainConfig field, e.g. --set n_subgoals=8 (repeatable)")
-    p.add_argument("--run-dir", default="", help="run folder (default runs/<dataset>/<method>-s<seed>)")
+    p.add_argument("--run-dir", default="", help="run folder (default: runs/<dataset>/<method>-s<seed>, a Minari id's / made -)")
 
 
-def _resolve_config(args: argparse.Namespace):
+def _resolve_config(args: argparse.Namespace, announce: bool = False):
+    """The run's TrainConfig from the flags; ``announce``: print which per-dataset config it used, with
+    the run's other progress lines on stdout (on stderr with --print-config, whose stdout is the JSON)."""
     from training.config import TrainConfig, build_config
 
     data_dir = args.data_dir
@@ -49,6 +51,8 @@ def _resolve_config(args: argparse.Namespace):
         seed=args.seed,
         device=getattr(args, "device", None),
         run_dir=args.run_dir or None,
+        announce=(lambda line: print(line, file=sys.stderr if getattr(args, "print_config", False) else sys.stdout,
+                                      flush=True)) if announce else None,
     )
 
 
@@ -62,7 +66,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from training.device import resolve_device, resolve_numerics
     from training.ledger import LEDGER, SCRATCH_LEDGER
 
-    cfg = _resolve_config(args)
+    cfg = _resolve_config(args, announce=True)
     resolve_device(cfg.device)  # a device this torch cannot use is refused before anything runs
     cfg = resolve_numerics(cfg)  # bf16 "auto" -> this device's bool, before any hash
     if args.print_config:
@@ -176,7 +180,7 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
 
     pl = add_command(sub, "plans", _cmd_plans, "draw decoded plans vs plan-search subgoals on the maze (PNG)")
     pl.add_argument("run_dir", help="a DT-Pro run folder on a maze2d dataset")
-    pl.add_argument("--out", default=None, help="PNG path (default docs/plans/<dataset>.png)")
+    pl.add_argument("--out", default=None, help="PNG path (default: docs/plans/<dataset>.png)")
     pl.add_argument("--starts", type=int, default=4, help="number of start states (distinct cells)")
     pl.add_argument("--seed", type=int, default=0, help="which start states are picked")
 
@@ -185,14 +189,15 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
     rs.add_argument("--ledger", default="benchmarks/ledger.jsonl", help="ledger file")
     rs.add_argument("--readme", default=None,
                     help="rewrite the headline table between the markers in this file (e.g. README.md), and write "
-                         "--doc (None: docs/results.md beside it) with its figures")
+                         "--doc with its figures")
     rs.add_argument("--doc", default=None,
-                    help="write every variant, the ablation studies and the figures to this Markdown file")
+                    help="write every variant, the ablation studies and the figures to this Markdown file (default: "
+                         "docs/results.md beside --readme when that is given, else none)")
     rs.add_argument("--figures", default=None,
-                    help="folder for the per-seed dot plots and the ablation figures; None: figures/ beside --doc")
+                    help="folder for the per-seed dot plots and the ablation figures (default: figures/ beside --doc)")
     rs.add_argument("--ablations", action="store_true", help="print the ablation / robustness tables instead of the headline")
     rs.add_argument("--datasets", nargs="+", default=None,
-                    help="datasets whose ablation studies to render; None: every dataset with a study row")
+                    help="datasets whose ablation studies to render (default: every dataset with a study row)")
 
 
 # --------------------------------------------------------------------------------------- export
@@ -203,13 +208,15 @@ def _cmd_export(args: argparse.Namespace) -> int:
     """
     import shlex
 
-    from training.export import export_and_evaluate
+    from training.export import check_bundle_name, default_bundle_name, export_and_evaluate
 
     command = "dtpro export " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["export"] else ""
-    out = Path(args.out) if args.out else Path("exported_models") / args.name
+    name = args.name or default_bundle_name(args.run_dir)
+    check_bundle_name(name)  # before the folder below is named by it
+    out = Path(args.out) if args.out else Path("exported_models") / name
     manifest = export_and_evaluate(
-        args.run_dir, out, args.name, eval_episodes=args.episodes, include_decoder=args.decoder,
-        command=command or f"dtpro export {args.run_dir} --name {args.name}",
+        args.run_dir, out, name, eval_episodes=args.episodes, include_decoder=args.decoder,
+        command=command or f"dtpro export {args.run_dir} --name {name}",
     )
     ev = manifest["evaluation"]
     print(f"wrote {out}: normalized score (onnxruntime) {ev.get('normalized_score_mean', float('nan')):.1f} "
@@ -227,8 +234,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _add_export(sub: argparse._SubParsersAction) -> None:
     ex = add_command(sub, "export", _cmd_export, "export a trained run to an ONNX policy bundle (evaluated with onnxruntime)")
     ex.add_argument("run_dir", help="a run folder written by dtpro train")
-    ex.add_argument("--name", required=True, help="bundle name (folder under exported_models/)")
-    ex.add_argument("--out", default=None, help="output folder (default exported_models/<name>)")
+    ex.add_argument("--name", default=None,
+                    help="bundle name: its folder under exported_models/ and the model's name in the API "
+                         "(default: the run's dataset as its run folder names it, e.g. mujoco-hopper-medium-v0, "
+                         "with -<method> for the baselines, e.g. maze2d-umaze-dense-dt)")
+    ex.add_argument("--out", default=None, help="output folder (default: exported_models/<name>)")
     ex.add_argument("--episodes", type=int, default=100, help="evaluation episodes for the manifest's score")
     ex.add_argument("--decoder", action="store_true", help="also export the plan decoder (plan visualisation)")
     ex.add_argument("--int8", action="store_true",

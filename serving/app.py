@@ -25,6 +25,8 @@ from starlette.types import Receive, Scope, Send
 from serving.batching import MicroBatcher, batchable
 from serving.bounds import ModelBounds
 from serving.dependencies import Runtime
+from serving.docs_ui import fastapi_kwargs as docs_kwargs
+from serving.docs_ui import install_docs
 from serving.episode_service import EpisodeService
 from serving.episode_store import EpisodeState, EpisodeStore, InProcessEpisodeStore
 from serving.errors import install_error_handlers
@@ -172,6 +174,7 @@ def create_app(settings: ServerSettings | None = None) -> PolicyApp:
         version=_version(),
         description=DESCRIPTION,
         lifespan=lifespan,
+        **docs_kwargs(),  # /docs and /redoc with their scripts served here, not from a CDN (serving/docs_ui.py)
     )
     app.state.settings = settings
     app.state.metrics = metrics
@@ -183,6 +186,7 @@ def create_app(settings: ServerSettings | None = None) -> PolicyApp:
     app.include_router(probes)
     app.include_router(probes_v2)
     app.include_router(models_v2)
+    install_docs(app)
     # the v2 hot path: Starlette routes with a hand-written handler, first in the table (a request is matched
     # against the routes in order, and every route before the one that matches costs a regex per request)
     app.router.routes[0:0] = infer_routes

@@ -112,6 +112,9 @@ def test_the_serving_image_serves_the_in_process_rollout_through_its_port(engine
         ep = h.post("/v1/episodes", json={}, headers=AUTH)
         assert ep.status_code == 201, ep.text
         assert ep.json()["model"] == "maze2d-umaze-dense"
+        # the docs page's scripts come from the image's own install (the serve extra), not from a CDN
+        assert 'src="/docs/static/swagger-ui-bundle.js"' in h.get("/docs").text
+        assert h.get("/docs/static/swagger-ui-bundle.js").status_code == 200
         got: list = []
         _episode(h, ref, range(len(ref.actions)), ep.json()["episode_id"], got)
         summary = h.delete(f"/v1/episodes/{ep.json()['episode_id']}", headers=AUTH).json()

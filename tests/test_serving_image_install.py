@@ -115,6 +115,9 @@ def test_the_serving_install_has_no_torch_and_serves_a_bundle(tmp_path: Path, sm
                 assert r.status_code == 200, r.text
                 assert len(r.json()["action"]) == ep["act_dim"]
             assert h.delete(f"/v1/episodes/{ep['episode_id']}").json()["steps"] == 2
+            # the docs page's scripts come from this install (the serve extra), not from a CDN
+            assert 'src="/docs/static/swagger-ui-bundle.js"' in h.get("/docs").text
+            assert h.get("/docs/static/swagger-ui-bundle.js").status_code == 200
     finally:
         proc.terminate()
         try:

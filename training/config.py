@@ -17,6 +17,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import field
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_origin
@@ -349,22 +350,72 @@ def parse_set(item: str) -> tuple[str, Any]:
         raise ConfigError(f"--set {key}={text}: {describe_error(exc, key)}") from None
 
 
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    """The per-dataset config file a dataset resolves to (``path`` None: there is none) and the one
+    line ``dtpro train`` prints about it."""
+
+    path: Path | None
+    line: str
+
+
+def _shown(path: Path) -> str:
+    # as the repository names it (training/configs/x.json), also from an installed copy
+    return path.relative_to(CONFIG_DIR.parents[1]).as_posix() if path.is_relative_to(CONFIG_DIR.parents[1]) else str(path)
+
+
+def dataset_config(dataset: str) -> DatasetConfig:
+    """Which ``training/configs/<id>.json`` a ``--dataset`` argument takes its per-dataset values from.
+
+    First the rule of every existing row: the argument's own stem (``maze2d-umaze-dense``,
+    ``datasets/hopper-medium.hdf5``), so the configs, and so the hashes, of existing names resolve as
+    before. Else the D4RL name or Minari id it carries (training/data/names.py: the id itself, a
+    Minari folder's ``dataset_id``, a file's stem) mapped to our id as the evaluation env is
+    (``hopper-medium-v2``, ``hopper_medium-v2``, ``mujoco/hopper/medium-v0`` → ``hopper-medium``;
+    ``maze2d-umaze-v1`` → ``maze2d-umaze-sparse``; docs/datasets.md). Else none: TrainConfig's defaults."""
+    stem = Path(str(dataset)).stem
+    own = CONFIG_DIR / f"{stem}.json"
+    if own.is_file():
+        return DatasetConfig(own, f"[config] {_shown(own)} (from the dataset name {stem})")
+    # only here: the registry brings gymnasium, which an existing name's lookup (a sweep's plan) never needs
+    from dtpro_core.envs.registry import dataset_id_from_suite_name
+    from training.data.names import suite_names
+
+    for name in suite_names(str(dataset)):
+        hit = dataset_id_from_suite_name(name)
+        if hit is None:
+            continue
+        our, suite = hit
+        what = "D4RL name" if suite == "D4RL" else "Minari id"
+        path = CONFIG_DIR / f"{our}.json"
+        if path.is_file():
+            return DatasetConfig(path, f"[config] {_shown(path)} (from the {what} {name})")
+        return DatasetConfig(None, f"[config] no per-dataset config: the {what} {name} maps to {our}, which "
+                                   f"has no {_shown(path)}; TrainConfig's defaults")
+    return DatasetConfig(None, f"[config] no per-dataset config for {dataset}: no {_shown(own)}, and it carries no "
+                               "D4RL name or Minari id dtpro maps; TrainConfig's defaults")
+
+
 def build_config(
     dataset: str | None = None,
     preset: str | None = None,
     config_file: str | Path | None = None,
     overrides: list[str] | None = None,
+    announce: Callable[[str], None] | None = None,
     **kwargs: Any,
 ) -> TrainConfig:
-    """Resolve a config from defaults, the dataset's file, a preset, a file and ``key=value`` flags."""
+    """Resolve a config from defaults, the dataset's file, a preset, a file and ``key=value`` flags.
+
+    ``announce``: called, once the config is valid, with one line naming the per-dataset config used or
+    saying none was (:func:`dataset_config`); ``dtpro train`` prints it."""
     d = TrainConfig().to_dict()
     file_values = json.loads(Path(config_file).read_text()) if config_file else {}
     if not isinstance(file_values, dict):
         raise ConfigError(f"--config {config_file}: expected a JSON object of config keys")
     ds = dataset or kwargs.get("dataset") or file_values.get("dataset") or d["dataset"]
-    ds_file = CONFIG_DIR / f"{Path(str(ds)).stem}.json"
-    if ds_file.is_file():
-        d.update(json.loads(ds_file.read_text()))
+    found = dataset_config(str(ds))
+    if found.path is not None:
+        d.update(json.loads(found.path.read_text()))
     d["dataset"] = ds
     if preset:
         if preset not in PRESETS:
@@ -376,4 +427,7 @@ def build_config(
     for item in overrides or []:
         key, value = parse_set(item)
         d[key] = value
-    return TrainConfig.from_dict(d)
+    cfg = TrainConfig.from_dict(d)
+    if announce is not None:  # once the config holds: a refused flag stays the one line its error is
+        announce(found.line)
+    return cfg

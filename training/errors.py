@@ -13,3 +13,7 @@ class ConfigError(UserError, ValueError):
 
 class RunNotFoundError(UserError, FileNotFoundError):
     """A run folder that holds no trained run."""
+
+
+class BundleNameError(UserError, ValueError):
+    """A bundle name that is not one folder name (it names the folder and the model in the API)."""

@@ -13,6 +13,7 @@ import datetime as _dt
 import io
 import json
 import logging
+import re
 import shutil
 import warnings
 from pathlib import Path
@@ -23,6 +24,7 @@ import torch
 
 from dtpro_core.bundle import load_bundle, sha256_file
 from dtpro_core.manifest import FORMAT_VERSION, Manifest
+from training.errors import BundleNameError
 from training.ledger import git_rev
 from training.models.decision_transformer import LastActionPolicy
 from training.trainer import RunArtifacts
@@ -90,6 +92,36 @@ class _Decoder(torch.nn.Module):
         return self.decoder.decode_autoregressive(z, subgoal_rtg)
 
 
+_BUNDLE_NAME = re.compile(r"[A-Za-z0-9._-]+")
+
+
+def check_bundle_name(name: str) -> None:
+    """Refuse a name that is not one folder name: the bundle's folder is ``exported_models/<name>`` and
+    the server calls the model by it in URLs (``/v2/models/{name}``), so a ``/`` (a Minari id's) would
+    nest folders and split the path. Raises :class:`BundleNameError` naming the safe form."""
+    from training.data.names import safe_name
+
+    if not _BUNDLE_NAME.fullmatch(name) or not name.strip("."):
+        raise BundleNameError(f"bundle name {name!r}: a bundle name is one folder name (letters, digits, '.', "
+                              f"'_', '-'), the model's name in the API; e.g. --name {safe_name(name)}")
+
+
+def default_bundle_name(run_dir: str | Path) -> str:
+    """The name ``dtpro export`` gives a run's bundle without ``--name``: the dataset's folder-safe name
+    (training/data/names.py: ``mujoco/hopper/medium-v0`` → ``mujoco-hopper-medium-v0``) for DT-Pro,
+    ``<that>-<method>`` for the baselines, as the committed bundles are named (``maze2d-umaze-dense``,
+    ``maze2d-umaze-dense-dt``)."""
+    from training.config import RunNotFoundError, TrainConfig
+    from training.data.names import folder_name
+
+    config = Path(run_dir) / "config.json"
+    if not config.is_file():
+        raise RunNotFoundError(f"{run_dir} is not a trained run (no config.json); train one with "
+                               f"`dtpro train --run-dir {run_dir}`")
+    cfg = TrainConfig.load(config)
+    return folder_name(cfg.dataset) + ("" if cfg.method == "dtpro" else f"-{cfg.method}")
+
+
 def _spec(name: str, shape: list[int | str], dtype: str) -> dict[str, Any]:
     return {"name": name, "shape": shape, "dtype": dtype}
 
@@ -108,6 +140,7 @@ def export_bundle(
     """Write ``out_dir`` (replacing it) with the ONNX files and a manifest, then verify it loads."""
     from training.evaluate import eval_env_of
 
+    check_bundle_name(name)
     cfg, policy = art.cfg, art.policy.eval()
     eval_env = eval_env_of(art.dataset, cfg)
     out = Path(out_dir)

@@ -34,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from dtpro_core.errors import UserError
 from training import ledger
 from training.config import NOT_HASHED, ConfigError, TrainConfig, build_config
+from training.data.names import folder_name
 
 # Keys a study may not set: the grid and the sweep's own flags own them.
 _OWNED = {"dataset": "the grid's datasets", "method": "the grid's methods", "seed": "the grid's seeds",
@@ -159,11 +160,6 @@ def as_text(value: Any) -> str:
     return str(value)
 
 
-def _dataset_name(dataset: str) -> str:
-    name = Path(dataset).name
-    return name.removesuffix(".hdf5")
-
-
 def plan_trials(
     study: Study,
     study_path: str | Path,
@@ -235,8 +231,9 @@ def _make_trial(study: Study, study_path: str | Path, ds: str, method: str, vari
         overrides.append("device=cuda")
     tag = "".join(f"-{k}-{as_text(v)}" for k, v in settings.items() if k not in _UNTAGGED)
     run_name = f"{method}{tag}-s{seed}"
-    run_dir = str(Path(runs_dir) / _dataset_name(ds) / run_name)
-    log = str(Path(runs_dir) / "logs" / f"{_dataset_name(ds)}-{run_name}.log")
+    # the dataset by its one folder-safe name (training/data/names.py: a Minari id's / would nest folders)
+    run_dir = str(Path(runs_dir) / folder_name(ds) / run_name)
+    log = str(Path(runs_dir) / "logs" / f"{folder_name(ds)}-{run_name}.log")
     where = f"{study_path}: {ds} {method} seed {seed}"
     try:
         cfg = build_config(dataset=ds, preset=study.preset, overrides=overrides, data_dir=data_dir,

@@ -260,7 +260,11 @@ def encode_all(coder: PlanCoder, data: PreparedData, chunk: int = 65_536) -> np.
 
 
 def default_run_dir(cfg: TrainConfig) -> Path:
-    return Path("runs") / Path(cfg.dataset).stem / f"{cfg.method}-s{cfg.seed}"
+    """``runs/<dataset>/<method>-s<seed>``, the dataset by its one folder-safe name: a Minari id's ``/``
+    would nest folders (training/data/names.py); our ids and file stems keep their folders."""
+    from training.data.names import folder_name
+
+    return Path("runs") / folder_name(cfg.dataset) / f"{cfg.method}-s{cfg.seed}"
 
 
 BF16_EMULATED_WARNING = (

@@ -160,7 +160,7 @@ def env_from_gym_spec(spec: dict[str, Any], where: str = "env_spec") -> tuple[st
 _D4RL_MAZE = re.compile(r"^maze2d-(umaze|medium|large)(?:-(dense|sparse))?-v1$")
 _D4RL_LOCO = re.compile(r"^(hopper|walker2d|halfcheetah)[-_](random|medium|expert|medium[-_]replay|full[-_]replay|medium[-_]expert)-v[012]$")
 _MINARI_MAZE = re.compile(r"^(?:D4RL/)?pointmaze/(umaze|medium|large)(-dense)?-v\d+$")
-_MINARI_LOCO = re.compile(r"^mujoco/(hopper|walker2d|halfcheetah)/[a-z-]+-v\d+$")
+_MINARI_LOCO = re.compile(r"^mujoco/(hopper|walker2d|halfcheetah)/([a-z-]+)-v\d+$")
 
 
 def is_d4rl_maze2d_name(name: str) -> bool:
@@ -183,4 +183,25 @@ def env_from_suite_name(name: str) -> str | None:
     m = _MINARI_LOCO.match(name)
     if m:
         return m[1]
+    return None
+
+
+def dataset_id_from_suite_name(name: str) -> tuple[str, str] | None:
+    """Our dataset id for a D4RL dataset name or a Minari dataset id (the same names
+    :func:`env_from_suite_name` knows), with the suite that names it: ``hopper-medium-v2`` and
+    ``hopper_medium-v2`` → ("hopper-medium", "D4RL"), ``maze2d-umaze-v1`` → ("maze2d-umaze-sparse",
+    "D4RL"), ``mujoco/hopper/medium-v0`` → ("hopper-medium", "Minari"), ``D4RL/pointmaze/umaze-dense-v2``
+    → ("maze2d-umaze-dense", "Minari"); None for any other name. The version is dropped: one id per kind."""
+    m = _D4RL_MAZE.match(name)
+    if m:
+        return f"maze2d-{m[1]}-{m[2] or 'sparse'}", "D4RL"
+    m = _D4RL_LOCO.match(name)
+    if m:
+        return f"{m[1]}-{m[2].replace('_', '-')}", "D4RL"
+    m = _MINARI_MAZE.match(name)
+    if m:
+        return f"maze2d-{m[1]}-{'dense' if m[2] else 'sparse'}", "Minari"
+    m = _MINARI_LOCO.match(name)
+    if m:
+        return f"{m[1]}-{m[2]}", "Minari"
     return None
