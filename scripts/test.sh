@@ -23,7 +23,10 @@ if [ $# -gt 0 ]; then exec .venv/bin/pytest -q "$@"; fi
 # fixed in 3.11.8); after that every ast.parse in the process raises "SystemError: AST constructor
 # recursion depth mismatch". An earlier test's Hypothesis run can leave it so, and the schemathesis
 # fixture is the next to parse (seen once in two full runs, never with the file alone).
+# Two workers (pytest-xdist; DTPRO_TEST_WORKERS=0 runs in one process), the container tests grouped on
+# one of them (tests/conftest.py); the 15 slowest tests are listed at the end of the run.
+workers=${DTPRO_TEST_WORKERS:-2}
 status=0
-.venv/bin/pytest -q --ignore=tests/test_server_schemathesis.py || status=$?
+.venv/bin/pytest -q -n "$workers" --dist loadgroup --durations=15 --ignore=tests/test_server_schemathesis.py || status=$?
 .venv/bin/pytest -q -p no:cacheprovider tests/test_server_schemathesis.py || status=$((status ? status : $?))
 exit $status

@@ -170,5 +170,12 @@ def live_server(live_server_factory: Callable[..., LiveServer], models_dir: Path
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """The container tests run last: their images build in the background meanwhile (.ci/run starts
-    docker/build.sh before the suite; the tests' own build.sh call waits for it and finds the layers cached)."""
+    docker/build.sh before the suite; the tests' own build.sh call waits for it and finds the layers cached).
+
+    Under pytest-xdist (scripts/test.sh runs two workers with ``--dist loadgroup``) they are one group,
+    on one worker: they share the engine's images, networks and the compose project's names. Every other
+    test owns what it uses (a free port, a uuid Redis prefix, its tmp_path, its own redis-server)."""
     items.sort(key=lambda item: item.get_closest_marker("containers") is not None)  # stable: the rest keep their order
+    for item in items:
+        if item.get_closest_marker("containers") is not None:
+            item.add_marker(pytest.mark.xdist_group("containers"))
