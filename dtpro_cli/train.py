@@ -63,7 +63,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     runs/ledger.jsonl (scratch) by default, the committed benchmarks/ledger.jsonl with --record
     (refused from a tree with uncommitted changes unless --allow-dirty).
     """
-    from training.device import resolve_device, resolve_numerics
+    from training.config import resolve_numerics
+    from training.device import resolve_device
     from training.ledger import LEDGER, SCRATCH_LEDGER
 
     cfg = _resolve_config(args, announce=True)

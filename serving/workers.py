@@ -123,7 +123,7 @@ def _die_with_parent() -> None:
 
 
 def worker_main(argv: list[str] | None = None) -> int:
-    """One worker: settings from stdin, the inherited socket, the app under uvicorn (serving/server.py)."""
+    """One worker: settings from stdin, the inherited socket, the app under uvicorn (serving/uvicorn_setup.py)."""
     p = argparse.ArgumentParser(prog="python -m serving.workers")
     p.add_argument("--fd", type=int, required=True)
     p.add_argument("--index", type=int, required=True)
@@ -132,7 +132,7 @@ def worker_main(argv: list[str] | None = None) -> int:
     settings = ServerSettings(**json.loads(sys.stdin.read()))
     import uvicorn
 
-    from serving.server import uvicorn_config
+    from serving.uvicorn_setup import uvicorn_config
 
     sock = socket.socket(fileno=args.fd)
     server = uvicorn.Server(uvicorn_config(settings))

@@ -109,7 +109,7 @@ class LiveServer:
         import uvicorn
 
         from serving.app import create_app
-        from serving.server import http_protocol
+        from serving.uvicorn_setup import http_protocol
 
         self.app = create_app(settings)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)

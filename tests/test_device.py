@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from dtpro_core.features import Normalizer
-from training.config import ConfigError, build_config
+from training.config import ConfigError, build_config, resolve_numerics
 from training.data.loading import load_dataset
-from training.device import native_bf16, resolve_device, resolve_numerics
+from training.device import native_bf16, resolve_device
 from training.plan_search import build_subgoal_dataset
 from training.sequence_data import DeviceBatches, PreparedData, sample_plan_batch, sample_policy_batch
 from training.trainer import train

@@ -144,10 +144,7 @@ def test_the_third_party_rule_sees_a_lazy_import(tmp_path, monkeypatch):
 # one at a time. A type-only import (under ``if TYPE_CHECKING:``) is no dependency at run time and
 # does not count; a lazy import does.
 CIRCLES_BEING_BROKEN: list[set[str]] = [
-    # clients/loadtest/ is being reworked (the load-test helper); the lead empties this list when it lands
-    {"clients.loadtest", "clients.loadtest.api", "clients.loadtest.cli", "clients.loadtest.loops"},
-    # serving/server.py <-> serving/workers.py: appeared with `dtpro serve --workers`, being reworked now
-    {"serving.server", "serving.workers"},
+    # empty: a circle found here is fixed where it is found (move what both need below both)
 ]
 
 

@@ -59,7 +59,7 @@ def test_default_models_dir_is_the_repo_exported_models(monkeypatch):
 
 
 def test_access_log_is_off_unless_asked_for(monkeypatch, tmp_path):
-    from serving.server import uvicorn_config
+    from serving.uvicorn_setup import uvicorn_config
 
     assert uvicorn_config(ServerSettings(models_dir=tmp_path)).access_log is False
     monkeypatch.setenv("DTPRO_ACCESS_LOG", "true")

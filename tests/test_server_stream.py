@@ -155,8 +155,8 @@ def test_dtpro_serve_closes_a_stream_whose_frame_exceeds_the_body_limit(models_d
     import uvicorn
     from websockets.exceptions import ConnectionClosedError
 
-    from serving.server import uvicorn_config
     from serving.settings import ServerSettings
+    from serving.uvicorn_setup import uvicorn_config
 
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))

@@ -213,8 +213,6 @@ class TrainConfig:
         """
         d = self.to_dict()
         if d["bf16"] == "auto":  # resolved for this machine, as the run itself would be
-            from training.device import resolve_numerics
-
             d["bf16"] = resolve_numerics(self).bf16
         for k in NOT_HASHED:
             d.pop(k, None)
@@ -258,6 +256,16 @@ class TrainConfig:
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
         return cls.from_saved(json.loads(Path(path).read_text()))
+
+
+def resolve_numerics(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with ``bf16`` resolved to a bool for the device it will train on (idempotent). Here, not
+    in training/device.py, so that the config needs the device module and never the other way round."""
+    if cfg.bf16 != "auto":
+        return cfg
+    from training.device import resolve_bf16, resolve_device  # torch: only where "auto" must be resolved
+
+    return dataclasses.replace(cfg, bf16=resolve_bf16("auto", resolve_device(cfg.device)))
 
 
 def describe_error(exc: ValidationError, field: str | None = None) -> str:

@@ -3,7 +3,7 @@
 ``device="auto"`` is CUDA when torch sees a GPU, else the CPU. ``bf16="auto"`` is bf16 autocast where
 the hardware computes bf16 natively (CUDA GPUs that support it; CPUs with AVX-512-BF16 or AMX) and fp32
 elsewhere (an AVX2-only CPU emulates bf16 at ~6x the fp32 step time). Both are resolved once, when a
-run starts (:func:`resolve_numerics`): the run's config.json, its ledger row and its config hash hold
+run starts (:func:`training.config.resolve_numerics`): the run's config.json, its ledger row and its config hash hold
 the resolved ``bf16`` (a bool), so a hash always names the numerics a model was trained in, and a row
 trained with ``bf16="auto"`` shares its hash with one that asked for the same value explicitly.
 
@@ -16,15 +16,11 @@ and the GPU name in the row (docs/training.md, "Devices and numerics").
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
 from training.errors import ConfigError
-
-if TYPE_CHECKING:  # a type only: config.py imports this module (lazily), not the other way round
-    from training.config import TrainConfig
 
 
 def resolve_device(name: str) -> torch.device:
@@ -59,13 +55,6 @@ def native_bf16(device: torch.device | str = "cpu") -> bool:
 def resolve_bf16(setting: bool | str, device: torch.device | str) -> bool:
     """The ``bf16`` setting as a bool: ``"auto"`` → :func:`native_bf16` on ``device``."""
     return native_bf16(device) if setting == "auto" else bool(setting)
-
-
-def resolve_numerics(cfg: TrainConfig) -> TrainConfig:
-    """``cfg`` with ``bf16`` resolved to a bool for the device it will train on (idempotent)."""
-    if cfg.bf16 != "auto":
-        return cfg
-    return dataclasses.replace(cfg, bf16=resolve_bf16("auto", resolve_device(cfg.device)))
 
 
 def autocast(device: torch.device, bf16: bool) -> contextlib.AbstractContextManager[Any]:

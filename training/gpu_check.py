@@ -37,8 +37,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from training.config import TrainConfig, build_config
-from training.device import device_info, resolve_device, resolve_numerics
+from training.config import TrainConfig, build_config, resolve_numerics
+from training.device import device_info, resolve_device
 
 
 def _line(text: str) -> None:

@@ -30,10 +30,10 @@ import numpy as np
 import torch
 
 from dtpro_core.features import Normalizer, PlanStandardizer
-from training.config import ConfigError, RunNotFoundError, TrainConfig
+from training.config import ConfigError, RunNotFoundError, TrainConfig, resolve_numerics
 from training.data.dataset import OfflineDataset
 from training.data.loading import load_dataset
-from training.device import autocast, device_info, resolve_device, resolve_numerics, rng_state, set_rng_state
+from training.device import autocast, device_info, resolve_device, rng_state, set_rng_state
 from training.device import native_bf16 as _native_bf16
 from training.models.decision_transformer import DecisionTransformer, PolicyConfig
 from training.models.plan_coder import PlanCoder, subgoal_decode_errors

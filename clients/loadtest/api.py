@@ -21,7 +21,7 @@ import secrets
 from typing import Any, Literal
 from urllib.parse import quote, urlsplit
 
-from clients.loadtest import v2_wire
+import clients.loadtest.v2_wire as v2_wire
 from clients.loadtest.lean_http import ClientCounters, ConnectionLost, LeanHttp
 
 ClientKind = Literal["lean", "httpx", "ws", "window"]
