@@ -258,3 +258,10 @@ def test_the_plan_query_rule_is_applied_as_the_study_file_writes_it():
     assert v["default"] == "paper"
     # a single seed missing anywhere: no verdict at all
     assert verdict(_study_rows(dict.fromkeys(datasets, 4.0), drop=(datasets[1], 3)), study)["default"] is None
+    # ... unless every candidate already loses on a complete dataset: then nothing can make it qualify
+    both_lose = _study_rows(dict.fromkeys(datasets, -4.0), drop=(datasets[-1], 3))
+    for r in both_lose:
+        pq = r["diagnostics"]["plan_query"]["scores"]
+        pq["min_value"] = dict(pq["value"])
+    early = verdict(both_lose, study)
+    assert early["default"] == "paper" and early["settled_early"] and not early["complete"]

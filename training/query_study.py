@@ -103,8 +103,12 @@ def verdict(all_rows: list[dict[str, Any]], study: Study) -> dict[str, Any]:
     qualified = [c for c in CANDIDATES if complete and any(v[c]["wins"] for v in per.values())
                  and not any(v[c]["loses"] for v in per.values())]
     best = max(qualified, key=lambda c: sum(v[c]["delta_mean"] for v in per.values())) if qualified else None
-    return {"datasets": per, "complete": complete, "qualified": qualified,
-            "default": (best or "paper") if complete else None}
+    # "loses on none" is final once a candidate loses on a dataset with all its seeds: when every
+    # candidate has, the rule's answer is the paper's query whatever the datasets still running show
+    lost = {c: [d for d, v in per.items() if v["complete"] and v.get(c, {}).get("loses")] for c in CANDIDATES}
+    settled = complete or all(lost.values())
+    return {"datasets": per, "complete": complete, "qualified": qualified, "lost_on": lost,
+            "default": (best or "paper") if settled else None, "settled_early": settled and not complete}
 
 
 def _f(x: float | None, signed: bool = False) -> str:
@@ -137,9 +141,17 @@ def render(v: dict[str, Any]) -> str:
                 lines.append(f"| {d} | {m} | {c['query_p50_reward_units']:.1f} | {c['pct_global_p50']:.1f} | "
                              f"{c['pct_near_state_p50']:.1f} | {c['pct_near_state_time_p50']:.1f} | "
                              f"{c['share_above_near_state_time_max']:.0%} | {c['share_above_data_max']:.0%} |")
-    lines += ["", ("**Verdict (the study's rule):** default plan query = `" + v["default"] + "`"
-                   + (f" (qualified: {', '.join(v['qualified'])})" if v["qualified"] else " (no candidate qualified)"))
-              if v["complete"] else "**Verdict:** not yet: the study is incomplete (the rule needs every seed of every dataset)."]
+    if v["default"] is None:
+        verdict_line = "**Verdict:** not yet: the study is incomplete (the rule needs every seed of every dataset)."
+    elif v["settled_early"]:
+        verdict_line = ("**Verdict (the study's rule):** default plan query = `paper`, settled before the study's last "
+                        "dataset: every candidate already loses on a dataset with all its seeds ("
+                        + "; ".join(f"{c} on {', '.join(ds)}" for c, ds in v["lost_on"].items())
+                        + "), so none can lose on none.")
+    else:
+        verdict_line = ("**Verdict (the study's rule):** default plan query = `" + v["default"] + "`"
+                        + (f" (qualified: {', '.join(v['qualified'])})" if v["qualified"] else " (no candidate qualified)"))
+    lines += ["", verdict_line]
     return "\n".join(lines)
 
 
