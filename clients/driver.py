@@ -12,11 +12,19 @@ Protocol: step 0 with ``sequence_start``, every step with its index (so a resend
 closing request with ``sequence_end`` that carries the final observation and the last reward (an
 env tells that its episode is over only after the last action; the closing answer's action is not
 used). The model's env and reference scores still come from ``GET /v1/models``.
+
+A model trained on dict observations (its ``observation_layout``, from ``dtpro train --obs-keys``) is
+driven on its env observing the dict (gymnasium-robotics' PointMaze keys). Over /v1 each step sends the
+layout's keys as a JSON object, which the server flattens by the manifest; ``flat_observations=True``
+flattens here instead, and /v2, whose tensors are flat, always does. Both flatten with
+:func:`dtpro_core.observation.flatten_observation`, the function evaluation uses, so every way gives
+the evaluated action.
 """
 
 from __future__ import annotations
 
 import secrets
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 from urllib.parse import urlsplit
@@ -24,6 +32,7 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from dtpro_core.errors import UserError
+from dtpro_core.observation import ObservationLayout, flatten_observation
 from serving.client import DTProClient, DTProError
 from serving.schemas import ModelInfo
 
@@ -72,15 +81,35 @@ class DriveReport:
         return d
 
 
-def make_env(env_id: str) -> Any:
-    """The evaluation env of a model's ``env_id``: ours by dataset id (maze2d, locomotion), else ``gymnasium.make``."""
+def make_env(env_id: str, dict_observation: bool = False) -> Any:
+    """The evaluation env of a model's ``env_id``: ours by dataset id (maze2d, locomotion), else ``gymnasium.make``.
+    ``dict_observation``: ours observing its dict (a model with an observation layout; an env of
+    ``gymnasium.make`` observes what it observes)."""
     from dtpro_core.envs.registry import is_known, make_eval_env
 
     if is_known(env_id):
-        return make_eval_env(env_id)
+        return make_eval_env(env_id, dict_observation=dict_observation)
     import gymnasium as gym
 
     return gym.make(env_id)
+
+
+def _layout(info: ModelInfo) -> ObservationLayout | None:
+    if info.observation_layout is None:
+        return None
+    return ObservationLayout.of((p.key, p.dim) for p in info.observation_layout)
+
+
+def observation_sender(info: ModelInfo, flat: bool) -> Callable[[Any], Any]:
+    """What a step sends for an env observation: as it is (a flat model), the layout's keys as a dict (a
+    model with a layout, over /v1), or those keys flattened here (``flat``: /v2, or by choice)."""
+    layout = _layout(info)
+    if layout is None:
+        return lambda obs: obs
+    if flat:
+        return lambda obs: flatten_observation(obs, layout, dtype=np.float64)
+    # only the layout's keys: the server refuses keys the model does not take (an env's dict has more)
+    return lambda obs: {k: obs[k] for k in layout.keys} if isinstance(obs, Mapping) else obs
 
 
 def _pick_model(client: DTProClient, model: str | None) -> ModelInfo:
@@ -93,10 +122,12 @@ def _pick_model(client: DTProClient, model: str | None) -> ModelInfo:
 
 
 def run_episode(client: DTProClient, env: Any, info: ModelInfo, seed: int, target_return: float | None, record_actions: bool = False,
-                stream: bool = False) -> EpisodeReport:
-    """One full episode: reset(seed), then step until the env terminates or truncates (``stream``: over a WebSocket)."""
+                stream: bool = False, flat_observations: bool = False) -> EpisodeReport:
+    """One full episode: reset(seed), then step until the env terminates or truncates (``stream``: over a WebSocket).
+    ``flat_observations``: a dict observation is flattened here rather than sent as an object (module doc)."""
+    send = observation_sender(info, flat_observations)
     with client.episode(info.name, target_return, stream=stream) as ep:
-        total, length, _, _, actions = _play(env, seed, lambda obs, reward, t: ep.step(obs, reward), record_actions)
+        total, length, _, _, actions = _play(env, seed, lambda obs, reward, t: ep.step(send(obs), reward), record_actions)
     return EpisodeReport(seed, ep.id, total, length, _score(info, total), actions)
 
 
@@ -152,11 +183,12 @@ def run_episode_v2(triton: Any, env: Any, info: ModelInfo, seed: int, target_ret
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
     sequence_id = secrets.randbits(63) + 1  # Triton's ids are uint64; a random one cannot meet another driver's
     episode_id = ""
+    send = observation_sender(info, flat=True)  # /v2 tensors are flat: a dict observation is flattened here
 
     def infer(obs: Any, reward: float, t: int, start: bool = False, end: bool = False) -> np.ndarray:
         nonlocal episode_id
         inputs = []
-        for name, dtype, value in (("observation", "FP64", np.asarray(obs, np.float64).ravel()),
+        for name, dtype, value in (("observation", "FP64", np.asarray(send(obs), np.float64).ravel()),
                                    ("reward", "FP64", np.asarray([reward], np.float64)), ("step", "INT64", np.asarray([t], np.int64))):
             tensor = triton_http.InferInput(name, list(value.shape), dtype)
             tensor.set_data_from_numpy(value)  # binary, tritonclient's default
@@ -188,14 +220,18 @@ def drive(
     timeout: float = 10.0,
     stream: bool = False,
     protocol: str = "v1",
+    flat_observations: bool = False,
 ) -> DriveReport:
+    """``episodes`` episodes of the server's ``model`` (default: its default) on the model's env, seeds
+    ``seed + i``. ``flat_observations``: send a dict-observation model's observations flattened by its
+    layout instead of as JSON objects (/v1 only; /v2 is always flat)."""
     if protocol not in ("v1", "v2"):
         raise ValueError(f"protocol is v1 or v2, not {protocol!r}")
     if protocol == "v2" and stream:
         raise ValueError("the step stream is a /v1 transport; --protocol v2 steps over /v2 infer requests")
     with DTProClient(url, api_key=api_key, timeout=timeout) as client:
         info = _pick_model(client, model)
-        env = make_env(info.env_id)
+        env = make_env(info.env_id, dict_observation=info.observation_layout is not None)
         try:
             if protocol == "v2":
                 triton = triton_client(url, timeout)
@@ -204,7 +240,8 @@ def drive(
                 finally:
                     triton.close()
             else:
-                reports = [run_episode(client, env, info, seed + i, target_return, record_actions, stream) for i in range(episodes)]
+                reports = [run_episode(client, env, info, seed + i, target_return, record_actions, stream, flat_observations)
+                           for i in range(episodes)]
         finally:
             env.close()
     target = info.default_target_return if target_return is None else target_return

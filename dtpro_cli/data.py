@@ -89,9 +89,10 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
 def _cmd_data_info(args: argparse.Namespace) -> int:
     from training.data.loading import load_dataset
 
-    ds = load_dataset(args.path, data_dir=args.data_dir)
+    ds = load_dataset(args.path, data_dir=args.data_dir, obs_keys=args.obs_keys)
     info = {"source": ds.source, **ds.stats().to_dict(), "trailing_steps": ds.trailing_steps}
-    for key in ("dataset_id", "env_id", "seed", "ref_min_score", "ref_max_score", "frame_conversion"):
+    for key in ("dataset_id", "env_id", "seed", "ref_min_score", "ref_max_score", "frame_conversion",
+                "dict_observation_keys", "observation_layout"):
         if key in ds.metadata:
             info[key] = ds.metadata[key]
     from dtpro_core.errors import UserError
@@ -146,3 +147,5 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     info = add_command(dsub, "info", _cmd_data_info, "validate a dataset file or folder and print its statistics")
     info.add_argument("path", help="D4RL .hdf5 file, Minari dataset folder, or a dataset id in --data-dir")
     info.add_argument("--data-dir", default=DEFAULT_DATA_DIR, help="where dataset ids are looked up")
+    info.add_argument("--obs-keys", default=None, type=lambda text: [k.strip() for k in text.split(",")], metavar="KEY,KEY,...",
+                      help="read a Minari dict observation as these keys, concatenated (as dtpro train --obs-keys)")

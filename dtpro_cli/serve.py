@@ -47,7 +47,7 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     try:
         report = drive(args.url, args.episodes, args.seed, args.model, args.target_return,
                        api_key=args.api_key or os.environ.get("DTPRO_API_KEY") or None, timeout=args.timeout,
-                       stream=args.stream, protocol=args.protocol)
+                       stream=args.stream, protocol=args.protocol, flat_observations=args.flat_observations)
     except (DTProError, httpx.TransportError, OSError) as exc:
         print(f"error: {args.url}: {exc}", file=sys.stderr)
         return 2
@@ -95,6 +95,9 @@ def _add_serving(sub: argparse._SubParsersAction) -> None:
     dr.add_argument("--protocol", choices=("v1", "v2"), default="v1",
                     help="v2: step each episode as a Triton sequence through tritonclient.http over the Open Inference "
                          "Protocol (/v2/models/{name}/infer; needs the v2client extra)")
+    dr.add_argument("--flat-observations", action="store_true",
+                    help="for a model with an observation layout (dict observations): send each observation flattened "
+                         "by the layout instead of as a JSON object of its keys (v2 always sends it flat)")
     dr.add_argument("--json-out", default=None, help="also write the full report (every episode) to this JSON file")
 
 

@@ -7,11 +7,20 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from dtpro_cli.common import DEFAULT_DATA_DIR, add_command
 
+if TYPE_CHECKING:  # annotations only: training is imported inside the handlers
+    from training.config import TrainConfig
+
 
 # ------------------------------------------------------------------------------------- training
+def _keys(text: str) -> list[str]:
+    # split only: the config field checks the names (one line naming the bad one)
+    return [k.strip() for k in text.split(",")] if text.strip() else []
+
+
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     # Defaults are None ("not given") so that a --config file's values are not overridden by flags the
     # user never typed; the effective defaults (maze2d-umaze-dense, dtpro, seed 0) are TrainConfig's.
@@ -20,6 +29,10 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", default=None,
                    help="evaluation env id, e.g. maze2d-umaze-dense or hopper (default: the one the data names: "
                         "its sidecar, Minari env_spec, or D4RL/Minari name; docs/datasets.md)")
+    p.add_argument("--obs-keys", default=None, type=_keys, metavar="KEY,KEY,...",
+                   help="keys of a Minari dict observation to concatenate, in this order, into the flat observation, "
+                        "e.g. observation,desired_goal (PointMaze/AntMaze: the goal); default: its 'observation' "
+                        "key alone (docs/datasets.md)")
     p.add_argument("--method", choices=("dtpro", "dt", "dt-transformers"), default=None,
                    help="DT-Pro or the plain-DT baseline (default: dtpro)")
     p.add_argument("--seed", type=int, default=None, help="the run's seed (default: 0)")
@@ -47,6 +60,7 @@ def _resolve_config(args: argparse.Namespace, announce: bool = False):
         overrides=args.overrides,
         data_dir=data_dir,
         env=getattr(args, "env", None),
+        obs_keys=getattr(args, "obs_keys", None),
         method=args.method,
         seed=args.seed,
         device=getattr(args, "device", None),
@@ -75,6 +89,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return 0
     from training.pipeline import train_and_record
 
+    _check_observation_keys(cfg)
     if sys.argv[1:2] == ["train"]:
         cfg.extra.setdefault("command", " ".join(["dtpro", *sys.argv[1:]]))
     ledger_path = Path(args.ledger) if args.ledger else (LEDGER if args.record else SCRATCH_LEDGER)
@@ -91,6 +106,34 @@ def _cmd_train(args: argparse.Namespace) -> int:
         print(f"[ledger] appended to {ledger_path}", file=sys.stderr)
     print(json.dumps({k: result[k] for k in ("dataset", "method", "seed", "normalized_score", "return_mean", "wall_s", "run_dir")}))
     return 0
+
+
+def _check_observation_keys(cfg: TrainConfig) -> None:
+    """The data read as the run will read it, before anything trains: with ``--obs-keys``, the keys in the
+    data and the evaluation env observing them, each problem one line; without it, a note when the data's
+    dict observations hold keys the policy will not see (the goal). (training/pipeline.py's preflight
+    reads the data without the keys; this check covers them.)"""
+    from training.data.env_resolution import check_against_env, resolve_eval_env
+    from training.data.errors import DatasetError
+    from training.data.loading import load_dataset, resolve_dataset_path
+    from training.data.minari_io import dict_observation_keys
+
+    if cfg.obs_keys is None:
+        try:
+            keys = dict_observation_keys(resolve_dataset_path(cfg.dataset, cfg.data_dir))
+        except DatasetError:  # no such data: the preflight says so, in its place among the run's checks
+            return
+        if keys and set(keys) - {"observation"}:
+            print(f"[data] note: the observations are dicts ({', '.join(keys)}); the policy observes 'observation' only, "
+                  f"so not {', '.join(k for k in keys if k != 'observation')}; --obs-keys chooses the keys, e.g. "
+                  "--obs-keys observation,desired_goal", flush=True)
+        return
+    ds = load_dataset(cfg.dataset, cfg.data_dir, obs_keys=cfg.obs_keys)
+    ev = resolve_eval_env(ds, cfg.env)
+    check_against_env(ds, ev)
+    assert ev.layout is not None  # read with obs_keys: the reader recorded the layout
+    print(f"[data] observation: {ev.layout.describe()} = {ev.layout.obs_dim} values of the dict observation "
+          f"(--obs-keys); evaluation env {ev.env_id}", flush=True)
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:

@@ -3,6 +3,8 @@
 - :mod:`dtpro_core.manifest` and :mod:`dtpro_core.bundle`: the exported bundle's format (the
   manifest schema) and its torch-free onnxruntime loader; training writes bundles, serving loads them.
 - :mod:`dtpro_core.envs`: dataset id -> evaluation env (Maze2d, Gym-MuJoCo locomotion).
+- :mod:`dtpro_core.observation`: a dict observation made flat by a layout of its keys, the one rule of
+  the data, evaluation, the driver and the server (``--obs-keys``).
 - :mod:`dtpro_core.scoring`: the normalized score.
 - :mod:`dtpro_core.features` and :mod:`dtpro_core.rollout`: network units and the acting loop
   (context window, one-step replanning), shared by evaluation and the server's reference behaviour.

@@ -12,6 +12,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from dtpro_core.observation import ObservationLayout, check_keys, env_id_with_keys
+
 FORMAT_VERSION = 1
 
 
@@ -42,6 +44,14 @@ PLAN_QUERY_INPUTS: dict[str, list[str]] = {"paper": ["states", "rtg"], "value": 
                                            "min_value": ["states", "rtg", "timesteps"]}
 
 
+class ObservationPart(BaseModel):
+    """One key of a dict observation and its width in the flat observation (dtpro_core/observation.py)."""
+
+    model_config = ConfigDict(extra="forbid")
+    key: str = Field(min_length=1, max_length=64)
+    dim: int = Field(gt=0)
+
+
 class Manifest(BaseModel):
     """Validated ``manifest.json``. Unknown keys are refused so a typo cannot pass silently."""
 
@@ -59,6 +69,10 @@ class Manifest(BaseModel):
     env_frame: Literal["gymnasium-robotics-pointmaze", "gymnasium-mujoco-v5"] | None = None
     dataset_id: str
     obs_dim: int = Field(gt=0)
+    # The flat observation as keys of the env's dict observation, in order (``dtpro train --obs-keys``;
+    # dtpro_core/observation.py). None, and in bundles from before it: the env's observation is the flat
+    # vector itself (for dict envs such as PointMaze, its "observation" key, as dtpro's maze env gives it).
+    observation_layout: list[ObservationPart] | None = None
     act_dim: int = Field(gt=0)
     plan_dim: int = Field(ge=0)  # 0 for plain DT
     context_length: int = Field(gt=0)
@@ -116,11 +130,32 @@ class Manifest(BaseModel):
                 problems.append("plan_std entries must be finite and > 0")
             if any(not math.isfinite(m) for m in self.plan_mean):
                 problems.append("plan_mean entries must be finite")
+        if self.observation_layout is not None:
+            keys = [p.key for p in self.observation_layout]
+            try:
+                check_keys(keys, "observation_layout")
+            except ValueError as exc:
+                problems.append(str(exc))
+            width = sum(p.dim for p in self.observation_layout)
+            if width != self.obs_dim:
+                problems.append(f"observation_layout {keys} is {width} values wide, obs_dim is {self.obs_dim}")
         if len(self.token_layout) != self.tokens_per_step:
             problems.append("token_layout must list tokens_per_step tokens")
         if problems:
             raise ValueError("; ".join(problems))
         return self
+
+    def layout(self) -> ObservationLayout | None:
+        """The observation layout as :mod:`dtpro_core.observation` uses it (None: a flat observation)."""
+        if self.observation_layout is None:
+            return None
+        return ObservationLayout.of((p.key, p.dim) for p in self.observation_layout)
+
+    def eval_env_id(self) -> str:
+        """The id of the evaluation env that observes as this policy does: ``env_id``, or with a layout
+        ``env_id[key,...]`` (:func:`dtpro_core.envs.registry.make_eval_env` builds either)."""
+        layout = self.layout()
+        return env_id_with_keys(self.env_id, layout.keys if layout is not None else None)
 
     def files(self) -> list[OnnxFile]:
         return [f for f in (self.policy, self.plan_encoder, self.plan_decoder) if f is not None]

@@ -22,6 +22,7 @@ from fastapi.openapi.utils import get_openapi
 from starlette.routing import WebSocketRoute
 from starlette.types import Receive, Scope, Send
 
+from dtpro_core.observation import ObservationLayout
 from serving.batching import MicroBatcher, batchable
 from serving.bounds import ModelBounds
 from serving.dependencies import Runtime
@@ -220,26 +221,49 @@ def _openapi(app: FastAPI, settings: ServerSettings) -> dict[str, Any]:
         schema.get("components", {}).pop("securitySchemes", None)
     rt = app.state.runtime
     if rt is not None and rt.ready:
-        _deployment_bounds(schema, [m.bounds for m in rt.registry.models.values()])
+        models = list(rt.registry.models.values())
+        _deployment_bounds(schema, [m.bounds for m in models], [m.layout for m in models])
         app.openapi_schema = schema
     return schema
 
 
-def _deployment_bounds(schema: dict[str, Any], bounds: list[ModelBounds]) -> None:
+_OBJECT_KEYWORDS = ("additionalProperties", "maxProperties", "propertyNames", "properties", "required")
+
+
+def _deployment_bounds(schema: dict[str, Any], bounds: list[ModelBounds], layouts: list[ObservationLayout | None] | None = None) -> None:
     """Put the models' own bounds (serving/bounds.py) in the schema where one schema can state them.
 
     The observation's length and per-entry ranges (``prefixItems``) only when every model has the
     same ones (the usual one-environment deployment); the reward and target-return bounds as the
-    tightest over the models (exact when there is one model, or all share their scales).
+    tightest over the models (exact when there is one model, or all share their scales). The
+    observation's object form (serving/schemas.py) only when a model takes it (has an observation
+    layout): with no such model the schema is the array alone, as it was before the object form; when
+    every model has the same layout and ranges, the object's keys, lengths and ranges exactly.
     """
     props = schema.get("components", {}).get("schemas", {})
     step = props.get("StepRequest", {}).get("properties", {})
     obs, reward = step.get("observation"), step.get("reward")
     first = bounds[0]
-    if obs is not None and all(np.array_equal(b.obs_low, first.obs_low) and np.array_equal(b.obs_high, first.obs_high) for b in bounds):
+    same_range = all(np.array_equal(b.obs_low, first.obs_low) and np.array_equal(b.obs_high, first.obs_high) for b in bounds)
+    if obs is not None and same_range:
         obs["minItems"] = obs["maxItems"] = len(first.obs_low)
         obs["prefixItems"] = [{**obs["items"], "minimum": lo, "maximum": hi}
                               for lo, hi in zip(first.obs_low.tolist(), first.obs_high.tolist())]
+    layouts = layouts if layouts is not None else [None] * len(bounds)
+    if obs is not None and all(lay is None for lay in layouts):
+        obs["type"] = "array"
+        for key in _OBJECT_KEYWORDS:
+            obs.pop(key, None)
+    elif obs is not None and same_range and all(lay == layouts[0] for lay in layouts):
+        lay = layouts[0]
+        assert lay is not None
+        prefix = obs.get("prefixItems", [])
+        obs["properties"] = {k: {"type": "array", "minItems": d, "maxItems": d, "items": obs["items"], "prefixItems": prefix[s]}
+                             for (k, d), s in zip(zip(lay.keys, lay.dims), lay.slices().values())}
+        obs["required"] = list(lay.keys)
+        obs["additionalProperties"] = False
+        obs["maxProperties"] = len(lay.keys)
+        obs.pop("propertyNames", None)
     if reward is not None:
         r = min(b.max_abs_reward for b in bounds)
         reward["minimum"], reward["maximum"] = -r, r

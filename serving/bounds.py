@@ -34,6 +34,7 @@ thousands of standard deviations outside the data.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,8 @@ from dtpro_core.manifest import Manifest
 
 MAX_ABS_INPUT = 1e9  # any observation value, reward, target return (schema minimum/maximum)
 MAX_OBS_LEN = 4096  # observation entries the schema allows (the per-model length is obs_dim)
+MAX_OBS_KEYS = 64  # keys of an observation sent as a JSON object (a model with a layout takes its own few)
+MAX_OBS_KEY_LEN = 64  # characters of one such key (the manifest's limit, dtpro_core/observation.py)
 STATE_Z_MAX = 1e4  # observation entries: at most this many dataset standard deviations from the mean
 OBS_MIN_HALF_WIDTH = 1e3  # ... but never a narrower accepted range than mean ± this (raw units)
 RTG_SCALED_MAX = 1e4  # |returns-to-go / rtg_scale| the policy may be conditioned on
@@ -67,13 +70,15 @@ class ModelBounds:
         reward = b / (2 * m.max_episode_steps * abs(m.reward_scale)) if m.reward_scale else MAX_ABS_INPUT
         return cls(low, high, b, b / 2, float(min(reward, MAX_ABS_INPUT)))
 
-    def observation_problem(self, obs: np.ndarray) -> str | None:
-        """None, or what is wrong with the first out-of-range entry (``obs`` finite, float64)."""
+    def observation_problem(self, obs: np.ndarray, name: Callable[[int], str] | None = None) -> str | None:
+        """None, or what is wrong with the first out-of-range entry (``obs`` finite, float64). ``name``:
+        how entry i is called (default ``observation[i]``; ``observation['desired_goal'][1]`` for a JSON object)."""
         bad = np.flatnonzero((obs < self.obs_low) | (obs > self.obs_high))
         if not bad.size:
             return None
         i = int(bad[0])
-        return (f"observation[{i}] = {float(obs[i])!r} is outside [{float(self.obs_low[i]):.6g}, {float(self.obs_high[i]):.6g}], "
+        shown = name(i) if name is not None else f"observation[{i}]"
+        return (f"{shown} = {float(obs[i])!r} is outside [{float(self.obs_low[i]):.6g}, {float(self.obs_high[i]):.6g}], "
                 f"the range this model accepts (dataset mean ± {STATE_Z_MAX:g} standard deviations; GET /v1/models lists it)")
 
     def rtg_ok(self, rtg: float) -> bool:

@@ -28,7 +28,7 @@ import asyncio
 import contextlib
 import json
 import time
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -65,7 +65,14 @@ class DTProError(Exception):
         self.status, self.code, self.message, self.retry_after = status, code, message, retry_after
 
 
-def _obs_list(observation: Sequence[float] | np.ndarray) -> list[float]:
+# What a step sends as S_t: the flat values, or, for a model with an observation layout (GET /v1/models),
+# a dict of its keys (the server flattens it in the layout's order: docs/deployment.md)
+Observation = Sequence[float] | np.ndarray | Mapping[str, Sequence[float] | np.ndarray]
+
+
+def _obs_list(observation: Observation) -> list[float] | dict[str, list[float]]:
+    if isinstance(observation, Mapping):
+        return {str(k): np.asarray(v, dtype=np.float64).ravel().tolist() for k, v in observation.items()}
     return np.asarray(observation, dtype=np.float64).ravel().tolist()
 
 
@@ -156,7 +163,7 @@ class _Common:
         return f"{'wss' if scheme == 'https' else 'ws'}://{rest}/v1/episodes/{episode_id}/stream"
 
     @staticmethod
-    def _step_body(observation: Sequence[float] | np.ndarray, reward: float, step: int) -> dict[str, Any]:
+    def _step_body(observation: Observation, reward: float, step: int) -> dict[str, Any]:
         return {"observation": _obs_list(observation), "reward": float(reward), "step": int(step)}
 
 
@@ -183,7 +190,7 @@ class DTProClient(_Common):
         body = {k: v for k, v in {"model": model, "target_return": target_return}.items() if v is not None}
         return _parse(self._send("POST", "/v1/episodes", NEVER_SENT, json=body), EpisodeCreated)
 
-    def step(self, episode_id: str, observation: Sequence[float] | np.ndarray, reward: float = 0.0, step: int = 0) -> StepResponse:
+    def step(self, episode_id: str, observation: Observation, reward: float = 0.0, step: int = 0) -> StepResponse:
         body = self._step_body(observation, reward, step)
         return _parse(self._send("POST", f"/v1/episodes/{episode_id}/step", ANY_TRANSPORT_ERROR, json=body), StepResponse)
 
@@ -236,7 +243,7 @@ class StepStream:
         except InvalidStatus as exc:
             raise _denied(exc) from None
 
-    def step(self, observation: Sequence[float] | np.ndarray, reward: float = 0.0, step: int = 0) -> StepResponse:
+    def step(self, observation: Observation, reward: float = 0.0, step: int = 0) -> StepResponse:
         from websockets.exceptions import ConnectionClosed
 
         text = json.dumps(self.client._step_body(observation, reward, step))
@@ -278,7 +285,7 @@ class Episode:
     def id(self) -> str:
         return self.info.episode_id
 
-    def step(self, observation: Sequence[float] | np.ndarray, reward: float = 0.0) -> np.ndarray:
+    def step(self, observation: Observation, reward: float = 0.0) -> np.ndarray:
         """Send S_t (and the reward for the previous action); the action as a float32 array."""
         if self._stream is not None:
             resp = self._stream.step(observation, reward, self.next_step)
@@ -324,7 +331,7 @@ class AsyncDTProClient(_Common):
         body = {k: v for k, v in {"model": model, "target_return": target_return}.items() if v is not None}
         return _parse(await self._send("POST", "/v1/episodes", NEVER_SENT, json=body), EpisodeCreated)
 
-    async def step(self, episode_id: str, observation: Sequence[float] | np.ndarray, reward: float = 0.0, step: int = 0) -> StepResponse:
+    async def step(self, episode_id: str, observation: Observation, reward: float = 0.0, step: int = 0) -> StepResponse:
         body = self._step_body(observation, reward, step)
         return _parse(await self._send("POST", f"/v1/episodes/{episode_id}/step", ANY_TRANSPORT_ERROR, json=body), StepResponse)
 
@@ -369,7 +376,7 @@ class AsyncStepStream:
         except InvalidStatus as exc:
             raise _denied(exc) from None
 
-    async def step(self, observation: Sequence[float] | np.ndarray, reward: float = 0.0, step: int = 0) -> StepResponse:
+    async def step(self, observation: Observation, reward: float = 0.0, step: int = 0) -> StepResponse:
         from websockets.exceptions import ConnectionClosed
 
         text = json.dumps(self.client._step_body(observation, reward, step))

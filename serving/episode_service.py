@@ -28,11 +28,12 @@ import json
 import math
 import secrets
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import Executor
 
 import numpy as np
 
+from dtpro_core.observation import ObservationError, flatten_observation
 from serving.batching import BatcherOverloaded, MicroBatcher
 from serving.bounds import RTG_SCALED_MAX
 from serving.episode_store import (
@@ -62,8 +63,14 @@ _MAX_RACES = 8
 
 
 def request_hash(req: StepRequest) -> str:
-    """A digest of the step body as parsed (so ``1`` and ``1.0`` are the same body)."""
-    canon = json.dumps([req.step, [float(x) for x in req.observation], float(req.reward)], allow_nan=True)
+    """A digest of the step body as parsed (so ``1`` and ``1.0`` are the same body). An observation sent
+    as an object is digested as one, its keys sorted (JSON's order carries no meaning): a resend must
+    repeat the body, so the same values sent once as an object and once as a list are different bodies.
+    A list's digest is the one it always had (episodes in a shared store keep theirs across an upgrade)."""
+    obs = req.observation
+    shown = ({str(k): [float(x) for x in obs[k]] for k in sorted(obs)} if isinstance(obs, dict)
+             else [float(x) for x in obs])
+    canon = json.dumps([req.step, shown, float(req.reward)], allow_nan=True)
     return hashlib.sha256(canon.encode()).hexdigest()
 
 
@@ -72,16 +79,39 @@ def _not_found(episode_id: str) -> ApiError:
     return ApiError(ErrorCode.episode_not_found, f"no live episode {shown!r} (never created, ended, or expired)")
 
 
-def check_observation(model: LoadedModel, values: list[float]) -> np.ndarray:
-    """The observation as float32 normalized state, or a 422 saying what is wrong with it."""
+def _flat_values(model: LoadedModel, values: list[float] | dict[str, list[float]]) -> tuple[np.ndarray, Callable[[int], str]]:
+    """The observation as float64 values in the model's order, and how entry i is named in a message:
+    ``observation[i]`` for a list, ``observation['desired_goal'][1]`` for an object (flattened by the
+    manifest's layout, with the function evaluation and the driver use: dtpro_core/observation.py)."""
     m = model.manifest
-    if len(values) != m.obs_dim:
-        raise ApiError(ErrorCode.invalid_observation, f"observation has {len(values)} values; model {model.name!r} expects obs_dim={m.obs_dim}")
-    obs64 = np.asarray(values, np.float64)
+    if not isinstance(values, dict):
+        if len(values) != m.obs_dim:
+            raise ApiError(ErrorCode.invalid_observation, f"observation has {len(values)} values; model {model.name!r} expects obs_dim={m.obs_dim}")
+        return np.asarray(values, np.float64), lambda i: f"observation[{i}]"
+    layout = model.layout
+    if layout is None:
+        raise ApiError(ErrorCode.invalid_observation, f"observation is an object, but model {model.name!r} takes a list of "
+                       f"obs_dim={m.obs_dim} numbers (its bundle records no observation_layout)")
+    try:
+        flat = flatten_observation(values, layout, dtype=np.float64, extra_keys=False)
+    except ObservationError as exc:
+        raise ApiError(ErrorCode.invalid_observation, f"{exc}; model {model.name!r} (GET /v1/models: observation_layout)") from None
+
+    def name(i: int) -> str:
+        key, j = layout.locate(i)
+        return f"observation[{key!r}][{j}]"
+
+    return flat, name
+
+
+def check_observation(model: LoadedModel, values: list[float] | dict[str, list[float]]) -> np.ndarray:
+    """The observation (a list, or an object by the model's layout) as float32 normalized state, or a 422
+    saying what is wrong with it."""
+    obs64, name = _flat_values(model, values)
     bad = np.flatnonzero(~np.isfinite(obs64))
     if bad.size:
-        raise ApiError(ErrorCode.invalid_observation, f"observation[{int(bad[0])}] is {float(obs64[bad[0]])!r}; every value must be finite")
-    problem = model.bounds.observation_problem(obs64)
+        raise ApiError(ErrorCode.invalid_observation, f"{name(int(bad[0]))} is {float(obs64[bad[0]])!r}; every value must be finite")
+    problem = model.bounds.observation_problem(obs64, name)
     if problem is not None:
         raise ApiError(ErrorCode.invalid_observation, f"{problem}; model {model.name!r}")
     with np.errstate(over="ignore"):
@@ -89,7 +119,7 @@ def check_observation(model: LoadedModel, values: list[float]) -> np.ndarray:
         state = model.bundle.normalize_states(obs32)
     bad = np.flatnonzero(~np.isfinite(state))
     if bad.size:
-        raise ApiError(ErrorCode.invalid_observation, f"observation[{int(bad[0])}] = {float(obs64[bad[0]])!r} is outside the float32 range the model computes in")
+        raise ApiError(ErrorCode.invalid_observation, f"{name(int(bad[0]))} = {float(obs64[bad[0]])!r} is outside the float32 range the model computes in")
     return state
 
 

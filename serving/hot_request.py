@@ -34,4 +34,12 @@ def parse_step_request(body: bytes | str, content_type: str | None) -> StepReque
     try:
         return StepRequest.model_validate_json(body)
     except ValidationError as exc:
-        raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]) from None
+        raise RequestValidationError([{**e, "loc": ("body", *_untagged(e["loc"]))} for e in exc.errors(include_url=False)]) from None
+
+
+def _untagged(loc: tuple[int | str, ...]) -> tuple[int | str, ...]:
+    """The error's location without the observation's form tag (serving/schemas.py): ``observation.0``,
+    ``observation.desired_goal.1``, as the client wrote them, not ``observation.list.0``."""
+    if len(loc) >= 2 and loc[0] == "observation" and loc[1] in ("list", "object"):
+        return (loc[0], *loc[2:])
+    return loc

@@ -16,6 +16,7 @@ import numpy as np
 
 from dtpro_core.bundle import MANIFEST, Bundle, BundleError, load_bundle, verify_bundle
 from dtpro_core.manifest import Manifest
+from dtpro_core.observation import ObservationLayout
 from serving.bounds import ModelBounds
 from serving.episode_store import ContextRing
 from serving.errors import ApiError, ErrorCode
@@ -59,9 +60,12 @@ class LoadedModel:
     action_low: np.ndarray  # float32, as the env's action space holds them
     action_high: np.ndarray
     bounds: ModelBounds = field(init=False)  # what a step or create may send (serving/bounds.py)
+    # the keys a step may send its observation as (an object), None: a list only (dtpro_core/observation.py)
+    layout: ObservationLayout | None = field(init=False)
 
     def __post_init__(self) -> None:
         self.bounds = ModelBounds.of(self.bundle.manifest)
+        self.layout = self.bundle.manifest.layout()
 
     @classmethod
     def load(cls, folder: Path, intra_op_threads: int = 1) -> LoadedModel:
@@ -115,7 +119,8 @@ class LoadedModel:
         ev = m.evaluation or {}
         return ModelInfo(
             name=self.name, version=m.version, method=m.method, env_id=m.env_id, dataset_id=m.dataset_id,
-            obs_dim=m.obs_dim, act_dim=m.act_dim, plan_dim=m.plan_dim, context_length=m.context_length,
+            obs_dim=m.obs_dim, observation_layout=m.observation_layout, act_dim=m.act_dim, plan_dim=m.plan_dim,
+            context_length=m.context_length,
             max_episode_steps=m.max_episode_steps, max_timestep=m.max_timestep,
             default_target_return=m.default_target_return, reward_scale=m.reward_scale, rtg_scale=m.rtg_scale,
             action_low=list(m.action_low), action_high=list(m.action_high),

@@ -14,11 +14,21 @@ schema-driven client generates values the server accepts.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    StringConstraints,
+    Tag,
+    TypeAdapter,
+    WithJsonSchema,
+)
 
-from serving.bounds import MAX_ABS_INPUT, MAX_OBS_LEN
+from dtpro_core.manifest import ObservationPart
+from serving.bounds import MAX_ABS_INPUT, MAX_OBS_KEY_LEN, MAX_OBS_KEYS, MAX_OBS_LEN
 
 
 class _Strict(BaseModel):
@@ -36,6 +46,36 @@ def _bounded(description: str) -> dict:
 
 
 ObservationValue = Annotated[float, Field(**_bounded("one observation value: a finite JSON number"))]
+_ObservationValues = Annotated[list[ObservationValue], Field(max_length=MAX_OBS_LEN)]
+_ObservationKey = Annotated[str, StringConstraints(min_length=1, max_length=MAX_OBS_KEY_LEN)]
+
+
+def _observation_form(value: Any) -> str:
+    # which form the client sent; anything but an object is validated (and refused) as the list it should be
+    return "object" if isinstance(value, dict) else "list"
+
+
+# The JSON schema of the observation: an array (every model), or an object of arrays (models whose bundle
+# records an observation layout: dict-observation envs, docs/deployment.md). One schema with the array's
+# keywords at the top, where schema-driven clients and serving/app.py's per-deployment bounds find them;
+# JSON Schema applies array keywords to arrays only and object keywords to objects only. serving/app.py
+# narrows it to the form(s) the loaded models take.
+_ITEM_SCHEMA = TypeAdapter(ObservationValue).json_schema()
+OBSERVATION_SCHEMA: dict[str, Any] = {
+    "type": ["array", "object"],
+    "items": _ITEM_SCHEMA, "minItems": 1, "maxItems": MAX_OBS_LEN,
+    "additionalProperties": {"type": "array", "items": _ITEM_SCHEMA, "maxItems": MAX_OBS_LEN},
+    "maxProperties": MAX_OBS_KEYS,
+    "propertyNames": {"minLength": 1, "maxLength": MAX_OBS_KEY_LEN},
+}
+# Tagged by form, so that an error names one form only ("observation.0: Input should be a valid number",
+# serving/hot_request.py drops the tag from the location), never both branches of a union.
+ObservationBody = Annotated[
+    Annotated[_ObservationValues, Tag("list")]
+    | Annotated[dict[_ObservationKey, _ObservationValues], Tag("object"), Field(max_length=MAX_OBS_KEYS)],
+    Discriminator(_observation_form),
+    WithJsonSchema(OBSERVATION_SCHEMA),
+]
 
 
 # ----------------------------------------------------------------------------------------- errors
@@ -70,11 +110,12 @@ class EpisodeCreated(_Strict):
 
 
 class StepRequest(_StrictRequest):
-    observation: list[ObservationValue] = Field(
-        # minItems in the schema only: an empty list is answered by the service as the wrong length for the model
-        max_length=MAX_OBS_LEN, json_schema_extra={"minItems": 1},
+    # minItems in the schema only: an empty list is answered by the service as the wrong length for the model
+    observation: ObservationBody = Field(
         description="the environment's observation S_t: exactly obs_dim numbers of the episode's model (GET /v1/models), "
-                    "each within that model's observation_low/observation_high",
+                    "each within that model's observation_low/observation_high; or, for a model with an "
+                    "observation_layout, an object with exactly those keys, each a list of its dim numbers "
+                    "(flattened in the layout's order)",
     )
     reward: float = Field(0.0, **_bounded("reward received for the previous step's action (ignored at step 0); "
                                           "per model |reward| <= max_abs_reward of GET /v1/models"))
@@ -116,6 +157,9 @@ class ModelInfo(_Strict):
     env_id: str
     dataset_id: str
     obs_dim: int = Field(description="length of the observation of every step of this model's episodes")
+    observation_layout: list[ObservationPart] | None = Field(
+        None, description="for a model trained on dict observations: the keys, in order, and their lengths that make up "
+                          "the obs_dim values; a step may then send the observation as an object with these keys")
     act_dim: int
     plan_dim: int
     context_length: int

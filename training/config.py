@@ -26,6 +26,7 @@ from pydantic import AfterValidator, ConfigDict, Field, TypeAdapter, ValidationE
 from pydantic.dataclasses import dataclass
 
 from dtpro_core.manifest import PlanQuery
+from dtpro_core.observation import check_keys
 from training.errors import ConfigError, RunNotFoundError  # noqa: F401 (re-exported: callers import both from here)
 from training.models.choices import DEFAULT_ATTN_IMPL, AttnImpl, DecoderQueries, PlanEmbed, PlanTokenLayout
 
@@ -45,8 +46,14 @@ def _rate_or_same(value: float) -> float:
     return value
 
 
+def _obs_keys(value: list[str]) -> list[str]:
+    check_keys(value, "obs_keys")  # the keys become part of the evaluation env's id: env[key,...]
+    return value
+
+
 # Bounds, named once: a field's annotation says what it allows, and pydantic's message says it back.
 Positive = Annotated[int, Field(ge=1)]
+ObsKeys = Annotated[list[str], AfterValidator(_obs_keys)]
 Rate = Annotated[float, Field(ge=0.0, lt=1.0)]  # a probability that must leave something: [0, 1)
 RateOrSame = Annotated[float, AfterValidator(_rate_or_same)]
 
@@ -57,6 +64,7 @@ HASH_NEUTRAL: dict[str, Any] = {
     "plan_drop_prob": 0.0, "subgoal_noise_share": 0.0, "subgoal_noise_std": 1.0, "stage1_seed": -1,
     "attn_dropout": -1.0, "resid_dropout": -1.0,
     "env": None,  # the evaluation env taken from the data: rows before it keep their hash
+    "obs_keys": None,  # a Minari dict observation read as its "observation" key alone, as before the key
     # the run-time plan query (training/models/plan_query.py): "paper" trains no value net
     "plan_query": "paper", "value_expectile": 0.9, "value_steps": 3_000, "value_hidden": 256, "value_lr": 1e-3,
     "value_batch_size": 1_024,
@@ -86,6 +94,9 @@ class TrainConfig:
     dataset: str = "maze2d-umaze-dense"  # dataset id (in data_dir) or a path to a .hdf5 / Minari folder
     data_dir: str = "datasets"  # where dataset ids are looked up (env DTPRO_DATA_DIR)
     env: str | None = None  # evaluation env id (dtpro_core.envs.registry); None = from the data (training/data/env_resolution.py)
+    # keys of a Minari dict observation concatenated, in this order, into the flat observation (``--obs-keys
+    # observation,desired_goal``: PointMaze/AntMaze's goal); None = its "observation" key alone, the goal left out
+    obs_keys: ObsKeys | None = None
     method: Method = "dtpro"  # "dtpro" (plan token) or "dt" (the same policy with the plan token off);
     #                           "dt-transformers": the peer DT of the transformers library, same sizes and loop
     seed: int = 0  # seeds torch, numpy sampling and evaluation resets
@@ -353,9 +364,26 @@ def parse_set(item: str) -> tuple[str, Any]:
     try:
         if get_origin(annotation) is dict:  # a mapping has no string form but JSON
             return key, _field_adapter(key).validate_json(text)
+        if key == "obs_keys":  # a list: comma-separated, as --obs-keys takes it (or a JSON list)
+            return key, _field_adapter(key).validate_python(parse_obs_keys(text))
         return key, _field_adapter(key).validate_strings(text)
     except ValidationError as exc:
         raise ConfigError(f"--set {key}={text}: {describe_error(exc, key)}") from None
+
+
+def parse_obs_keys(text: str) -> list[str]:
+    """``observation,desired_goal`` (or the JSON list ``["observation", "desired_goal"]``) as a list of keys;
+    the keys are checked by the config field."""
+    text = text.strip()
+    if text.startswith("["):
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"obs_keys {text!r}: not a JSON list ({exc})") from None
+        if not isinstance(value, list):
+            raise ConfigError(f"obs_keys {text!r}: expected a list of keys")
+        return value
+    return [k.strip() for k in text.split(",")] if text else []
 
 
 @dataclasses.dataclass(frozen=True)

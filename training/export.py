@@ -224,10 +224,12 @@ def export_bundle(
         "version": cfg.hash(),
         "method": cfg.method,
         # the env and frame the policy was trained for (from the data: training/data/env_resolution.py)
-        "env_id": eval_env.env_id,
+        "env_id": eval_env.base_env_id,
         "env_frame": eval_env.frame,
         "dataset_id": eval_env.data_name,
         "obs_dim": obs_dim,
+        # dict data read with --obs-keys: the keys and widths of the flat observation (absent: it is flat)
+        **({"observation_layout": eval_env.layout.to_json()} if eval_env.layout is not None else {}),
         "act_dim": act_dim,
         "plan_dim": plan_dim,
         "context_length": k,

@@ -20,7 +20,7 @@ def preflight(cfg: TrainConfig, quiet: bool = False) -> dict[str, Any]:
     from training.data.env_resolution import check_against_env, dtpro_refs, resolve_eval_env
     from training.data.loading import load_dataset
 
-    ds = load_dataset(cfg.dataset, cfg.data_dir)
+    ds = load_dataset(cfg.dataset, cfg.data_dir, obs_keys=cfg.obs_keys)
     ev = resolve_eval_env(ds, cfg.env)
     checked = check_against_env(ds, ev)
     if ds.metadata.get("ref_min_score") is None or ds.metadata.get("format") != "d4rl-hdf5":

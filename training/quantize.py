@@ -238,7 +238,8 @@ def dataset_windows(bundle: Bundle, data_dir: str | Path | None = None, n_window
     m = bundle.manifest
     where = Path(data_dir) if data_dir is not None else Path(str(m.training_config.get("data_dir", "datasets")))
     try:
-        ds = load_dataset(m.dataset_id, where)
+        layout = m.layout()  # a dict-observation bundle calibrates on the keys it was trained on
+        ds = load_dataset(m.dataset_id, where, obs_keys=list(layout.keys) if layout is not None else None)
     except DatasetError as exc:
         raise CalibrationDataMissing(f"static int8 calibrates on the bundle's dataset {m.dataset_id!r}: {exc} "
                                      "(pass its folder with --calibration-data DIR, or quantize dynamically: --method dynamic, "
@@ -474,7 +475,7 @@ def bundle_score(actor: Any, bundle: Bundle, n_episodes: int, eval_seed: int | N
     refs = (float(ev["ref_min_score"]), float(ev["ref_max_score"])) if "ref_min_score" in ev else None
     seed = int(m.training_config.get("eval_seed", 1000)) if eval_seed is None else eval_seed
     out, _ = evaluate_actor(
-        actor, Normalizer.from_dict(m.model_dump()), m.env_id, n_episodes, seed, m.default_target_return, refs,
+        actor, Normalizer.from_dict(m.model_dump()), m.eval_env_id(), n_episodes, seed, m.default_target_return, refs,
         progress_label="scoring the int8 bundle (onnxruntime)",
     )
     out.pop("returns", None)

@@ -312,7 +312,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> RunArtifacts:
     losses: dict[str, list[float]] = {}
 
     t = time.perf_counter()
-    ds = load_dataset(cfg.dataset, cfg.data_dir)
+    ds = load_dataset(cfg.dataset, cfg.data_dir, obs_keys=cfg.obs_keys)
     stats = ds.stats()
     norm = Normalizer(stats.state_mean, stats.state_std, cfg.rtg_scale)
     rtg = ds.returns_to_go()
@@ -529,7 +529,7 @@ def load_run(run_dir: str | Path, device: torch.device | str = "cpu") -> RunArti
         raise RunNotFoundError(f"{run_dir} is not a trained run (no config.json); train one with "
                                f"`dtpro train --run-dir {run_dir}`")
     cfg = TrainConfig.load(run_dir / "config.json")
-    ds = load_dataset(cfg.dataset, cfg.data_dir)
+    ds = load_dataset(cfg.dataset, cfg.data_dir, obs_keys=cfg.obs_keys)
     stats = ds.stats()
     norm = Normalizer(stats.state_mean, stats.state_std, cfg.rtg_scale)
     target = cfg.target_return or float(stats.episode_returns.max())

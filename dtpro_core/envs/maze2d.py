@@ -203,12 +203,20 @@ def maze2d_reward(xy: np.ndarray, goal: np.ndarray, reward_type: str) -> np.ndar
 class Maze2dEvalEnv(gym.Wrapper):
     """A PointMaze env as dtpro evaluates it (see :func:`make_eval_env`)."""
 
-    def __init__(self, env: gym.Env, spec: Maze2dSpec) -> None:
+    def __init__(self, env: gym.Env, spec: Maze2dSpec, dict_observation: bool = False) -> None:
         super().__init__(env)
         self.maze2d_spec = spec
         self.goal_cell = spec.goal_cell
         self.goal = self.env.unwrapped.maze.cell_rowcol_to_xy(np.array(spec.goal_cell))
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
+        self.dict_observation = dict_observation
+        box = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
+        if dict_observation:
+            # gymnasium-robotics' keys and widths, in float32 as the flat observation is
+            inner = self.env.observation_space
+            self.observation_space = gym.spaces.Dict(
+                {k: gym.spaces.Box(-np.inf, np.inf, shape=inner[k].shape, dtype=np.float32) for k in inner.spaces})
+        else:
+            self.observation_space = box
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -231,7 +239,7 @@ class Maze2dEvalEnv(gym.Wrapper):
         base.goal = self.goal.copy()
         base.update_target_site_pos()
         flat = self._flat(obs)
-        return flat, self._info(info, flat)
+        return self._out(obs, flat), self._info(info, flat)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         obs, _inner_reward, terminated, truncated, info = self.env.step(action)
@@ -239,11 +247,23 @@ class Maze2dEvalEnv(gym.Wrapper):
         # Reward from the float32 observation, so it is exactly reproducible from stored data.
         reward = maze2d_reward(flat[:2], self.goal, self.maze2d_spec.reward_type)
         # continuing_task=True: the inner env never terminates; truncated comes from TimeLimit.
-        return flat, float(reward), bool(terminated), bool(truncated), self._info(info, flat)
+        return self._out(obs, flat), float(reward), bool(terminated), bool(truncated), self._info(info, flat)
 
     @staticmethod
     def _flat(obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.asarray(obs["observation"], dtype=np.float32)
+
+    def _out(self, obs: dict[str, np.ndarray], flat: np.ndarray) -> np.ndarray | dict[str, np.ndarray]:
+        """The flat ``observation`` (the default), or the whole dict in float32 with ``desired_goal`` the
+        fixed evaluation goal: the inner env's reset observation still holds its noisy goal, set before
+        the goal was overwritten above."""
+        if not self.dict_observation:
+            return flat
+        out = {k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}
+        out["observation"] = flat
+        if "desired_goal" in out:
+            out["desired_goal"] = self.goal.astype(np.float32)
+        return out
 
     def _info(self, info: dict[str, Any], flat: np.ndarray) -> dict[str, Any]:
         dist = float(np.linalg.norm(flat[:2].astype(np.float64) - self.goal))
@@ -270,7 +290,7 @@ def make_base_env(spec: Maze2dSpec, render_mode: str | None = None) -> gym.Env:
     )
 
 
-def make_eval_env(dataset_id: str, render_mode: str | None = None) -> gym.Env:
+def make_eval_env(dataset_id: str, render_mode: str | None = None, dict_observation: bool = False) -> gym.Env:
     """THE maze2d evaluation env: training's evaluation, reference scores and serving all use it.
 
     Observation ``Box(4,)`` float32 ``(x, y, vx, vy)``; action ``Box(2,)`` in [−1, 1]; reward
@@ -278,9 +298,14 @@ def make_eval_env(dataset_id: str, render_mode: str | None = None) -> gym.Env:
     uniformly random free cell other than the goal's, plus gymnasium-robotics' ±0.25 position noise,
     all drawn from ``reset(seed=...)``; no termination, ``truncated`` after ``max_episode_steps``.
     ``info`` carries ``distance`` and ``success`` (distance ≤ 0.5).
+
+    ``dict_observation``: the same env observing gymnasium-robotics' dict instead (``observation`` as
+    above, ``achieved_goal`` = its (x, y), ``desired_goal`` = the fixed goal; float32), for policies
+    trained on dict data with chosen keys (dtpro_core/observation.py; the registry flattens it).
+    Rewards, resets and seeds are the flat env's: only what the policy is shown differs.
     """
     spec = get_spec(dataset_id)
-    return Maze2dEvalEnv(make_base_env(spec, render_mode=render_mode), spec)
+    return Maze2dEvalEnv(make_base_env(spec, render_mode=render_mode), spec, dict_observation=dict_observation)
 
 
 def make_eval_vector_env(dataset_id: str, num_envs: int) -> gym.vector.VectorEnv:

@@ -5,6 +5,12 @@ policy is scored and served against the very env its dataset was made on. An env
 dataset id (``maze2d-umaze-dense``, ``hopper-medium``, ...) or a locomotion env name (``hopper``,
 ``walker2d``, ``halfcheetah``: the plain ``*-v5`` env, for data that is not one of our datasets).
 
+An id may name observation keys, ``maze2d-umaze-dense[observation,desired_goal]``: the env then
+observes gymnasium-robotics' dict and shows the policy those keys' values laid end to end
+(:class:`FlatKeysObservation`, by :func:`dtpro_core.observation.flatten_observation`, the function the
+driver and the server use), for policies trained on dict data with ``--obs-keys``. Only the maze2d
+envs observe a dict.
+
 Also here, because the driver and the server need them without training: the observation *frame*
 of each env (:func:`env_frame`, written into the bundle manifest), and the mapping from the names
 other producers give their data to our env ids: a Minari ``env_spec`` (:func:`env_from_gym_spec`),
@@ -17,8 +23,10 @@ import re
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
 from dtpro_core.errors import UserError
+from dtpro_core.observation import ObservationLayout, flatten_observation, split_env_id
 
 # The observation frame of each env family: what a coordinate in an observation means. A policy may
 # only be served on an env of the frame it was trained in (the manifest's ``env_frame``).
@@ -36,11 +44,32 @@ class UnknownEnvError(UserError, KeyError):
         return str(self.args[0])
 
 
+def _split(env_id: str) -> tuple[str, tuple[str, ...] | None]:
+    try:
+        return split_env_id(env_id)
+    except ValueError as exc:
+        raise UnknownEnvError(str(exc)) from None
+
+
 def is_known(env_id: str) -> bool:
+    """Whether dtpro has this evaluation env; an id with observation keys counts when its env observes a dict."""
     from dtpro_core.envs.locomotion import LOCOMOTION_DATASETS
     from dtpro_core.envs.maze2d import MAZE2D_DATASETS
 
-    return env_id in MAZE2D_DATASETS or env_id in LOCOMOTION_DATASETS or env_id in LOCOMOTION_ENV_IDS
+    try:
+        base, keys = split_env_id(env_id)
+    except ValueError:
+        return False
+    if keys is not None:
+        return base in MAZE2D_DATASETS
+    return base in MAZE2D_DATASETS or base in LOCOMOTION_DATASETS or base in LOCOMOTION_ENV_IDS
+
+
+def observes_dict(env_id: str) -> bool:
+    """Whether the env behind ``env_id`` observes a dict (gymnasium-robotics' PointMaze: the maze2d envs)."""
+    from dtpro_core.envs.maze2d import MAZE2D_DATASETS
+
+    return _split(env_id)[0] in MAZE2D_DATASETS
 
 
 def known_ids() -> list[str]:
@@ -54,7 +83,53 @@ def _unknown(env_id: str) -> UnknownEnvError:
     return UnknownEnvError(f"no evaluation env for dataset id {env_id!r}; known: {', '.join(known_ids())}")
 
 
-def make_eval_env(env_id: str) -> gym.Env:
+class FlatKeysObservation(gym.ObservationWrapper):
+    """A dict-observing env shown to the policy as the flat vector of ``layout``'s keys
+    (:func:`dtpro_core.observation.flatten_observation`); the widths are the env's own."""
+
+    def __init__(self, env: gym.Env, keys: tuple[str, ...], where: str) -> None:
+        super().__init__(env)
+        space = env.observation_space
+        if not isinstance(space, gym.spaces.Dict):
+            raise UnknownEnvError(f"{where}: this env observes a flat {type(space).__name__}, not a dict; observation keys apply "
+                                  "only to dict-observation envs (maze2d-*)")
+        missing = [k for k in keys if k not in space.spaces]
+        if missing:
+            raise UnknownEnvError(f"{where}: the env's dict observation has no key {missing[0]!r} (it has "
+                                  f"{', '.join(space.spaces)})")
+        self.layout = ObservationLayout.of((k, int(np.prod(space[k].shape))) for k in keys)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self.layout.obs_dim,), dtype=np.float32)
+
+    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return flatten_observation(observation, self.layout)
+
+
+def make_eval_env(env_id: str, dict_observation: bool = False) -> gym.Env:
+    """The evaluation env of ``env_id``; with observation keys (``maze2d-umaze-dense[observation,desired_goal]``)
+    it observes those keys of the env's dict, flat. ``dict_observation``: the dict itself (maze2d only),
+    for a client that flattens it, or sends it as it is, by a bundle's layout (``dtpro drive``)."""
+    base, keys = _split(env_id)
+    if keys is not None or dict_observation:
+        if not observes_dict(base):
+            what = f"observation keys {list(keys)}" if keys is not None else "a dict observation"
+            if not is_known(base):
+                raise _unknown(base)
+            raise UnknownEnvError(f"env {base} observes a flat vector, so {what} cannot apply; observation keys "
+                                  "(--obs-keys) apply only to dict-observation envs (maze2d-*)")
+        from dtpro_core.envs.maze2d import make_eval_env as make_maze
+
+        env = make_maze(base, dict_observation=True)
+        if keys is None:
+            return env
+        try:
+            return FlatKeysObservation(env, keys, f"env {env_id}")
+        except UnknownEnvError:
+            env.close()
+            raise
+    return _make_flat(env_id)
+
+
+def _make_flat(env_id: str) -> gym.Env:
     from dtpro_core.envs.locomotion import LOCOMOTION_DATASETS, LOCOMOTION_ENVS, MAX_EPISODE_STEPS
 
     if env_id in LOCOMOTION_DATASETS:
@@ -74,6 +149,7 @@ def make_eval_env(env_id: str) -> gym.Env:
 def max_episode_steps(env_id: str) -> int:
     from dtpro_core.envs.locomotion import LOCOMOTION_DATASETS, MAX_EPISODE_STEPS
 
+    env_id = _split(env_id)[0]  # the keys change what is observed, not the horizon
     if env_id in LOCOMOTION_DATASETS:
         return LOCOMOTION_DATASETS[env_id].max_episode_steps
     if env_id in LOCOMOTION_ENV_IDS:
@@ -86,10 +162,10 @@ def max_episode_steps(env_id: str) -> int:
 
 
 def env_frame(env_id: str) -> str:
-    """The observation frame of an evaluation env (see the FRAME_* constants)."""
+    """The observation frame of an evaluation env (see the FRAME_* constants; observation keys keep the env's)."""
     if not is_known(env_id):
         raise _unknown(env_id)
-    return FRAME_POINTMAZE if env_id.startswith("maze2d-") else FRAME_MUJOCO_V5
+    return FRAME_POINTMAZE if _split(env_id)[0].startswith("maze2d-") else FRAME_MUJOCO_V5
 
 
 # --------------------------------------------------------------------------- names of other producers

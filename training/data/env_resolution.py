@@ -13,6 +13,12 @@ Order (the first that applies wins; docs/datasets.md has the table):
 Anything else is a :class:`~dtpro_core.envs.registry.UnknownEnvError`: one line naming what was
 found and how to name the env. :func:`check_against_env` then compares the data with the env
 (observation/action widths; for locomotion files with ``infos/qpos``/``infos/qvel``, a replayed state).
+
+Data read with ``--obs-keys`` (a dict observation's keys, concatenated: its metadata's
+``observation_layout``) is evaluated on the same env observing those keys, flat: the env id becomes
+``<env id>[<key>,...]`` (dtpro_core/observation.py), which :func:`~dtpro_core.envs.registry.make_eval_env`
+builds, so evaluation (training/evaluate.py, which is handed only the id) shows the policy what the
+data showed it. The references stay the env's own: the keys change what is observed, not the task.
 """
 
 from __future__ import annotations
@@ -31,7 +37,9 @@ from dtpro_core.envs.registry import (
     env_from_suite_name,
     is_known,
     known_ids,
+    observes_dict,
 )
+from dtpro_core.observation import ObservationLayout, env_id_with_keys, split_env_id
 from dtpro_core.reference_scores import SuiteReference, d4rl_reference, dtpro_reference
 from training.data.dataset import OfflineDataset
 from training.data.errors import DatasetError
@@ -47,10 +55,18 @@ class EvalEnv:
     data_name: str  # what the data calls itself: our id, D4RL's name, Minari's dataset_id, or the file stem
     suite: SuiteReference | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    # the data's dict-observation keys (--obs-keys); env_id then names them: maze2d-umaze-dense[observation,desired_goal]
+    layout: ObservationLayout | None = None
+
+    @property
+    def base_env_id(self) -> str:
+        """The env id without observation keys (what the bundle manifest's ``env_id`` holds)."""
+        return split_env_id(self.env_id)[0]
 
     def to_dict(self) -> dict[str, Any]:
         return {"env_id": self.env_id, "frame": self.frame, "how": self.how, "data_name": self.data_name,
-                "notes": list(self.notes), **({"suite_reference": self.suite.to_dict()} if self.suite else {})}
+                "notes": list(self.notes), **({"suite_reference": self.suite.to_dict()} if self.suite else {}),
+                **({"observation_layout": self.layout.to_json()} if self.layout is not None else {})}
 
 
 def _spec(meta: dict[str, Any], key: str) -> dict[str, Any] | None:
@@ -81,6 +97,22 @@ def _stem(source: str) -> str:
 
 def resolve_eval_env(ds: OfflineDataset, override: str | None = None) -> EvalEnv:
     """The evaluation env of ``ds`` (see the module's docstring). Raises :class:`UnknownEnvError`."""
+    if override and ("[" in override or "]" in override):
+        raise UnknownEnvError(f"--env {override}: give the env id alone (e.g. {override.split('[')[0]}); the observation "
+                              "keys come from --obs-keys")
+    ev = _resolve(ds, override)
+    raw = ds.metadata.get("observation_layout")
+    if raw is None:
+        return ev
+    layout = ObservationLayout.from_json(raw)
+    if not observes_dict(ev.env_id):
+        raise UnknownEnvError(f"{ds.source}: --obs-keys {','.join(layout.keys)}: the evaluation env {ev.env_id} ({ev.how}) "
+                              "observes a flat vector, not a dict; --obs-keys applies to dict-observation envs (maze2d-*)")
+    return EvalEnv(env_id_with_keys(ev.env_id, layout.keys), ev.frame, ev.how, ev.data_name, ev.suite,
+                   (*ev.notes, f"the policy observes {layout.describe()} of the env's dict observation (--obs-keys)"), layout)
+
+
+def _resolve(ds: OfflineDataset, override: str | None) -> EvalEnv:
     meta, src = ds.metadata, ds.source
     fmt = meta.get("format")
     stem = _stem(src)
@@ -128,10 +160,18 @@ def check_against_env(ds: OfflineDataset, ev: EvalEnv) -> dict[str, Any]:
     try:
         obs_dim = int(np.prod(env.observation_space.shape))
         act_dim = int(np.prod(env.action_space.shape))
+        env_layout = getattr(env, "layout", None)  # FlatKeysObservation: the widths of the env's own keys
+        if ev.layout is not None and env_layout is not None:
+            for key, have, want in zip(ev.layout.keys, ev.layout.dims, env_layout.dims):
+                if have != want:
+                    raise DatasetError(ds.source, f"observations/{key}", f"wrong dims for env {ev.env_id} ({ev.how}): the data's "
+                                       f"{key!r} has {have} values, the env's {want}")
         if ds.obs_dim != obs_dim or ds.act_dim != act_dim:
             raise DatasetError(ds.source, "observations", f"wrong dims for env {ev.env_id} ({ev.how}): the data has obs "
                                f"{ds.obs_dim} / act {ds.act_dim}, the env {obs_dim} / {act_dim}; name the right env with --env")
         checked: dict[str, Any] = {"obs_dim": obs_dim, "act_dim": act_dim}
+        if ev.layout is not None:
+            checked["observation_layout"] = ev.layout.to_json()
         if not ev.env_id.startswith("maze2d-") and Path(ds.source).is_file():
             replay = _replay_states(ds, env)
             if replay is not None:
@@ -170,7 +210,9 @@ def dtpro_refs(env_id: str, data_dir: str | Path = "datasets", compute: bool = F
     """This project's own references for an env: committed (dtpro_core/reference_scores.py), else the
     sidecar of a dataset generated for that env in ``data_dir``, else (maze2d, ``compute``) measured
     now with the command's protocol (``training.datagen.maze2d.compute_reference_scores``, 100
-    episodes, seconds) and cached in ``<data_dir>/.reference_scores/<env_id>.json``."""
+    episodes, seconds) and cached in ``<data_dir>/.reference_scores/<env_id>.json``. Observation keys
+    (``env[key,...]``) share the env's references: same task, same rewards, only what the policy sees differs."""
+    env_id = split_env_id(env_id)[0]
     refs = dtpro_reference(env_id)
     if refs is not None:
         return refs

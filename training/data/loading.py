@@ -55,11 +55,20 @@ def is_d4rl_frame(ds: OfflineDataset, path: Path) -> bool:
     return meta.get("frame", FRAME_D4RL_MAZE2D) == FRAME_D4RL_MAZE2D
 
 
-def load_dataset(path_or_id: str | Path, data_dir: str | Path = "datasets", **kwargs) -> OfflineDataset:
-    """Open a D4RL HDF5 file, a Minari dataset folder, or a dataset id (ours or Minari's)."""
+def load_dataset(path_or_id: str | Path, data_dir: str | Path = "datasets", *, obs_keys: list[str] | None = None,
+                 **kwargs) -> OfflineDataset:
+    """Open a D4RL HDF5 file, a Minari dataset folder, or a dataset id (ours or Minari's).
+
+    ``obs_keys`` (``TrainConfig.obs_keys``, ``--obs-keys``): the keys of a Minari dict observation to
+    concatenate, in order (training/data/minari_io.py); a file, whose observations are one array, is
+    refused with it."""
     p = resolve_dataset_path(path_or_id, data_dir)
     if p.is_dir():
-        return read_minari_folder(p)
+        return read_minari_folder(p, obs_keys=obs_keys)
+    if obs_keys is not None:
+        raise DatasetError(str(p), "observations", f"an HDF5 file's observations are one array, not a dict observation, so "
+                           f"--obs-keys {','.join(obs_keys)} cannot apply (it picks keys of a Minari folder's dict "
+                           "observations: PointMaze, AntMaze); drop --obs-keys")
     suite_env = env_from_suite_name(p.stem)
     if suite_env is not None and kwargs.get("max_episode_steps") is None:
         # older D4RL files have no `timeouts`: cut them by D4RL's own horizon for that env

@@ -7,8 +7,13 @@ recorded on (``env_spec``, ``eval_env_spec``: gymnasium ``EnvSpec`` JSON strings
 ``ref_min_score`` / ``ref_max_score``; :mod:`training.data.env_resolution` uses them. The HDF5 file has one
 group per episode, ``episode_<id>``, each with ``observations (T+1, obs_dim)`` (the final
 observation included), ``actions (T, act_dim)``, ``rewards (T,)``, ``terminations (T,)`` and
-``truncations (T,)``. Dict observation spaces are stored as a sub-group of arrays; we read the key
-named by ``obs_key`` (default ``"observation"``, the PointMaze/AntMaze convention).
+``truncations (T,)``. Dict observation spaces are stored as a sub-group of arrays, one per key. By
+default we read the key ``"observation"`` (the PointMaze/AntMaze convention: the goal is left out,
+as every run before ``--obs-keys`` read it); ``obs_keys`` (``dtpro train --obs-keys
+observation,desired_goal``) names the keys to concatenate, in that order, into the flat observation,
+and the dataset's metadata then records that layout (``observation_layout``: key and width each,
+dtpro_core/observation.py), which export writes into the bundle manifest. A dict observation's keys
+are also recorded (``dict_observation_keys``), so that a caller can say what was left out.
 
 Conversion to the flat form: the extra final observation of every episode is dropped,
 ``terminations`` become ``terminals`` and ``truncations`` become ``timeouts``. An episode whose last
@@ -25,6 +30,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from dtpro_core.observation import ObservationLayout, check_keys
 from training.data.dataset import OfflineDataset
 from training.data.errors import DatasetError
 
@@ -35,22 +41,73 @@ def _main_file(folder: Path) -> Path:
     return folder / "data" / "main_data.hdf5"
 
 
-def _array(group: h5py.Group, key: str, src: str, obs_key: str | None = None) -> np.ndarray:
-    where = f"{group.name.lstrip('/')}/{key}"
-    if key not in group:
-        raise DatasetError(src, where, "missing required key")
-    node = group[key]
+def _numeric(node: h5py.Dataset | h5py.Group, src: str, where: str) -> np.ndarray:
     if isinstance(node, h5py.Group):
-        if obs_key is None:
-            raise DatasetError(src, where, "is a group, expected an array")
-        if obs_key not in node:
-            raise DatasetError(src, where, f"dict observation has no key {obs_key!r} (has {sorted(node.keys())})")
-        node = node[obs_key]
-        where = f"{where}/{obs_key}"
+        raise DatasetError(src, where, "is a group, expected an array")
     arr = node[()]
     if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "biuf":
         raise DatasetError(src, where, "expected a numeric array")
     return arr
+
+
+def _array(group: h5py.Group, key: str, src: str) -> np.ndarray:
+    where = f"{group.name.lstrip('/')}/{key}"
+    if key not in group:
+        raise DatasetError(src, where, "missing required key")
+    return _numeric(group[key], src, where)
+
+
+def _observations(group: h5py.Group, src: str, obs_keys: list[str] | None,
+                  obs_key: str) -> tuple[np.ndarray, list[int] | None, list[str] | None]:
+    """An episode's observations as one (T+1, obs_dim) array, the width of each key of ``obs_keys``
+    (None without it: ``obs_key`` of a dict is read), and a dict observation's keys (None for an array)."""
+    where = f"{group.name.lstrip('/')}/observations"
+    if "observations" not in group:
+        raise DatasetError(src, where, "missing required key")
+    node = group["observations"]
+    if not isinstance(node, h5py.Group):
+        if obs_keys is not None:
+            raise DatasetError(src, where, f"is an array, not a dict observation, so --obs-keys {','.join(obs_keys)} cannot "
+                               "apply (it picks keys of dict observations: PointMaze, AntMaze); drop --obs-keys")
+        return _numeric(node, src, where), None, None
+    have = sorted(node.keys())
+    if obs_keys is None:  # the one key read before --obs-keys, exactly as then
+        if obs_key not in node:
+            raise DatasetError(src, where, f"dict observation has no key {obs_key!r} (the key read without --obs-keys); "
+                               f"it has {', '.join(have)}")
+        return _numeric(node[obs_key], src, f"{where}/{obs_key}"), None, have
+    parts, dims = [], []
+    for key in obs_keys:
+        if key not in node:
+            raise DatasetError(src, where, f"dict observation has no key {key!r} (--obs-keys {','.join(obs_keys)}); "
+                               f"it has {', '.join(have)}")
+        arr = _numeric(node[key], src, f"{where}/{key}")
+        if arr.ndim == 1:  # a scalar per step (a Box of shape ()): one column
+            arr = arr[:, None]
+        if arr.ndim != 2:
+            raise DatasetError(src, f"{where}/{key}", f"wrong dims: {arr.shape}; expected (steps + 1, width)")
+        if parts and arr.shape[0] != parts[0].shape[0]:
+            raise DatasetError(src, f"{where}/{key}", f"length mismatch: {arr.shape[0]} rows, {obs_keys[0]!r} has {parts[0].shape[0]}")
+        parts.append(arr)
+        dims.append(int(arr.shape[1]))
+    # in the order given: the layout the manifest records and every consumer flattens by
+    obs = parts[0] if len(parts) == 1 else np.concatenate([p.astype(np.float64) for p in parts], axis=1)
+    return obs, dims, have
+
+
+def dict_observation_keys(path: str | Path) -> list[str] | None:
+    """The keys of a Minari folder's dict observations (its first episode's), or None: not a Minari
+    folder, observations that are one array, or a file that cannot be read (the reader says why)."""
+    main = _main_file(Path(path))
+    if not main.is_file():
+        return None
+    try:
+        with h5py.File(main, "r") as f:
+            names = sorted((k for k in f if _EPISODE.match(k)), key=lambda k: int(_EPISODE.match(k)[1]))
+            node = f[names[0]].get("observations") if names else None
+            return sorted(node.keys()) if isinstance(node, h5py.Group) else None
+    except OSError:
+        return None
 
 
 def metadata_file(root: Path) -> Path | None:
@@ -61,11 +118,18 @@ def metadata_file(root: Path) -> Path | None:
     return None
 
 
-def read_minari_folder(folder: str | Path, *, obs_key: str = "observation") -> OfflineDataset:
+def read_minari_folder(folder: str | Path, *, obs_keys: list[str] | None = None, obs_key: str = "observation") -> OfflineDataset:
     """Read a local Minari dataset folder into an :class:`OfflineDataset`.
 
     ``metadata`` holds the folder's ``metadata.json`` (none: only ``format``, and the env must then be
-    named with ``--env``)."""
+    named with ``--env``). ``obs_keys``: the keys of a dict observation to concatenate, in order (see
+    the module's docstring); None reads ``obs_key`` of a dict, or the array as it is."""
+    if obs_keys is not None:
+        obs_keys = list(obs_keys)
+        try:
+            check_keys(obs_keys, "--obs-keys")
+        except ValueError as exc:
+            raise DatasetError(str(folder), "observations", str(exc)) from None
     root = Path(folder)
     src = str(root)
     main = _main_file(root)
@@ -89,13 +153,21 @@ def read_minari_folder(folder: str | Path, *, obs_key: str = "observation") -> O
     except OSError as exc:
         raise DatasetError(msrc, "<file>", f"not a readable HDF5 file ({exc})") from exc
     obs_parts, act_parts, rew_parts, term_parts, trunc_parts = [], [], [], [], []
+    layout_dims: list[int] | None = None
+    dict_keys: list[str] | None = None
     with f:
         names = sorted((k for k in f if _EPISODE.match(k)), key=lambda k: int(_EPISODE.match(k)[1]))
         if not names:
             raise DatasetError(msrc, "episode_*", f"no episode groups (file has: {sorted(f.keys())})")
         for name in names:
             g = f[name]
-            obs = _array(g, "observations", msrc, obs_key)
+            obs, dims, keys = _observations(g, msrc, obs_keys, obs_key)
+            if obs_keys is not None and dims is not None and layout_dims is not None and dims != layout_dims:
+                i = next(i for i, (a, b) in enumerate(zip(dims, layout_dims)) if a != b)
+                raise DatasetError(msrc, f"{name}/observations/{obs_keys[i]}",
+                                   f"wrong dims: {dims[i]} columns, where {names[0]} has {layout_dims[i]}")
+            layout_dims = layout_dims if layout_dims is not None else dims
+            dict_keys = dict_keys if dict_keys is not None else keys
             act = _array(g, "actions", msrc)
             rew = _array(g, "rewards", msrc).reshape(-1)
             term = _array(g, "terminations", msrc).reshape(-1).astype(bool)
@@ -121,6 +193,10 @@ def read_minari_folder(folder: str | Path, *, obs_key: str = "observation") -> O
     dims = {p.shape[1] for p in obs_parts}
     if len(dims) != 1:
         raise DatasetError(msrc, "observations", f"wrong dims: episodes disagree on obs_dim {sorted(dims)}")
+    if dict_keys is not None:
+        meta["dict_observation_keys"] = dict_keys
+    if obs_keys is not None and layout_dims is not None:
+        meta["observation_layout"] = ObservationLayout.of(zip(obs_keys, layout_dims)).to_json()
     return OfflineDataset(
         observations=np.concatenate(obs_parts),
         actions=np.concatenate(act_parts),
