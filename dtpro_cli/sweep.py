@@ -65,7 +65,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     sw = add_command(sub, "sweep", _cmd_sweep, "run a study file's grid of training runs as Ray Tune trials (resumable)")
     sw.add_argument("study", help="a study file, e.g. studies/main_mazes.yaml (YAML or JSON)")
     sw.add_argument("--ledger", default=None,
-                    help="the ledger trials append to and are skipped by (default: the committed benchmarks/ledger.jsonl, "
+                    help="the ledger trials append to and are skipped by (default: the committed results/ledger.jsonl, "
                          "as dtpro train --record)")
     sw.add_argument("--allow-dirty", action="store_true",
                     help="allow committed-ledger rows from a tree with uncommitted changes (git_rev ends in -dirty)")

@@ -74,7 +74,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     """Resolves a TrainConfig (defaults < training/configs/<dataset>.json < --preset < --config < --set),
     trains with resumable checkpoints in --run-dir, evaluates the last checkpoint on the shared
     evaluation env (DT-Pro also with zeroed and shuffled z) and appends the result to a ledger:
-    runs/ledger.jsonl (scratch) by default, the committed benchmarks/ledger.jsonl with --record
+    runs/ledger.jsonl (scratch) by default, the committed results/ledger.jsonl with --record
     (refused from a tree with uncommitted changes unless --allow-dirty).
     """
     from training.config import resolve_numerics
@@ -207,7 +207,7 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
     tr = add_command(sub, "train", _cmd_train, "train DT-Pro (plan search, plan coding, policy) or plain DT; evaluate; append to the ledger")
     _add_config_args(tr)
     tr.add_argument("--record", action="store_true",
-                    help="append to the committed ledger benchmarks/ledger.jsonl (needs a clean tree)")
+                    help="append to the committed ledger results/ledger.jsonl (needs a clean tree)")
     tr.add_argument("--ledger", default=None, help="append to this ledger file instead (default: runs/ledger.jsonl)")
     tr.add_argument("--allow-dirty", action="store_true",
                     help="allow a committed-ledger row from a tree with uncommitted changes (git_rev ends in -dirty)")
@@ -230,7 +230,7 @@ def _add_training(sub: argparse._SubParsersAction) -> None:
 
     rs = add_command(sub, "results", _cmd_results,
                      "the results tables from the ledger: headline (README), every variant and the studies (docs/results.md)")
-    rs.add_argument("--ledger", default="benchmarks/ledger.jsonl", help="ledger file")
+    rs.add_argument("--ledger", default="results/ledger.jsonl", help="ledger file")
     rs.add_argument("--readme", default=None,
                     help="rewrite the headline table between the markers in this file (e.g. README.md), and write "
                          "--doc with its figures")

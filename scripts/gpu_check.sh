@@ -7,7 +7,7 @@
 #
 # With the session's device tool, one call (carry [".whl"], timeout_s 600, ~9 min of work):
 #   DTPRO_GIT_REV=<clean commit> bash scripts/gpu_check.sh run $OUT --budget-s 480 --bench
-# then append $OUT/ledger.jsonl to benchmarks/ledger.jsonl and commit it with $OUT/gpu_check.json.
+# then append $OUT/ledger.jsonl to results/ledger.jsonl and commit it with $OUT/gpu_check.json.
 # The GPU image has Python 3.12 with torch, numpy, h5py, onnx and onnxruntime, but not pydantic,
 # gymnasium, gymnasium-robotics or mujoco (library device/KINDS.md); nothing can be fetched there.
 set -euo pipefail

@@ -13,7 +13,7 @@ from dtpro_cli.main import main
 from training import ledger
 from training.config import ConfigError, TrainConfig, build_config
 
-LEDGER = Path(__file__).resolve().parents[1] / "benchmarks" / "ledger.jsonl"
+LEDGER = Path(__file__).resolve().parents[1] / "results" / "ledger.jsonl"
 DATASET = "maze2d-umaze-dense"
 
 

@@ -37,7 +37,7 @@ def test_every_per_dataset_config_still_resolves_by_its_own_name():
         for name in (f.stem, f"datasets/{f.stem}.hdf5"):
             got = dataset_config(name)
             assert got.path == f and got.line == f"[config] training/configs/{f.name} (from the dataset name {f.stem})"
-    rows = [json.loads(line) for line in (ROOT / "benchmarks" / "ledger.jsonl").read_text().splitlines() if line.strip()]
+    rows = [json.loads(line) for line in (ROOT / "results" / "ledger.jsonl").read_text().splitlines() if line.strip()]
     for ds in {r["config"]["dataset"] for r in rows}:
         assert dataset_config(ds).path == CONFIG_DIR / f"{Path(ds).stem}.json", ds
 

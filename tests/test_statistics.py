@@ -174,3 +174,14 @@ def test_results_command_writes_the_headline_readme_the_doc_and_the_seed_plot(tm
     png = tmp_path / "docs" / "figures" / f"results-{DATASET}.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert f"| {DATASET} | 3 / 3 |" in capsys.readouterr().out  # stdout: the headline
+
+
+def test_a_checkout_with_the_ledger_at_its_old_place_is_told_where_it_went(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "benchmarks").mkdir()
+    (tmp_path / "benchmarks" / "ledger.jsonl").write_text('{"dataset": "d"}\n')
+    with pytest.raises(ledger.LedgerMovedError, match=r"benchmarks/ledger.jsonl exists.*results/ledger.jsonl"):
+        ledger.load(ledger.LEDGER)
+    with pytest.raises(ledger.LedgerMovedError):
+        ledger.append({}, ledger.LEDGER)
+    assert ledger.load(tmp_path / "elsewhere.jsonl") == []  # any other ledger is read as before

@@ -257,8 +257,8 @@ def _git_repo(path):
     def git(*a):
         subprocess.run(["git", *a], cwd=path, check=True, capture_output=True)
 
-    (path / "benchmarks").mkdir(parents=True)
-    (path / "benchmarks" / "ledger.jsonl").write_text("")
+    (path / "results").mkdir(parents=True)
+    (path / "results" / "ledger.jsonl").write_text("")
     (path / "code.py").write_text("x = 1\n")
     git("init", "-q")
     git("-c", "user.email=t@t", "-c", "user.name=t", "add", ".")
@@ -275,14 +275,14 @@ def test_committed_ledger_refuses_a_dirty_tree_and_names_the_commit(tiny_dataset
     monkeypatch.chdir(repo)
     rev = ledger.git_rev()
     assert rev and not rev.endswith("-dirty")
-    (repo / "benchmarks" / "ledger.jsonl").write_text("{}\n")  # rows appended by a study do not count
+    (repo / "results" / "ledger.jsonl").write_text("{}\n")  # rows appended by a study do not count
     assert ledger.git_rev() == rev
-    (repo / "benchmarks" / "ledger.jsonl").write_text("")
+    (repo / "results" / "ledger.jsonl").write_text("")
     (repo / "code.py").write_text("x = 2\n")  # an uncommitted change to tracked code
     assert ledger.git_rev() == rev + "-dirty"
     cfg = smoke_cfg(tiny_dataset, repo / "runs" / "d")
     with pytest.raises(ledger.DirtyTreeError, match="uncommitted changes"):
-        train_and_record(cfg, ledger_path=Path("benchmarks/ledger.jsonl"), quiet=True)
+        train_and_record(cfg, ledger_path=Path("results/ledger.jsonl"), quiet=True)
     assert not (repo / "runs" / "d").exists(), "refused before any training"
     args = ["train", "--dataset", DATASET, "--data-dir", str(tiny_dataset), "--preset", "smoke", "--record",
             "--run-dir", str(repo / "runs" / "c")]
@@ -291,11 +291,11 @@ def test_committed_ledger_refuses_a_dirty_tree_and_names_the_commit(tiny_dataset
     # A scratch ledger (the default) takes the run; the row names the dirty start commit.
     train_and_record(cfg, ledger_path=Path("runs/ledger.jsonl"), quiet=True)
     assert ledger.load(Path("runs/ledger.jsonl"))[0]["git_rev"] == rev + "-dirty"
-    assert (repo / "benchmarks" / "ledger.jsonl").read_text() == ""
+    assert (repo / "results" / "ledger.jsonl").read_text() == ""
     # From a clean tree the committed ledger takes it, naming the commit.
     (repo / "code.py").write_text("x = 1\n")
-    train_and_record(smoke_cfg(tiny_dataset, repo / "runs" / "e"), ledger_path=Path("benchmarks/ledger.jsonl"), quiet=True)
-    assert ledger.load(Path("benchmarks/ledger.jsonl"))[0]["git_rev"] == rev
+    train_and_record(smoke_cfg(tiny_dataset, repo / "runs" / "e"), ledger_path=Path("results/ledger.jsonl"), quiet=True)
+    assert ledger.load(Path("results/ledger.jsonl"))[0]["git_rev"] == rev
 
 
 def test_plans_command_draws_a_tiny_run(tiny_dataset, tmp_path, capsys):
@@ -425,7 +425,7 @@ def test_every_recorded_row_keeps_its_hash():
     compile, bf16 "auto") leave the hash of every committed row as it was recorded."""
     from pathlib import Path
 
-    rows = [r for r in ledger.load(Path(__file__).parent.parent / "benchmarks" / "ledger.jsonl")
+    rows = [r for r in ledger.load(Path(__file__).parent.parent / "results" / "ledger.jsonl")
             if "standardize_plans" in r["config"]]  # rows from before the design keys hash without them
     assert len(rows) >= 80
     for r in rows:

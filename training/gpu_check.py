@@ -16,7 +16,7 @@ in one command, and says exactly what it did:
    appends its row, naming the device, to ``OUT/ledger.jsonl``; ``OUT/gpu_check.json`` holds the
    environment, the probe rates, the projection, the chosen budget and each run's wall times.
 
-Rows come back to the developer's machine and are appended to ``benchmarks/ledger.jsonl`` there by
+Rows come back to the developer's machine and are appended to ``results/ledger.jsonl`` there by
 hand (they name the commit given with ``--git-rev``: the device machine gets a copy of the tree
 without its .git). Runs the same on a CPU with a tiny budget (the test does that).
 """

@@ -21,12 +21,26 @@ import numpy as np
 
 from dtpro_core.errors import UserError
 
-LEDGER = Path("benchmarks/ledger.jsonl")  # the committed ledger: rows from clean commits only
+LEDGER = Path("results/ledger.jsonl")  # the committed ledger: rows from clean commits only (results/README.md)
 SCRATCH_LEDGER = Path("runs/ledger.jsonl")  # where `dtpro train` writes unless told --record
+OLD_LEDGER = Path("benchmarks/ledger.jsonl")  # where it lived until session 13 (moved in one commit)
 
 
 class DirtyTreeError(UserError, RuntimeError):
     """A row for the committed ledger from a working tree with uncommitted changes."""
+
+
+class LedgerMovedError(UserError, RuntimeError):
+    """A checkout that still holds the ledger at its old place, benchmarks/ledger.jsonl."""
+
+
+def _refuse_old_place(path: Path) -> None:
+    """The committed ledger asked for, and a ledger still at the old path: say where it went rather
+    than read an empty one (or start a second one) beside rows that would then be in no table."""
+    if is_committed_ledger(path) and OLD_LEDGER.is_file():
+        raise LedgerMovedError(
+            f"{OLD_LEDGER} exists, but the results ledger is {LEDGER} since session 13: move it "
+            f"(`git mv {OLD_LEDGER} {LEDGER}`, or append its rows to {LEDGER} if both hold rows), then rerun")
 
 
 def is_committed_ledger(path: Path) -> bool:
@@ -55,6 +69,7 @@ def git_rev() -> str:
 
 def append(entry: dict[str, Any], path: Path = LEDGER, rev: str | None = None) -> None:
     """Append one run's row; ``rev`` (default: HEAD now) should be the commit the run started at."""
+    _refuse_old_place(path)
     required = ("dataset", "method", "seed", "normalized_score", "return_mean", "train_steps", "wall_s", "config")
     missing = [k for k in required if k not in entry]
     if missing:
@@ -71,6 +86,7 @@ def append(entry: dict[str, Any], path: Path = LEDGER, rev: str | None = None) -
 
 
 def load(path: Path = LEDGER) -> list[dict[str, Any]]:
+    _refuse_old_place(path)
     if not path.is_file():
         return []
     rows = []

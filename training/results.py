@@ -345,7 +345,7 @@ def _comparison_columns(groups: dict[tuple[str, str, str], list[dict[str, Any]]]
 
 # ------------------------------------------------------------------------------- the doc
 def render_doc(rows: Sequence[Row], datasets: Sequence[str], figures: Sequence[Path] = (),
-               doc_dir: Path = Path("docs"), source: str = "benchmarks/ledger.jsonl",
+               doc_dir: Path = Path("docs"), source: str = "results/ledger.jsonl",
                extra_sections: Sequence[str] = ()) -> str:
     """docs/results.md: the headline, the studies' own sections (``extra_sections``: the plan query
     and the peer DT, training/query_study.py), every variant (with DT-Pro − DT where a DT counterpart
@@ -415,7 +415,7 @@ def draw_seed_plots(rows: Sequence[Row], out_dir: str | Path) -> list[Path]:
 
 # --------------------------------------------------------------------------- everything
 def write_all(rows: Sequence[Row], doc: Path, figures_dir: Path, datasets: Sequence[str] | None = None,
-              source: str = "benchmarks/ledger.jsonl", extra_sections: Sequence[str] = ()) -> list[Path]:
+              source: str = "results/ledger.jsonl", extra_sections: Sequence[str] = ()) -> list[Path]:
     """docs/results.md and its figures (the seed dot plots and the ablation figures); the paths written.
     ``datasets``: whose ablation studies to show (default: every dataset with a study row)."""
     clean = split_clean(rows)[0]
