@@ -167,28 +167,12 @@ def minari_hopper(tmp_path, monkeypatch) -> Path:
     import warnings
 
     import gymnasium as gym
-    from minari.data_collector.episode_buffer import EpisodeBuffer
+    from minari_episodes import random_episodes
 
     root = tmp_path / "minari"
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
     env = gym.make("Hopper-v5")
-    env.action_space.seed(0)
-    episodes = []
-    for k in range(3):
-        obs, _ = env.reset(seed=k)
-        seen, acts, rews, terms, truncs = [obs], [], [], [], []
-        for _ in range(100):
-            a = env.action_space.sample()
-            obs, r, term, trunc, _ = env.step(a)
-            seen.append(obs)
-            acts.append(a)
-            rews.append(float(r))
-            terms.append(bool(term))
-            truncs.append(bool(trunc))
-            if term or trunc:
-                break
-        episodes.append(EpisodeBuffer(id=k, seed=k, observations=np.stack(seen), actions=np.stack(acts), rewards=rews,
-                                      terminations=terms, truncations=truncs, infos={}))
+    episodes = random_episodes(env, 3, seed=0, max_steps=100)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # minari asks for a description, author, ... (not needed here)
         minari.create_dataset_from_buffers("mujoco/hopper/medium-v0", episodes, env=env, algorithm_name="random")

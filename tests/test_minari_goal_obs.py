@@ -24,6 +24,7 @@ import h5py
 import httpx
 import numpy as np
 import pytest
+from minari_episodes import random_episodes
 
 from dtpro_cli.main import main
 
@@ -44,27 +45,7 @@ def _err(capsys) -> str:
 
 def _episodes(env, n: int, seed: int):
     """``n`` random-action episodes as minari EpisodeBuffers; dict observations stacked per key."""
-    from minari.data_collector.episode_buffer import EpisodeBuffer
-
-    env.action_space.seed(seed)
-    out = []
-    for k in range(n):
-        obs, _ = env.reset(seed=seed + k)
-        seen, acts, rews, terms, truncs = [obs], [], [], [], []
-        for _ in range(STEPS):
-            a = env.action_space.sample()
-            obs, r, term, trunc, _ = env.step(a)
-            seen.append(obs)
-            acts.append(a)
-            rews.append(float(r))
-            terms.append(bool(term))
-            truncs.append(bool(trunc))
-            if term or trunc:
-                break
-        stacked = ({key: np.stack([o[key] for o in seen]) for key in seen[0]} if isinstance(seen[0], dict) else np.stack(seen))
-        out.append(EpisodeBuffer(id=k, seed=seed + k, observations=stacked, actions=np.stack(acts), rewards=rews,
-                                 terminations=terms, truncations=truncs, infos={}))
-    return out
+    return random_episodes(env, n, seed, STEPS)
 
 
 @pytest.fixture(scope="module")

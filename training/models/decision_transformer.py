@@ -180,6 +180,16 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x))
 
 
+def masked_action_mse(pred: torch.Tensor, actions: torch.Tensor, attention_mask: torch.Tensor | None) -> torch.Tensor:
+    """The policy loss (Eq. 5): squared action error averaged over the real (unpadded) steps of the
+    windows; shared with the peer DT (training/models/peer_dt.py) so the two optimise the same thing."""
+    err = ((pred - actions) ** 2).mean(dim=-1)
+    if attention_mask is None:
+        return err.mean()
+    w = (attention_mask > 0).to(err.dtype)
+    return (err * w).sum() / w.sum().clamp_min(1.0)
+
+
 class DecisionTransformer(nn.Module):
     """DT-Pro policy (``plan_token_mode`` fused / before_state / separate) or plain DT (``"off"``).
 
@@ -379,12 +389,7 @@ class DecisionTransformer(nn.Module):
         attention_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Eq. 5: mean squared action error over real (unpadded) steps."""
-        pred = self.forward(rtg, states, plans, actions, timesteps, attention_mask)
-        err = ((pred - actions) ** 2).mean(dim=-1)
-        if attention_mask is None:
-            return err.mean()
-        w = (attention_mask > 0).to(err.dtype)
-        return (err * w).sum() / w.sum().clamp_min(1.0)
+        return masked_action_mse(self.forward(rtg, states, plans, actions, timesteps, attention_mask), actions, attention_mask)
 
     def configure_optimizers(
         self, weight_decay: float, lr: float, betas: tuple[float, float] = (0.9, 0.999)

@@ -22,6 +22,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+from training.models.decision_transformer import masked_action_mse
+
 
 class PeerDecisionTransformer(nn.Module):
     """``transformers.DecisionTransformerModel`` behind this project's policy interface."""
@@ -54,12 +56,7 @@ class PeerDecisionTransformer(nn.Module):
 
     def loss(self, rtg, states, plans, actions, timesteps, attention_mask=None) -> torch.Tensor:
         """The same masked MSE over real steps as ``DecisionTransformer.loss``."""
-        pred = self.forward(rtg, states, plans, actions, timesteps, attention_mask)
-        err = ((pred - actions) ** 2).mean(dim=-1)
-        if attention_mask is None:
-            return err.mean()
-        w = (attention_mask > 0).to(err.dtype)
-        return (err * w).sum() / w.sum().clamp_min(1.0)
+        return masked_action_mse(self.forward(rtg, states, plans, actions, timesteps, attention_mask), actions, attention_mask)
 
     @torch.no_grad()
     def predict_last_action(self, rtg, states, plans, actions, timesteps, attention_mask=None,
