@@ -203,17 +203,8 @@ REGIMES: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
 )
 
 
-def _variant(dataset: str, method: str, overrides: tuple[str, ...]) -> str | None:
-    try:
-        cfg = build_config(dataset=dataset, preset=results.PRESET, method=method,
-                           overrides=[*results.DEFAULT_OVERRIDES, *overrides])
-    except Exception:  # a dataset without a config file still resolves; anything else: no such variant
-        return None
-    return cfg.hash(include_seed=False)
-
-
 def _rows_of(rows: list[dict[str, Any]], dataset: str, method: str, overrides: tuple[str, ...]) -> list[dict[str, Any]]:
-    v = _variant(dataset, method, overrides)
+    v = results.default_variant(dataset, method, overrides)
     return [r for r in rows if r["dataset"] == dataset and r.get("variant") == v]
 
 

@@ -46,10 +46,11 @@ def split_clean(rows: Sequence[Row]) -> tuple[list[Row], list[Row]]:
     return [r for r in rows if not is_dirty(r)], [r for r in rows if is_dirty(r)]
 
 
-def default_variant(dataset: str, method: str) -> str | None:
-    """The variant (config hash without the seed) of today's default design for this dataset."""
+def default_variant(dataset: str, method: str, extra: Sequence[str] = ()) -> str | None:
+    """The variant (config hash without the seed) of today's default design for this dataset, with
+    ``extra`` ``key=value`` overrides on top (e.g. a budget); None where no such config resolves."""
     try:
-        cfg = build_config(dataset=dataset, preset=PRESET, method=method, overrides=list(DEFAULT_OVERRIDES))
+        cfg = build_config(dataset=dataset, preset=PRESET, method=method, overrides=[*DEFAULT_OVERRIDES, *extra])
     except (ConfigError, ValueError):
         return None
     return cfg.hash(include_seed=False)
