@@ -265,3 +265,43 @@ def test_the_plan_query_rule_is_applied_as_the_study_file_writes_it():
         pq["min_value"] = dict(pq["value"])
     early = verdict(both_lose, study)
     assert early["default"] == "paper" and early["settled_early"] and not early["complete"]
+
+
+def _replay_rows(dtpro_gain: float, zeroed_drop: float, seeds: range = range(10)) -> list[dict]:
+    """Ledger rows of studies/medium_replay.yaml's first dataset: DT ~ N(50, 5); DT-Pro = DT's seed + gain
+    (+ noise); zeroed z scores `zeroed_drop` below real z, shuffled z 10 below."""
+    from training.query_study import REPLAY_STUDY, study_variant
+    from training.sweep import load_study
+
+    study = load_study(REPLAY_STUDY)
+    d = study.grid[0].datasets[0]
+    rng = np.random.default_rng(1)
+    rows = []
+    for s in seeds:
+        dt = 50 + 5 * rng.normal()
+        pro = dt + dtpro_gain + rng.normal()
+        rows.append({"dataset": d, "method": "dt", "seed": s, "variant": study_variant(study, d, "dt"),
+                     "git_rev": "abc1234", "normalized_score": dt})
+        rows.append({"dataset": d, "method": "dtpro", "seed": s, "variant": study_variant(study, d, "dtpro"),
+                     "git_rev": "abc1234", "normalized_score": pro,
+                     "normalized_score_zeroed_z": pro - zeroed_drop + rng.normal(),
+                     "normalized_score_shuffled_z": pro - 10 + rng.normal()})
+    return rows
+
+
+def test_the_medium_replay_rule_calls_help_only_with_the_plan_doing_the_work():
+    from training.query_study import REPLAY_STUDY, replay_verdict
+    from training.sweep import load_study
+
+    study = load_study(REPLAY_STUDY)
+    d = study.grid[0].datasets[0]
+    helps = replay_verdict(_replay_rows(20.0, 10.0), study)[d]
+    assert helps["call"] == "DT-Pro helps" and helps["plan_does_the_work"]
+    # the same gain with zeroed z as good as real z: DT-Pro helps, the plan is not shown to be why
+    no_plan = replay_verdict(_replay_rows(20.0, 0.0), study)[d]
+    assert no_plan["call"] == "DT-Pro helps, but its plan is not shown to be the reason"
+    assert replay_verdict(_replay_rows(-20.0, 10.0), study)[d]["call"] == "DT-Pro hurts"
+    assert replay_verdict(_replay_rows(0.5, 10.0), study)[d]["call"].startswith("tie")
+    # nine seeds: the numbers are shown, the rule is not applied
+    partial = replay_verdict(_replay_rows(20.0, 10.0, range(9)), study)[d]
+    assert partial["call"] is None and partial["difference"] > 10

@@ -2,6 +2,7 @@
 
 - ``studies/plan_query.yaml``: the run-time plan query (paper / value / min_value), paired per seed.
 - ``studies/peer_dt.yaml``: our DT against the transformers library's DT.
+- ``studies/medium_replay.yaml``: DT against DT-Pro where the paper claims most, with the plan ablations.
 
 ``dtpro results`` puts both sections in docs/results.md;
 ``python -m training.query_study [--json out.json]`` prints them (and writes the numbers).
@@ -31,6 +32,9 @@ from training.sweep import Study, load_study
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "studies" / "plan_query.yaml"
 PEER_STUDY = ROOT / "studies" / "peer_dt.yaml"
+REPLAY_STUDY = ROOT / "studies" / "medium_replay.yaml"
+# The paper's Table 1 (DT, DT-Pro), reported beside the medium-replay calls, never part of a rule.
+PAPER_TABLE1 = {"hopper-medium-replay": (43.3, 92.9), "walker2d-medium-replay": (58.9, 76.0)}
 CANDIDATES = ("value", "min_value")
 ALPHA, MIN_P_IMPROVEMENT = 0.05, 0.7
 
@@ -192,6 +196,69 @@ def render_peer(v: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _t_interval(d: np.ndarray) -> tuple[float, float]:
+    """Two-sided 95% t interval of the mean of paired differences."""
+    half = float(scipy.stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("inf")
+    return float(d.mean() - half), float(d.mean() + half)
+
+
+def replay_verdict(all_rows: list[dict[str, Any]], study: Study) -> dict[str, Any]:
+    """studies/medium_replay.yaml's rule per dataset: DT-Pro against DT (both the study's design, which
+    is today's default), and whether the plan does the work (real z against zeroed and shuffled z)."""
+    clean = ledger.latest_per_seed(results.split_clean(all_rows)[0])
+    out: dict[str, Any] = {}
+    for block in study.grid:
+        for d in block.datasets:
+            seeds = list(block.seeds)
+            rows = {m: {r["seed"]: r for r in clean if r["dataset"] == d and r.get("variant") == study_variant(study, d, m)
+                        and r["seed"] in seeds} for m in ("dt", "dtpro")}
+            e: dict[str, Any] = {"seeds_planned": len(seeds), "n_dt": len(rows["dt"]), "n_dtpro": len(rows["dtpro"]),
+                                 "paper": PAPER_TABLE1.get(d)}
+            complete = all(len(rows[m]) == len(seeds) for m in rows)
+            dt = [r["normalized_score"] for r in rows["dt"].values()]
+            pro_rows = list(rows["dtpro"].values())
+            pro = [r["normalized_score"] for r in pro_rows]
+            if len(dt) >= 2 and len(pro) >= 2:
+                c = st.compare(pro, dt)
+                lo, hi = c.difference_ci
+                real = np.array(pro)
+                abl = {k: real - np.array([r[f"normalized_score_{k}_z"] for r in pro_rows]) for k in ("zeroed", "shuffled")}
+                ci = {k: _t_interval(v) for k, v in abl.items()}
+                plan_works = all(ci[k][0] > 0 for k in ci)
+                call = ("HELPS" if lo > 0 and c.welch_p < ALPHA else "HURTS" if hi < 0 and c.welch_p < ALPHA else "TIE")
+                e |= {"dt_mean": c.mean_y, "dt_std": c.std_y, "dtpro_mean": c.mean_x, "dtpro_std": c.std_x,
+                      "difference": c.difference, "difference_ci": c.difference_ci, "welch_p": c.welch_p,
+                      "p_improvement": c.p_improvement,
+                      "real_minus": {k: {"mean": float(v.mean()), "ci": ci[k]} for k, v in abl.items()},
+                      "plan_does_the_work": plan_works, "complete": complete,
+                      "call": (None if not complete else
+                               "DT-Pro helps, but its plan is not shown to be the reason" if call == "HELPS" and not plan_works
+                               else {"HELPS": "DT-Pro helps", "HURTS": "DT-Pro hurts",
+                                     "TIE": "tie: no difference resolved at n = 10"}[call])}
+            out[d] = e
+    return out
+
+
+def render_replay(v: dict[str, Any]) -> str:
+    lines = ["| dataset | n (DT / DT-Pro) | DT | DT-Pro | DT-Pro − DT [95% CI] | Welch p | P(DT-Pro > DT) | "
+             "real − zeroed z [95% CI] | real − shuffled z [95% CI] | paper (DT → DT-Pro) | the rule's call |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for d, x in v.items():
+        paper = f"{x['paper'][0]:.1f} → {x['paper'][1]:.1f} ({x['paper'][1] - x['paper'][0]:+.1f})" if x["paper"] else "–"
+        n = f"{x['n_dt']}/{x['seeds_planned']} / {x['n_dtpro']}/{x['seeds_planned']}"
+        if "difference" not in x:
+            lines.append(f"| {d} | {n} | | | | | | | | {paper} | not run yet |")
+            continue
+        lo, hi = x["difference_ci"]
+        rm = [f"{x['real_minus'][k]['mean']:+.1f} [{x['real_minus'][k]['ci'][0]:+.1f}, {x['real_minus'][k]['ci'][1]:+.1f}]"
+              for k in ("zeroed", "shuffled")]
+        lines.append(f"| {d} | {n} | {x['dt_mean']:.1f} ± {x['dt_std']:.1f} | {x['dtpro_mean']:.1f} ± {x['dtpro_std']:.1f} | "
+                     f"{x['difference']:+.1f} [{lo:+.1f}, {hi:+.1f}] | {results.fmt_p(x['welch_p'])} | "
+                     f"{x['p_improvement']:.2f} | {rm[0]} | {rm[1]} | {paper} | "
+                     f"{x['call'] or 'not called: the study is incomplete'} |")
+    return "\n".join(lines)
+
+
 # The regimes the README speaks of, each its datasets and the overrides of the CPU preset's default
 # design that make it (fp32 everywhere: results.DEFAULT_OVERRIDES).
 REGIMES: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
@@ -231,6 +298,13 @@ def regimes(all_rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                                             for r in dtpro if r.get("normalized_score_zeroed_z") is not None],
                                  "min_value": [r["diagnostics"]["plan_query"]["scores"]["min_value"]["normalized_score"] for r in q],
                                  "paired_paper": [r["diagnostics"]["plan_query"]["scores"]["paper"]["normalized_score"] for r in q]}
+            if len(e["dtpro"]) < 2 and len(e["paired_paper"]) > 1:
+                # No rows of the default variant: the plan-query study's rows are that training (V_tau is
+                # fitted after plan coding on its own RNG, HASH_NEUTRAL), so their paper-query scores are
+                # DT-Pro as shipped, evaluated on the same seeds; the table marks the column so.
+                e["dtpro"], e["dtpro_source"] = list(e["paired_paper"]), "plan_query study, paper-query scores"
+                e["z_used"] = [r["diagnostics"]["plan_query"]["scores"]["paper"]["normalized_score"]
+                               > max(r["normalized_score_zeroed_z"], r["normalized_score_shuffled_z"]) for r in q]
             if len(e["dt"]) > 1 and len(e["dtpro"]) > 1:
                 c = st.compare(e["dtpro"], e["dt"])
                 lo, hi = c.difference_ci
@@ -253,7 +327,8 @@ def render_regimes(v: list[dict[str, Any]]) -> str:
         pi = f"{e['p_improvement']:.2f}" if "difference" in e else "–"
         mv = f"{_cell(e['min_value'])} [{np.mean(e['paired_paper']):.1f}]" if e["min_value"] else "–"
         z = f"{sum(e['z_used'])}/{len(e['z_used'])}" if e["z_used"] else "–"
-        lines.append(f"| {e['regime']} | {e['dataset']} | {_cell(e['dt'])} | {_cell(e['peer'])} | {_cell(e['dtpro'])} | "
+        lines.append(f"| {e['regime']} | {e['dataset']} | {_cell(e['dt'])} | {_cell(e['peer'])} | "
+                     f"{_cell(e['dtpro'])}{' †' if e.get('dtpro_source') else ''} | "
                      f"{mv} | {diff} | {pi} | {z} | {e.get('call', 'not measured yet')} |")
     return "\n".join(lines) + (
         "\n\nScores: the normalized score of the last checkpoint, mean ± sample std over seeds (one row per seed, "
@@ -261,7 +336,9 @@ def render_regimes(v: list[dict[str, Any]]) -> str:
         "where both the 95% bootstrap interval of the difference excludes 0 and Welch's two-sided p < 0.05, "
         "else *ties* (no difference resolved at that n). The min(R̂, V) column "
         "is the plan-query study's rows (studies/plan_query.yaml), each also scored with the paper's query "
-        "on the same episodes (in brackets).")
+        "on the same episodes (in brackets). † No row of the default variant exists there: the DT-Pro "
+        "column is those study rows' paper-query scores (the same training as the default, since V is fitted "
+        "after plan coding on its own random streams).")
 
 
 def render_sections(rows: list[dict[str, Any]]) -> list[str]:
@@ -280,6 +357,13 @@ def render_sections(rows: list[dict[str, Any]]) -> list[str]:
         "scored by our evaluator on the same seeds (training/models/peer_dt.py), against our DT's rows of "
         "today's default; the call is the study file's rule.",
         render_peer(peer_verdict(rows, load_study(PEER_STUDY))),
+        "## medium-replay (studies/medium_replay.yaml)",
+        "Where the paper claims most: DT and DT-Pro as shipped, ten seeds each, on a medium-replay made with "
+        "D4RL's recipe on our own SAC (random warm-up to the medium level; docs/datasets.md). The call is the "
+        "study file's rule: *helps* / *hurts* needs the 95% bootstrap interval of the difference to exclude 0 "
+        "and Welch's p < 0.05; the plan does the work only if real z beats zeroed and shuffled z (paired 95% t "
+        "intervals above 0). The paper's own numbers are beside it, not part of the rule.",
+        render_replay(replay_verdict(rows, load_study(REPLAY_STUDY))),
     ]
 
 
@@ -291,9 +375,10 @@ def main() -> int:
     rows = ledger.load(Path(args.ledger))
     v = verdict(rows, load_study(STUDY))
     peer = peer_verdict(rows, load_study(PEER_STUDY))
+    replay = replay_verdict(rows, load_study(REPLAY_STUDY))
     print("\n\n".join(render_sections(rows)))
     if args.json:
-        Path(args.json).write_text(json.dumps({"plan_query": v, "peer_dt": peer}, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps({"plan_query": v, "peer_dt": peer, "medium_replay": replay}, indent=2) + "\n")
     return 0
 
 
