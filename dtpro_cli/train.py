@@ -189,16 +189,12 @@ def _cmd_plans(args: argparse.Namespace) -> int:
     """For a few start states of a DT-Pro Maze2d run: the subgoals plan search found in
     the data next to the subgoals the plan decoder produces from z alone (paper D.4).
     """
-    from training.plan_figure import PlanFigureError, draw_plans
+    from training.plan_figure import draw_plans
 
     if not (Path(args.run_dir) / "config.json").is_file():
         print(f"error: {args.run_dir} is not a run folder (no config.json); train one with dtpro train", file=sys.stderr)
         return 2
-    try:
-        out = draw_plans(args.run_dir, args.out, n_starts=args.starts, seed=args.seed)
-    except PlanFigureError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    out = draw_plans(args.run_dir, args.out, n_starts=args.starts, seed=args.seed)  # PlanFigureError: main's one error line
     print(f"wrote {out}")
     return 0
 

@@ -21,8 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from dtpro_core.errors import UserError
 
-class PlanFigureError(ValueError):
+
+class PlanFigureError(UserError, ValueError):
     """The run cannot be drawn (not a maze, not DT-Pro); the message says why."""
 
 

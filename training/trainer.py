@@ -268,8 +268,8 @@ def default_run_dir(cfg: TrainConfig) -> Path:
 
 
 BF16_EMULATED_WARNING = (
-    "[warn] bf16 autocast is on (bf16=true, the presets' default) but this CPU has no native bf16 "
-    "(no AVX-512-BF16 or AMX): a policy step here is ~6x slower than fp32 (docs/training.md, "
+    "[warn] bf16 autocast is on (bf16=true was asked for; the presets' auto picks it only where it is "
+    "native) but this CPU has no native bf16 (no AVX-512-BF16 or AMX): a policy step here is ~6x slower than fp32 (docs/training.md, "
     "'Speed choices'). For speed pass --set bf16=false; that is another variant, so compare it only "
     "with rows trained the same way."
 )
