@@ -7,7 +7,10 @@
   the data, evaluation, the driver and the server (``--obs-keys``).
 - :mod:`dtpro_core.scoring`: the normalized score.
 - :mod:`dtpro_core.features` and :mod:`dtpro_core.rollout`: network units and the acting loop
-  (context window, one-step replanning), shared by evaluation and the server's reference behaviour.
+  (one-step replanning), shared by evaluation and the server's reference behaviour.
+- :mod:`dtpro_core.context_window`: the policy's context window (the ring of the last K steps and
+  the one function that writes the model's inputs from it), for evaluation, both episode stores,
+  micro-batching and int8 calibration.
 - :mod:`dtpro_core.errors`: :class:`~dtpro_core.errors.UserError`, what the CLI prints as one line.
 
 Never imports ``training``, ``serving``, ``clients`` or ``dtpro_cli`` (tests/test_import_layers.py),

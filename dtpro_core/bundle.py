@@ -18,6 +18,7 @@ import onnxruntime as ort
 from pydantic import ValidationError
 
 from dtpro_core.errors import UserError
+from dtpro_core.features import Normalizer, PlanStandardizer
 from dtpro_core.manifest import Manifest, OnnxFile
 
 MANIFEST = "manifest.json"
@@ -121,14 +122,16 @@ class Bundle:
     policy: ort.InferenceSession
     encoder: ort.InferenceSession | None
     decoder: ort.InferenceSession | None
-    # z standardization from the manifest (None: a bundle from before it, used as trained: identity)
-    _plan_mean: np.ndarray | None = field(init=False, default=None, repr=False)
-    _plan_std: np.ndarray | None = field(init=False, default=None, repr=False)
+    # the manifest's unit conversions, built once here rather than from its lists on every step
+    normalizer: Normalizer = field(init=False, repr=False)
+    # z standardization (None: a bundle from before it, whose policy was trained on the raw z)
+    plan_standardizer: PlanStandardizer | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
-        if self.manifest.plan_mean is not None and self.manifest.plan_std is not None:
-            self._plan_mean = np.asarray(self.manifest.plan_mean, np.float32)
-            self._plan_std = np.asarray(self.manifest.plan_std, np.float32)
+        m = self.manifest
+        self.normalizer = Normalizer(np.asarray(m.state_mean, np.float32), np.asarray(m.state_std, np.float32), float(m.rtg_scale))
+        if m.plan_mean is not None and m.plan_std is not None:
+            self.plan_standardizer = PlanStandardizer(np.asarray(m.plan_mean, np.float32), np.asarray(m.plan_std, np.float32))
 
     # ---- the Actor interface (same contract as training.torch_actor.TorchActor)
     @property
@@ -154,9 +157,7 @@ class Bundle:
                 raise ValueError(f"bundle {self.path.name}: plan query {self.manifest.plan_query!r} needs the timesteps")
             feeds["timesteps"] = np.asarray(timesteps, np.int64).reshape(-1)
         z = self.encoder.run(None, feeds)[0]
-        if self._plan_mean is None:
-            return z
-        return ((z - self._plan_mean) / self._plan_std).astype(np.float32, copy=False)
+        return z if self.plan_standardizer is None else self.plan_standardizer(z)
 
     def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
         feeds = {
@@ -169,13 +170,12 @@ class Bundle:
         }
         return self.policy.run(None, feeds)[0]
 
-    # ---- unit conversions, from the manifest (no torch, no training import)
+    # ---- unit conversions: the manifest's Normalizer (dtpro_core/features.py)
     def normalize_states(self, obs: np.ndarray) -> np.ndarray:
-        m = self.manifest
-        return ((np.asarray(obs, np.float32) - np.asarray(m.state_mean, np.float32)) / np.asarray(m.state_std, np.float32)).astype(np.float32)
+        return self.normalizer.states(obs)
 
     def scale_rtg(self, rtg: np.ndarray | float) -> np.ndarray:
-        return (np.asarray(rtg, np.float64) / self.manifest.rtg_scale).astype(np.float32)
+        return self.normalizer.rtg(rtg)
 
 
 def load_bundle(folder: str | Path, intra_op_threads: int = 1, load_decoder: bool = False) -> Bundle:

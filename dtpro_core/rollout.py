@@ -1,8 +1,9 @@
-"""Acting in an environment, torch-free: the context window and the episode loop.
+"""Acting in an environment, torch-free: the episode loop.
 
 One code path acts for offline evaluation (torch models), for ONNX bundles and for the server's
 reference behaviour, so "the served action equals the evaluated action" is a property of shared
-code, not of two implementations kept in step by hand.
+code, not of two implementations kept in step by hand. The window itself, here and in the server,
+is :mod:`dtpro_core.context_window`'s.
 
 Per step t of an episode (docs/design.md, "Evaluation" and "Episodes"):
   1. R̂_t = target_return − Σ_{i<t} r_i   (reward units; scaled only when fed to a network)
@@ -22,6 +23,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from dtpro_core.context_window import ContextWindow
 from dtpro_core.features import Normalizer
 
 
@@ -78,43 +80,6 @@ class ReplacedPlans:
 
     def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
         return self.actor.act(rtg, states, plans, actions, timesteps, attention_mask)
-
-
-class ContextWindow:
-    """Left-padded windows of the last K steps for B episodes at once (numpy arrays)."""
-
-    def __init__(self, batch: int, context_length: int, obs_dim: int, act_dim: int, plan_dim: int):
-        b, k = batch, context_length
-        self.rtg = np.zeros((b, k, 1), np.float32)
-        self.states = np.zeros((b, k, obs_dim), np.float32)
-        self.plans = np.zeros((b, k, max(plan_dim, 1)), np.float32)
-        self.actions = np.zeros((b, k, act_dim), np.float32)
-        self.timesteps = np.zeros((b, k), np.int64)
-        self.mask = np.zeros((b, k), np.float32)
-
-    def push(self, rtg_scaled: np.ndarray, states_norm: np.ndarray, plans: np.ndarray | None, timesteps: np.ndarray) -> None:
-        """Shift every window left by one step and write the new step (action 0) at the end."""
-        for arr in (self.rtg, self.states, self.plans, self.actions, self.timesteps, self.mask):
-            arr[:, :-1] = arr[:, 1:]
-        self.rtg[:, -1, 0] = rtg_scaled.reshape(-1)
-        self.states[:, -1] = states_norm
-        self.plans[:, -1] = 0.0 if plans is None else plans
-        self.actions[:, -1] = 0.0
-        self.timesteps[:, -1] = timesteps
-        self.mask[:, -1] = 1.0
-
-    def set_last_action(self, actions: np.ndarray) -> None:
-        self.actions[:, -1] = actions
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {
-            "rtg": self.rtg,
-            "states": self.states,
-            "plans": self.plans,
-            "actions": self.actions,
-            "timesteps": self.timesteps,
-            "attention_mask": self.mask,
-        }
 
 
 @dataclass

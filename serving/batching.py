@@ -21,11 +21,12 @@ How a step goes through :class:`MicroBatcher`:
 4. The result rows are scattered back to the waiting steps (on the event loop); the service then
    checks, commits and answers each exactly as for an unbatched step.
 
-Equality with the unbatched path: the inputs of a row are bit-identical to
-:meth:`ContextRing.window_with` (tested), and a batch of one is exactly the unbatched call. In a
-batch of B > 1 onnxruntime may pick other kernels / blockings for the larger GEMMs, so a row can
-differ from its batch-1 result in the last float32 bits (measured: see docs/serving-performance.md;
-the tests bound it at 1e-6).
+Equality with the unbatched path: a row is written by the same function as
+:meth:`ContextRing.window_with`'s window (:meth:`dtpro_core.context_window.PolicyInputs.write`;
+bit-identical, tested), and a batch of one is exactly the unbatched call. In a batch of B > 1
+onnxruntime may pick other kernels / blockings for the larger GEMMs, so a row can differ from its
+batch-1 result in the last float32 bits (measured: see docs/serving-performance.md; the tests bound
+it at 1e-6).
 
 Only fp32 models are batched (:func:`batchable`): in a dynamically quantized graph a row's result
 depends on the other rows of its batch.
@@ -44,7 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from serving.episode_store import ContextRing
+from dtpro_core.context_window import ContextRing, PolicyInputs
 from serving.model_registry import LoadedModel
 
 
@@ -72,45 +73,30 @@ class BatcherOverloaded(RuntimeError):
         self.limit = limit
 
 
-class BatchBuffers:
-    """Preallocated (max_size, …) inputs of one batch; reused once the batch has been answered."""
+class BatchBuffers(PolicyInputs):
+    """Preallocated (max_size, …) inputs of one batch; reused once the batch has been answered.
 
-    __slots__ = ("rtg", "states", "plans", "actions", "timesteps", "mask", "s_now", "r_now")
+    The policy's six inputs (:class:`dtpro_core.context_window.PolicyInputs`) plus the plan encoder's:
+    norm(S_t) and R̂_t of each row's new step.
+    """
+
+    __slots__ = ("s_now", "r_now")
 
     def __init__(self, size: int, k: int, obs_dim: int, act_dim: int, plan_width: int) -> None:
-        self.rtg = np.zeros((size, k, 1), np.float32)
-        self.states = np.zeros((size, k, obs_dim), np.float32)
-        self.plans = np.zeros((size, k, plan_width), np.float32)
-        self.actions = np.zeros((size, k, act_dim), np.float32)
-        self.timesteps = np.zeros((size, k), np.int64)
-        self.mask = np.zeros((size, k), np.float32)
-        self.s_now = np.zeros((size, obs_dim), np.float32)  # the plan encoder's input: norm(S_t), R̂_t
+        super().__init__(size, k, obs_dim, act_dim, plan_width)
+        self.s_now = np.zeros((size, obs_dim), np.float32)
         self.r_now = np.zeros((size, 1), np.float32)
+
+    @property
+    def mask(self) -> np.ndarray:
+        """``attention_mask``, by the short name the benchmarks and tests read."""
+        return self.attention_mask
 
 
 def fill_row(bufs: BatchBuffers, r: int, ring: ContextRing, rtg_scaled: float, state_norm: np.ndarray, timestep: int) -> None:
-    """Write row ``r``: the window :meth:`ContextRing.window_with` would build, plan slot left 0.
-
-    The ring's newest ``n`` steps are at most two contiguous slices of the ring arrays (it wraps),
-    copied without index arrays; every padded slot is zeroed because the buffers are reused.
-    """
-    k = ring.k
-    n = min(ring.count, k - 1)  # steps kept from the ring; the new one takes the last slot
-    lo = k - 1 - n
-    start = (ring.head - n) % k
-    first = min(n, k - start)  # slots start .. start+first-1, then 0 .. n-first-1
-    for dst, src in ((bufs.rtg, ring.rtg), (bufs.states, ring.states), (bufs.plans, ring.plans),
-                     (bufs.actions, ring.actions), (bufs.timesteps, ring.timesteps)):
-        row = dst[r]
-        row[:lo] = 0
-        row[lo : lo + first] = src[start : start + first]
-        row[lo + first : k - 1] = src[: n - first]
-        row[k - 1] = 0
-    bufs.rtg[r, k - 1, 0] = rtg_scaled
-    bufs.states[r, k - 1] = state_norm
-    bufs.timesteps[r, k - 1] = timestep
-    bufs.mask[r, :lo] = 0.0
-    bufs.mask[r, lo:] = 1.0
+    """Write row ``r``: the window :meth:`ContextRing.window_with` would build, plan slot left 0
+    (z is computed with the batch, in :meth:`MicroBatcher._compute`), and the plan encoder's inputs."""
+    bufs.write(r, ring, rtg_scaled, state_norm, None, timestep)
     bufs.s_now[r] = state_norm
     bufs.r_now[r, 0] = rtg_scaled
 
@@ -232,7 +218,7 @@ class MicroBatcher:
             bufs.plans[:n, -1] = z
         else:
             z = np.zeros((n, model.plan_width), np.float32)
-        a = b.act(bufs.rtg[:n], bufs.states[:n], bufs.plans[:n], bufs.actions[:n], bufs.timesteps[:n], bufs.mask[:n])
+        a = b.act(**bufs.feeds(n))
         return z, np.clip(a, model.action_low, model.action_high).astype(np.float32)
 
     def _done(self, loop: asyncio.AbstractEventLoop, batch: _Batch, f: asyncio.Future) -> None:

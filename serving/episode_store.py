@@ -2,9 +2,10 @@
 
 An episode's state is small and self-contained (:class:`EpisodeState`): its bookkeeping (next step
 index, RTG left, reward so far, the last step's request hash and response for idempotent retries)
-and its context window as preallocated ring buffers (:class:`ContextRing`). It serializes to bytes
-(:meth:`EpisodeState.to_bytes`, a JSON header plus raw arrays; no pickle, so bytes read back from a
-shared store cannot execute code), which is all a Redis-backed store needs.
+and its context window, a :class:`dtpro_core.context_window.ContextRing` of one episode (the ring
+evaluation and int8 calibration use too). It serializes to bytes (:meth:`EpisodeState.to_bytes`, a
+JSON header plus raw arrays; no pickle, so bytes read back from a shared store cannot execute code),
+which is all a Redis-backed store needs.
 
 The store interface (:class:`EpisodeStore`) is deliberately small: create, ``acquire`` (the
 episode's state for an ``async with`` block), ``save``, ``peek``, ``delete``, ``sweep``, ``count``.
@@ -34,6 +35,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from dtpro_core.context_window import ContextRing
 
 Clock = Callable[[], float]
 
@@ -86,73 +89,6 @@ def visible_to(state: EpisodeState, owner: str | None) -> bool:
     return owner is None or owner_of(state) == owner
 
 
-# ------------------------------------------------------------------------------ the context window
-class ContextRing:
-    """The last K steps of one episode in preallocated ring buffers (slot ``head`` is written next).
-
-    :meth:`window_with` materializes the left-padded window the policy reads, oldest step first,
-    exactly as :class:`dtpro_core.rollout.ContextWindow` would hold it after pushing the new step, but
-    without changing the ring: the step is committed (:meth:`push` + :meth:`set_last_action`) only
-    once the model has produced a valid action, so a failed step leaves the episode untouched.
-    """
-
-    __slots__ = ("k", "rtg", "states", "plans", "actions", "timesteps", "head", "count")
-
-    def __init__(self, k: int, obs_dim: int, act_dim: int, plan_width: int) -> None:
-        self.k = k
-        self.rtg = np.zeros((k, 1), np.float32)
-        self.states = np.zeros((k, obs_dim), np.float32)
-        self.plans = np.zeros((k, plan_width), np.float32)
-        self.actions = np.zeros((k, act_dim), np.float32)
-        self.timesteps = np.zeros((k,), np.int64)
-        self.head = 0
-        self.count = 0
-
-    def _order(self, n: int) -> np.ndarray:
-        """Slot indices of the newest ``n`` steps, oldest first."""
-        return (self.head - n + np.arange(n)) % self.k
-
-    def window_with(self, rtg_scaled: float, state_norm: np.ndarray, plan: np.ndarray, timestep: int) -> dict[str, np.ndarray]:
-        """The (1, K, …) window after appending a new step (action 0); the ring is not modified."""
-        k = self.k
-        n = min(self.count, k - 1)  # steps kept from the ring; the new one takes the last slot
-        idx = self._order(n)
-        out = {
-            "rtg": np.zeros((1, k, 1), np.float32),
-            "states": np.zeros((1, k, self.states.shape[1]), np.float32),
-            "plans": np.zeros((1, k, self.plans.shape[1]), np.float32),
-            "actions": np.zeros((1, k, self.actions.shape[1]), np.float32),
-            "timesteps": np.zeros((1, k), np.int64),
-            "attention_mask": np.zeros((1, k), np.float32),
-        }
-        lo = k - 1 - n
-        for name, ring in (("rtg", self.rtg), ("states", self.states), ("plans", self.plans),
-                           ("actions", self.actions), ("timesteps", self.timesteps)):
-            out[name][0, lo:k - 1] = ring[idx]
-        out["rtg"][0, -1, 0] = rtg_scaled
-        out["states"][0, -1] = state_norm
-        out["plans"][0, -1] = plan
-        out["timesteps"][0, -1] = timestep
-        out["attention_mask"][0, lo:] = 1.0
-        return out
-
-    def push(self, rtg_scaled: float, state_norm: np.ndarray, plan: np.ndarray, timestep: int) -> None:
-        i = self.head
-        self.rtg[i, 0] = rtg_scaled
-        self.states[i] = state_norm
-        self.plans[i] = plan
-        self.actions[i] = 0.0
-        self.timesteps[i] = timestep
-        self.head = (i + 1) % self.k
-        self.count = min(self.count + 1, self.k)
-
-    def set_last_action(self, action: np.ndarray) -> None:
-        self.actions[(self.head - 1) % self.k] = action
-
-    def arrays(self) -> tuple[np.ndarray, ...]:
-        return (self.rtg, self.states, self.plans, self.actions, self.timesteps)
-
-
 # ------------------------------------------------------------------------------ one episode's state
 _MAGIC = b"DTEP1"
 _HEADER = struct.Struct("<I")
@@ -182,8 +118,8 @@ class EpisodeState:
             "rtg": self.rtg, "created_at": self.created_at, "last_seen": self.last_seen,
             "next_step": self.next_step, "total_reward": self.total_reward,
             "last_request_hash": self.last_request_hash, "last_response": self.last_response, "extra": self.extra,
-            "ring": {"k": r.k, "obs_dim": r.states.shape[1], "act_dim": r.actions.shape[1],
-                     "plan_width": r.plans.shape[1], "head": r.head, "count": r.count},
+            "ring": {"k": r.k, "obs_dim": r.obs_dim, "act_dim": r.act_dim,
+                     "plan_width": r.plan_width, "head": r.head, "count": r.count},
         }
         h = json.dumps(header, separators=(",", ":")).encode()
         return b"".join([_MAGIC, _HEADER.pack(len(h)), h, *(np.ascontiguousarray(a).tobytes() for a in r.arrays())])

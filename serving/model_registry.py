@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from dtpro_core.bundle import MANIFEST, Bundle, BundleError, load_bundle, verify_bundle
+from dtpro_core.context_window import ContextRing
 from dtpro_core.manifest import Manifest
 from dtpro_core.observation import ObservationLayout
 from serving.bounds import ModelBounds
-from serving.episode_store import ContextRing
 from serving.errors import ApiError, ErrorCode
 from serving.schemas import ModelInfo
 

@@ -69,9 +69,9 @@ from typing import Any
 
 import numpy as np
 
+from dtpro_core.context_window import ContextRing
 from serving.episode_store import (
     Clock,
-    ContextRing,
     EpisodeNotFound,
     EpisodeState,
     EpisodeStore,
@@ -231,8 +231,12 @@ def record_dtype(obs_dim: int, act_dim: int, plan_width: int) -> np.dtype:
                      ("action", "<f4", (act_dim,)), ("timestep", "<i8")])
 
 
+# the record's fields, in the order of ContextRing.arrays() (dtpro_core.context_window.RING_FIELDS)
+_RECORD_FIELDS = ("rtg", "state", "plan", "action", "timestep")
+
+
 def _dims(ring: ContextRing) -> tuple[int, int, int]:
-    return ring.states.shape[1], ring.actions.shape[1], ring.plans.shape[1]
+    return ring.obs_dim, ring.act_dim, ring.plan_width
 
 
 def pack_window(ring: ContextRing, next_step: int) -> bytes:
@@ -243,19 +247,15 @@ def pack_window(ring: ContextRing, next_step: int) -> bytes:
     steps = np.arange(next_step - n, next_step)
     src = (ring.head - next_step + steps) % k  # where the ring keeps step t
     dst = steps % k
-    recs["rtg"][dst] = ring.rtg[src, 0]
-    recs["state"][dst] = ring.states[src]
-    recs["plan"][dst] = ring.plans[src]
-    recs["action"][dst] = ring.actions[src]
-    recs["timestep"][dst] = ring.timesteps[src]
+    for name, arr in zip(_RECORD_FIELDS, ring.arrays()):
+        recs[name][dst] = arr[0, src].reshape(n, *recs.dtype[name].shape)
     return recs.tobytes()
 
 
 def pack_record(ring: ContextRing) -> bytes:
     """The ring's newest step as one record (what a commit writes): the fields' bytes in record order."""
-    i = (ring.head - 1) % ring.k
-    return b"".join((ring.rtg[i].tobytes(), ring.states[i].tobytes(), ring.plans[i].tobytes(), ring.actions[i].tobytes(),
-                     ring.timesteps[i:i + 1].tobytes()))
+    i = ring.slot_of_newest()
+    return b"".join(arr[0, i].tobytes() for arr in ring.arrays())
 
 
 def unpack_window(data: bytes, k: int, obs_dim: int, act_dim: int, plan_width: int, next_step: int) -> ContextRing:
@@ -264,15 +264,7 @@ def unpack_window(data: bytes, k: int, obs_dim: int, act_dim: int, plan_width: i
     if len(data) > full:
         raise ValueError(f"stored window has {len(data)} bytes, more than {k} records of {dt.itemsize}")
     recs = np.frombuffer(data if len(data) == full else data + bytes(full - len(data)), dt)
-    ring = ContextRing.__new__(ContextRing)  # its arrays are the records' fields, copied (the ring is written to)
-    ring.k = k
-    ring.rtg = recs["rtg"].reshape(k, 1).astype(np.float32)
-    ring.states = recs["state"].astype(np.float32)
-    ring.plans = recs["plan"].astype(np.float32)
-    ring.actions = recs["action"].astype(np.float32)
-    ring.timesteps = recs["timestep"].astype(np.int64)
-    ring.head, ring.count = next_step % k, min(next_step, k)
-    return ring
+    return ContextRing.of_slots(*(recs[f] for f in _RECORD_FIELDS), head=next_step % k, count=min(next_step, k))
 
 
 @functools.lru_cache(maxsize=4096)

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dtpro_core import context_window
 from dtpro_core.bundle import load_bundle, sha256_file
 from dtpro_core.manifest import FORMAT_VERSION, Manifest
 from training.errors import BundleNameError
@@ -30,7 +31,7 @@ from training.models.decision_transformer import LastActionPolicy
 from training.trainer import RunArtifacts
 
 OPSET = 18
-POLICY_INPUTS = ["rtg", "states", "plans", "actions", "timesteps", "attention_mask"]
+POLICY_INPUTS = list(context_window.POLICY_INPUTS)  # the names every acting path feeds
 
 
 def export_onnx(module: torch.nn.Module, args: tuple[torch.Tensor, ...], names: list[str], out_names: list[str], path: Path) -> None:
@@ -271,7 +272,6 @@ def export_and_evaluate(
 ) -> dict[str, Any]:
     """Export a run, then score the *bundle* (onnxruntime) and record that in its manifest."""
     from dtpro_core.envs.registry import make_eval_env, max_episode_steps
-    from dtpro_core.features import Normalizer
     from training.evaluate import env_id_of, evaluate_actor, reference_scores, suite_reference
     from training.trainer import load_run
 
@@ -284,9 +284,8 @@ def export_and_evaluate(
         art, out_dir, name, {"status": "pending"}, max_episode_steps(env_id), low, high, include_decoder
     )
     bundle = load_bundle(out)
-    norm = Normalizer.from_dict(bundle.manifest.model_dump())
     ev, _ = evaluate_actor(
-        bundle, norm, env_id, eval_episodes, art.cfg.eval_seed, art.target_return, reference_scores(art.dataset, art.cfg),
+        bundle, bundle.normalizer, env_id, eval_episodes, art.cfg.eval_seed, art.target_return, reference_scores(art.dataset, art.cfg),
         progress_label="export: scoring the bundle (onnxruntime)", suite=suite_reference(art.dataset, art.cfg),
     )
     ev.pop("returns", None)

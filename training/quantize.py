@@ -52,6 +52,7 @@ from typing import Any, Literal
 import numpy as np
 
 from dtpro_core.bundle import MANIFEST, Bundle, load_bundle, sha256_file
+from dtpro_core.context_window import ContextRing, PolicyInputs
 from dtpro_core.errors import UserError
 from dtpro_core.manifest import Manifest
 
@@ -227,11 +228,11 @@ def dataset_windows(bundle: Bundle, data_dir: str | Path | None = None, n_window
     Each window is what the server holds at some step t of a dataset episode: the normalized states,
     scaled returns-to-go and (DT-Pro) the bundle's own plans z of steps t-K+1..t, the actions before
     t (the action slot of step t is 0, not yet chosen), zeros and mask 0 before the episode start.
-    The features are the bundle's (:class:`dtpro_core.features.Normalizer`, ``Bundle.plan``), so the
-    calibrated ranges are those the served model sees. ``data_dir`` defaults to the training
-    config's; the dataset is found by the manifest's ``dataset_id``.
+    Built as the server builds it (the earlier steps pushed into a :mod:`dtpro_core.context_window`
+    ring, the window written by ``PolicyInputs.write``) with the bundle's features (``Bundle.normalizer``,
+    ``Bundle.plan``), so the calibrated ranges are those the served model sees. ``data_dir`` defaults
+    to the training config's; the dataset is found by the manifest's ``dataset_id``.
     """
-    from dtpro_core.features import Normalizer
     from training.data.errors import DatasetError
     from training.data.loading import load_dataset
 
@@ -244,7 +245,7 @@ def dataset_windows(bundle: Bundle, data_dir: str | Path | None = None, n_window
         raise CalibrationDataMissing(f"static int8 calibrates on the bundle's dataset {m.dataset_id!r}: {exc} "
                                      "(pass its folder with --calibration-data DIR, or quantize dynamically: --method dynamic, "
                                      "dtpro export --int8-method dynamic)") from None
-    norm = Normalizer.from_dict(m.model_dump())
+    norm = bundle.normalizer
     states = norm.states(ds.observations)
     rtg = norm.rtg(ds.returns_to_go())
     starts, ends = ds.episode_bounds()
@@ -261,15 +262,15 @@ def dataset_windows(bundle: Bundle, data_dir: str | Path | None = None, n_window
     feeds = []
     for lo in range(0, n_windows, batch):
         end = rng.integers(0, ds.n_steps, size=min(batch, n_windows - lo))
-        idx = end[:, None] - (k - 1) + np.arange(k)[None, :]
-        mask = idx >= ep_start[end][:, None]
-        idx = np.where(mask, idx, end[:, None])
-        mf = mask.astype(np.float32)
-        act = actions[idx] * mf[..., None]
-        act[:, -1] = 0.0
-        feeds.append({"rtg": (rtg[idx] * mf)[..., None], "states": states[idx] * mf[..., None],
-                      "plans": plans[idx] * mf[..., None], "actions": act,
-                      "timesteps": t_in_ep[idx] * mask, "attention_mask": mf})
+        inputs = PolicyInputs(len(end), k, m.obs_dim, m.act_dim, width)
+        for r, t in enumerate(end):
+            # the episode's steps before t, replayed into a ring as the server commits them
+            ring = ContextRing(k, m.obs_dim, m.act_dim, width)
+            for j in range(max(ep_start[t], t - (k - 1)), t):
+                ring.push(rtg[j], states[j], plans[j], t_in_ep[j])
+                ring.set_last_action(actions[j])
+            inputs.write(r, ring, rtg[t], states[t], plans[t], t_in_ep[t])
+        feeds.append(inputs.feeds())
     return feeds
 
 
@@ -467,7 +468,6 @@ def bundle_score(actor: Any, bundle: Bundle, n_episodes: int, eval_seed: int | N
     Reference scores come from the bundle's (or its fp32 source's) recorded evaluation, so no
     dataset is needed; the seeds default to the training config's ``eval_seed`` (as ``dtpro export``).
     """
-    from dtpro_core.features import Normalizer
     from training.evaluate import evaluate_actor
 
     m = bundle.manifest
@@ -475,7 +475,7 @@ def bundle_score(actor: Any, bundle: Bundle, n_episodes: int, eval_seed: int | N
     refs = (float(ev["ref_min_score"]), float(ev["ref_max_score"])) if "ref_min_score" in ev else None
     seed = int(m.training_config.get("eval_seed", 1000)) if eval_seed is None else eval_seed
     out, _ = evaluate_actor(
-        actor, Normalizer.from_dict(m.model_dump()), m.eval_env_id(), n_episodes, seed, m.default_target_return, refs,
+        actor, bundle.normalizer, m.eval_env_id(), n_episodes, seed, m.default_target_return, refs,
         progress_label="scoring the int8 bundle (onnxruntime)",
     )
     out.pop("returns", None)
