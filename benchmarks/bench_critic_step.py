@@ -51,9 +51,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = build_config(dataset="hopper-medium-delayed", preset="cpu", overrides=["bf16=false"])
-    ccfg = CriticConfig(context_length=cfg.context_length, embed_dim=cfg.critic_embed, n_layers=cfg.critic_layers,
-                        max_timestep=cfg.max_timestep, steps=args.iters, batch_episodes=cfg.critic_batch_episodes,
-                        lr=cfg.critic_lr)
+    ccfg = CriticConfig.from_train_config(cfg, critic_steps=args.iters)
     data = synthetic_episodes(args.episodes)
     head = header("critic_step", argv=argv, torch_threads=torch.get_num_threads(), **device_info(torch.device("cpu")))
     variants = {"fp32": False, "bf16": True}
@@ -73,8 +71,8 @@ def main(argv: list[str] | None = None) -> dict:
         **finish(head),
         "native_bf16": native_bf16(torch.device("cpu")),
         "config": {"dataset": "hopper-medium-delayed", "preset": "cpu", "context_length": ccfg.context_length,
-                   "critic_embed": ccfg.embed_dim, "critic_layers": ccfg.n_layers,
-                   "critic_batch_episodes": ccfg.batch_episodes, "iters": args.iters, "rounds": args.rounds,
+                   "critic_embed": ccfg.critic_embed, "critic_layers": ccfg.critic_layers,
+                   "critic_batch_episodes": ccfg.critic_batch_episodes, "iters": args.iters, "rounds": args.rounds,
                    "episodes": args.episodes},
         "seconds_per_step": per_step, "median_s_per_step": med, "ratio_to_fp32": ratio,
     }

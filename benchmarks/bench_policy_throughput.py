@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from record import finish, header, write  # benchmarks/record.py: a script's folder is on sys.path
 
 from training.models.decision_transformer import DecisionTransformer, PolicyConfig
-from training.models.plan_coder import PlanCoder
+from training.models.plan_coder import PlanCoder, PlanCoderConfig
 from training.trainer import native_bf16
 
 OBS, ACT, PLAN, K, B = 4, 2, 4, 20, 64
@@ -142,7 +142,7 @@ def make_step(name: str, bf16: bool):
 
 
 def stage1_step():
-    coder = PlanCoder(OBS, PLAN, 5, attn_impl="sdpa")  # as when this benchmark was written
+    coder = PlanCoder(PlanCoderConfig(OBS, PLAN, 5, attn_impl="sdpa"))  # as when this benchmark was written
     opt = coder.configure_optimizers(1e-4, 1e-4)
     g = torch.Generator().manual_seed(0)
     n = 128

@@ -12,6 +12,7 @@ import pytest
 from dtpro_cli.main import main
 from training import ledger
 from training.config import ConfigError, TrainConfig, build_config
+from training.config_hash import config_hash
 
 LEDGER = Path(__file__).resolve().parents[1] / "results" / "ledger.jsonl"
 DATASET = "maze2d-umaze-dense"
@@ -27,6 +28,24 @@ def test_a_ledger_rows_config_round_trips_with_its_hash(tmp_path):
         cfg.save(tmp_path / "config.json")
         again = TrainConfig.load(tmp_path / "config.json")
         assert again == cfg and again.hash() == r["config_hash"] and again.hash(include_seed=False) == r["variant"]
+
+
+def test_every_ledger_rows_hash_is_recomputed_from_its_stored_config():
+    """The hash rule (training/config_hash.py) on each committed row's stored ``config`` gives that row's
+    ``config_hash`` and ``variant``: every row, also the first session's, from before the design
+    switches (TrainConfig cannot read those back as they trained: results.py reads them with
+    ledger.LEGACY_DESIGN). Through TrainConfig too (what `dtpro train` and the sweep compare), for every
+    row it reads back."""
+    rows = ledger.load(LEDGER)
+    assert len(rows) >= 190
+    for r in rows:
+        assert (config_hash(r["config"]), config_hash(r["config"], include_seed=False)) == (
+            r["config_hash"], r["variant"]), r["run_dir"]
+    readable = [r for r in rows if "standardize_plans" in r["config"]]
+    assert len(readable) >= len(rows) - 20  # the pre-design rows of the first session
+    for r in readable:
+        cfg = TrainConfig.from_saved(r["config"])
+        assert (cfg.hash(), cfg.hash(include_seed=False)) == (r["config_hash"], r["variant"]), r["run_dir"]
 
 
 @pytest.mark.parametrize(

@@ -13,6 +13,7 @@ import torch
 from training.models.decision_transformer import DecisionTransformer, LastActionPolicy, PolicyConfig
 from training.models.plan_coder import (
     PlanCoder,
+    PlanCoderConfig,
     PlanDecoder,
     PlanEncoder,
     contrastive_plan_loss,
@@ -299,13 +300,13 @@ N_SUB = 4
 
 def make_decoder(**kw) -> PlanDecoder:
     torch.manual_seed(0)
-    cfg = dict(embed_dim=32, n_layers=2, n_heads=16)
+    cfg = dict(decoder_embed=32, decoder_layers=2, decoder_heads=16)
     cfg.update(kw)
-    return PlanDecoder(OBS, PLAN, N_SUB, **cfg).eval()
+    return PlanDecoder(PlanCoderConfig(OBS, PLAN, N_SUB, **cfg)).eval()
 
 
 def test_encoder_shapes() -> None:
-    enc = PlanEncoder(OBS, PLAN, hidden=16, n_layers=2)
+    enc = PlanEncoder(PlanCoderConfig(OBS, PLAN, N_SUB, encoder_hidden=16, encoder_layers=2))
     assert enc(torch.randn(7, OBS), torch.randn(7, 1)).shape == (7, PLAN)
     assert enc(torch.randn(2, K, OBS), torch.randn(2, K, 1)).shape == (2, K, PLAN)
 
@@ -314,7 +315,7 @@ def test_encoder_shapes() -> None:
 @pytest.mark.parametrize("impl", IMPLS)
 def test_teacher_decoder_is_causal_over_queries(impl: str, n_memory: int) -> None:
     """Teacher queries: query i sees its own target RTG and all previous subgoals (RTG and state)."""
-    dec = make_decoder(attn_impl=impl, n_memory=n_memory, query_mode="teacher")
+    dec = make_decoder(attn_impl=impl, n_memory=n_memory, decoder_queries="teacher")
     g = torch.Generator().manual_seed(0)
     z, rtg = torch.randn(2, PLAN, generator=g), torch.randn(2, N_SUB, generator=g)
     states = torch.randn(2, N_SUB, OBS, generator=g)
@@ -341,7 +342,7 @@ def test_teacher_decoder_is_causal_over_queries(impl: str, n_memory: int) -> Non
 @pytest.mark.parametrize("impl", IMPLS)
 def test_rtg_decoder_reads_every_subgoal_from_z(impl: str) -> None:
     """RTG queries never see a subgoal state: the whole plan must come from z (and the RTGs)."""
-    dec = make_decoder(attn_impl=impl, query_mode="rtg")
+    dec = make_decoder(attn_impl=impl, decoder_queries="rtg")
     g = torch.Generator().manual_seed(0)
     z, rtg = torch.randn(2, PLAN, generator=g), torch.randn(2, N_SUB, generator=g)
     states = torch.randn(2, N_SUB, OBS, generator=g)
@@ -364,8 +365,8 @@ def test_subgoal_decode_errors_show_z_carries_the_plan() -> None:
     from training.models.plan_coder import subgoal_decode_errors
 
     torch.manual_seed(0)
-    coder = PlanCoder(OBS, PLAN, N_SUB, eta=0.0, encoder_hidden=32, decoder_embed_dim=32, decoder_heads=4,
-                      dropout=0.0, query_mode="rtg")
+    coder = PlanCoder(PlanCoderConfig(OBS, PLAN, N_SUB, contrastive_weight=0.0, encoder_hidden=32, decoder_embed=32,
+                                      decoder_heads=4, plan_dropout=0.0, decoder_queries="rtg"))
     g = torch.Generator().manual_seed(1)
     s = torch.randn(256, OBS, generator=g)
     batch = {"states_norm": s, "rtg_scaled": torch.zeros(256, 1),
@@ -385,7 +386,7 @@ def test_subgoal_decode_errors_show_z_carries_the_plan() -> None:
 
 
 def test_decode_autoregressive_is_self_consistent() -> None:
-    dec = make_decoder(query_mode="teacher")
+    dec = make_decoder(decoder_queries="teacher")
     z, rtg = torch.randn(3, PLAN), torch.randn(3, N_SUB)
     with torch.no_grad():
         plan = dec.decode_autoregressive(z, rtg)
@@ -395,8 +396,8 @@ def test_decode_autoregressive_is_self_consistent() -> None:
 
 
 def test_decoder_rejects_bad_heads() -> None:
-    with pytest.raises(ValueError):
-        PlanDecoder(OBS, PLAN, N_SUB, embed_dim=30, n_heads=16)
+    with pytest.raises(ValueError, match="decoder_heads=16 must divide decoder_embed=30"):
+        PlanCoderConfig(OBS, PLAN, N_SUB, decoder_embed=30, decoder_heads=16)
 
 
 def test_contrastive_hand_computed() -> None:
@@ -454,17 +455,17 @@ def plan_batch(b: int = 32, seed: int = 0) -> dict[str, torch.Tensor]:
 
 def test_plan_coder_loss_decreases() -> None:
     torch.manual_seed(0)
-    coder = PlanCoder(
+    coder = PlanCoder(PlanCoderConfig(
         OBS,
         PLAN,
         N_SUB,
-        eta=0.1,
+        contrastive_weight=0.1,
         temperature=0.1,
         encoder_hidden=32,
-        decoder_embed_dim=32,
+        decoder_embed=32,
         decoder_heads=4,
-        dropout=0.0,
-    )
+        plan_dropout=0.0,
+    ))
     opt = coder.configure_optimizers(weight_decay=1e-4, lr=3e-3)
     batch = plan_batch()
     losses = []
@@ -482,7 +483,7 @@ def test_plan_coder_loss_decreases() -> None:
 
 def test_plan_coder_eta_zero_turns_regularizer_off() -> None:
     torch.manual_seed(0)
-    coder = PlanCoder(OBS, PLAN, N_SUB, eta=0.0, encoder_hidden=16, decoder_embed_dim=16)
+    coder = PlanCoder(PlanCoderConfig(OBS, PLAN, N_SUB, contrastive_weight=0.0, encoder_hidden=16, decoder_embed=16))
     out = coder.loss(plan_batch(b=8))
     torch.testing.assert_close(out["loss"], out["l_pre"])
     assert out["l_reg"] > 0  # still reported
@@ -490,14 +491,50 @@ def test_plan_coder_eta_zero_turns_regularizer_off() -> None:
 
 
 def test_one_attention_default_and_one_set_of_choices_for_config_and_models() -> None:
-    import inspect
     from typing import get_args
 
     from training.config import TrainConfig
     from training.models.choices import DEFAULT_ATTN_IMPL, PLAN_TOKEN_MODES
 
     assert TrainConfig().attn_impl == PolicyConfig(OBS, ACT, PLAN).attn_impl == DEFAULT_ATTN_IMPL
-    for cls in (PlanCoder, PlanDecoder):
-        assert inspect.signature(cls).parameters["attn_impl"].default == DEFAULT_ATTN_IMPL
+    assert PlanCoderConfig(OBS, PLAN, N_SUB).attn_impl == DEFAULT_ATTN_IMPL
     layouts = get_args(TrainConfig.__pydantic_fields__["plan_token_mode"].annotation)
     assert set(layouts) | {"off"} == set(PLAN_TOKEN_MODES)  # the run config's layouts are the policy's, less plain DT
+
+
+def test_each_model_config_is_a_plain_copy_of_the_run_configs_same_named_fields() -> None:
+    """One vocabulary (training/models/config_copy.py): the fields each model config shares with
+    TrainConfig, by name, and their values copied as they are. A new field on either side that takes
+    a name of the other fails here, before it silently copies (say a critic ``n_heads`` the policy's)."""
+    from training.config import TrainConfig, build_config
+    from training.models.return_critic import CriticConfig
+    from training.trainer import build_plan_coder, build_policy, policy_config
+
+    shared = {
+        PolicyConfig: {"plan_dim", "context_length", "max_timestep", "embed_dim", "n_layers", "n_heads", "dropout",
+                       "attn_dropout", "resid_dropout", "plan_token_mode", "plan_embed", "attn_impl"},
+        PlanCoderConfig: {"plan_dim", "n_subgoals", "contrastive_weight", "temperature", "encoder_hidden",
+                          "encoder_layers", "decoder_embed", "decoder_layers", "decoder_heads", "plan_dropout",
+                          "decoder_queries", "attn_impl"},
+        CriticConfig: {"context_length", "max_timestep", "critic_embed", "critic_layers", "critic_steps",
+                       "critic_batch_episodes", "critic_lr"},
+    }
+    for cls, names in shared.items():
+        assert cls.shared_fields(TrainConfig) == names, cls.__name__
+    cfg = build_config(dataset="maze2d-umaze-dense", preset="smoke", overrides=[
+        "attn_dropout=0.2", "resid_dropout=0.05", "plan_token_mode=before_state", "plan_embed=linear",
+        "contrastive_weight=0.3", "decoder_queries=teacher", "plan_dropout=0.2", "critic_embed=48", "critic_lr=1e-3"])
+    built = (policy_config(cfg, OBS, ACT), PlanCoderConfig.from_train_config(cfg, obs_dim=OBS),
+             CriticConfig.from_train_config(cfg))
+    for model_cfg in built:
+        assert {n: getattr(model_cfg, n) for n in shared[type(model_cfg)]} == {n: getattr(cfg, n) for n in shared[type(model_cfg)]}
+    assert (built[0].obs_dim, built[0].act_dim, built[1].obs_dim) == (OBS, ACT, OBS)
+    # plain DT: the one thing the run decides beyond a copy, no plan token
+    dt = policy_config(build_config(dataset="maze2d-umaze-dense", preset="smoke", method="dt"), OBS, ACT)
+    assert (dt.plan_dim, dt.plan_token_mode) == (None, "off")
+    # the configs reach the modules: the coder's and the blocks' rates are the run's
+    coder = build_plan_coder(cfg, OBS)
+    assert coder.decoder.query_mode == "teacher" and coder.eta == 0.3
+    assert {m.p for m in coder.modules() if isinstance(m, torch.nn.Dropout)} == {0.2}
+    attn = build_policy(cfg, OBS, ACT).blocks[0].attn
+    assert (attn.attn_dropout.p, attn.resid_dropout.p) == (0.2, 0.05)

@@ -34,8 +34,8 @@ def test_uniform_rtg_spreads_the_return_evenly():
 def test_critic_recovers_the_reward_timing_that_uniform_spreading_misses():
     torch.set_num_threads(1)
     states, actions, starts, ends, returns, truth = _delayed_problem()
-    cfg = CriticConfig(context_length=10, embed_dim=32, n_layers=1, n_heads=2, dropout=0.0, max_timestep=64,
-                       steps=400, batch_episodes=32, lr=3e-3)
+    cfg = CriticConfig(context_length=10, critic_embed=32, critic_layers=1, critic_heads=2, critic_dropout=0.0,
+                       max_timestep=64, critic_steps=400, critic_batch_episodes=32, critic_lr=3e-3)
     model = train_critic(states, actions, starts, ends, returns, rtg_scale=10.0, cfg=cfg, seed=0, log=lambda _: None,
                          bf16=False)  # fp32: what an fp32 run's critic trains in (critic_numerics: run)
     est = predict_rtg(model, states, actions, starts, ends, returns, rtg_scale=10.0)
@@ -49,8 +49,8 @@ def test_untrained_critic_is_the_uniform_spread():
     from training.models.return_critic import ReturnDecompositionDT
 
     states, actions, starts, ends, returns, _ = _delayed_problem(n_eps=5)
-    model = ReturnDecompositionDT(3, 2, CriticConfig(context_length=8, embed_dim=16, n_layers=1, n_heads=2,
-                                                     max_timestep=64))
+    model = ReturnDecompositionDT(3, 2, CriticConfig(context_length=8, critic_embed=16, critic_layers=1,
+                                                     critic_heads=2, max_timestep=64))
     est = predict_rtg(model, states, actions, starts, ends, returns, rtg_scale=1.0)
     np.testing.assert_allclose(est, uniform_rtg(starts, ends, returns), atol=1e-9)
 
@@ -66,8 +66,8 @@ def test_unknown_rtg_source_is_refused(bad):
 def test_the_critic_trains_in_the_numerics_it_is_given():
     """bf16=False is a plain fp32 run (repeatable bit for bit); bf16=True trains other weights."""
     states, actions, starts, ends, returns, _ = _delayed_problem(n_eps=20)
-    cfg = CriticConfig(context_length=8, embed_dim=16, n_layers=1, n_heads=2, dropout=0.0, max_timestep=64,
-                       steps=3, batch_episodes=8)
+    cfg = CriticConfig(context_length=8, critic_embed=16, critic_layers=1, critic_heads=2, critic_dropout=0.0,
+                       max_timestep=64, critic_steps=3, critic_batch_episodes=8)
 
     def weights(bf16: bool) -> list[torch.Tensor]:
         m = train_critic(states, actions, starts, ends, returns, rtg_scale=10.0, cfg=cfg, seed=0, log=lambda _: None,

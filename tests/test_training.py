@@ -88,11 +88,11 @@ def test_stage2_leaves_the_frozen_encoder_untouched(tiny_dataset, tmp_path):
 
 
 def test_killed_run_resumes_to_identical_weights(tiny_dataset, tmp_path, monkeypatch):
-    import training.trainer as trainer_mod
+    import training.loop as loop_mod
 
     ref = train(smoke_cfg(tiny_dataset, tmp_path / "a", stage2_steps=7), quiet=True)
 
-    real_save = trainer_mod._save_checkpoint
+    real_save = loop_mod.save_checkpoint
     calls = {"n": 0}
 
     def save_then_die(path, model, optimizer, rng, step, done):
@@ -101,11 +101,11 @@ def test_killed_run_resumes_to_identical_weights(tiny_dataset, tmp_path, monkeyp
             raise KeyboardInterrupt  # as if killed right after a checkpoint
         calls["n"] += 1
 
-    monkeypatch.setattr(trainer_mod, "_save_checkpoint", save_then_die)
+    monkeypatch.setattr(loop_mod, "save_checkpoint", save_then_die)
     cfg_b = smoke_cfg(tiny_dataset, tmp_path / "b", stage2_steps=7)
     with pytest.raises(KeyboardInterrupt):
         train(cfg_b, quiet=True)
-    monkeypatch.setattr(trainer_mod, "_save_checkpoint", real_save)
+    monkeypatch.setattr(loop_mod, "save_checkpoint", real_save)
     resumed = train(cfg_b, quiet=True)
     for k, v in ref.policy.state_dict().items():
         torch.testing.assert_close(resumed.policy.state_dict()[k], v, rtol=0, atol=0, msg=k)

@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from training.config import HASH_NEUTRAL, build_config, critic_numerics_matter
+from training.config import build_config
+from training.config_hash import HASH_NEUTRAL, critic_numerics_matter
 from training.ledger import LEGACY_DESIGN, latest_per_seed, mean_pm
 
 # Keys that say where, how fast or how verbosely a run ran, not what it learned (device and compile

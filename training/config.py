@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import field
@@ -27,6 +26,12 @@ from pydantic.dataclasses import dataclass
 
 from dtpro_core.manifest import PlanQuery
 from dtpro_core.observation import check_keys
+from training.config_hash import (
+    NOT_HASHED,  # noqa: F401 (re-exported: training/sweep.py reads it from here)
+    config_hash,
+    critic_numerics_matter,
+    with_legacy_defaults,
+)
 from training.errors import ConfigError, RunNotFoundError  # noqa: F401 (re-exported: callers import both from here)
 from training.models.choices import DEFAULT_ATTN_IMPL, AttnImpl, DecoderQueries, PlanEmbed, PlanTokenLayout
 
@@ -56,36 +61,6 @@ Positive = Annotated[int, Field(ge=1)]
 ObsKeys = Annotated[list[str], AfterValidator(_obs_keys)]
 Rate = Annotated[float, Field(ge=0.0, lt=1.0)]  # a probability that must leave something: [0, 1)
 RateOrSame = Annotated[float, AfterValidator(_rate_or_same)]
-
-
-# Switches added after rows were recorded: at these values they change nothing, and they are left out
-# of the hash there, so a config that does not use them keeps the hash (the variant) it had before.
-HASH_NEUTRAL: dict[str, Any] = {
-    "plan_drop_prob": 0.0, "subgoal_noise_share": 0.0, "subgoal_noise_std": 1.0, "stage1_seed": -1,
-    "attn_dropout": -1.0, "resid_dropout": -1.0,
-    "env": None,  # the evaluation env taken from the data: rows before it keep their hash
-    "obs_keys": None,  # a Minari dict observation read as its "observation" key alone, as before the key
-    # the run-time plan query (training/models/plan_query.py): "paper" trains no value net
-    "plan_query": "paper", "value_expectile": 0.9, "value_steps": 3_000, "value_hidden": 256, "value_lr": 1e-3,
-    "value_batch_size": 1_024,
-}
-
-
-# What a saved config (config.json, a ledger row) meant by a key it does not hold: the default of the
-# time before the key existed (bf16 was on by default before it became "auto").
-LEGACY_DEFAULTS: dict[str, Any] = {"bf16": True, "attn_dropout": -1.0, "resid_dropout": -1.0,
-                                   "critic_numerics": "bf16"}
-
-
-def critic_numerics_matter(method: str, rtg_source: str, bf16: bool) -> bool:
-    """Whether ``critic_numerics`` can change what a run trains: only a DT-Pro that trains the critic
-    in fp32 (elsewhere both values give a bf16 critic, or no critic at all)."""
-    return method == "dtpro" and rtg_source == "critic" and bf16 is False
-
-
-# Keys that say where, how fast or how verbosely a run ran, not what it learned: never hashed.
-NOT_HASHED = ("run_dir", "data_dir", "num_threads", "device", "compile", "log_every", "checkpoint_every",
-              "eval_every", "extra")
 
 
 @dataclass(config=ConfigDict(strict=True, extra="forbid"))
@@ -225,16 +200,7 @@ class TrainConfig:
         d = self.to_dict()
         if d["bf16"] == "auto":  # resolved for this machine, as the run itself would be
             d["bf16"] = resolve_numerics(self).bf16
-        for k in NOT_HASHED:
-            d.pop(k, None)
-        if not self.critic_bf16_differs(d["bf16"]):  # same numerics either way: the hash it had before
-            d.pop("critic_numerics", None)
-        for k, neutral in HASH_NEUTRAL.items():  # switches added later: at their neutral value, as before
-            if d.get(k) == neutral:
-                d.pop(k)
-        if not include_seed:
-            d.pop("seed")
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+        return config_hash(d, include_seed)
 
     def critic_bf16(self, bf16: bool) -> bool:
         """Whether the critic trains under bf16 autocast, given the run's resolved ``bf16``."""
@@ -261,8 +227,9 @@ class TrainConfig:
 
     @classmethod
     def from_saved(cls, d: dict[str, Any]) -> TrainConfig:
-        """A config as a run saved it: keys added since then take their :data:`LEGACY_DEFAULTS`."""
-        return cls.from_dict({**{k: v for k, v in LEGACY_DEFAULTS.items() if k not in d}, **d})
+        """A config as a run saved it: keys added since then take their
+        :data:`training.config_hash.LEGACY_DEFAULTS`."""
+        return cls.from_dict(with_legacy_defaults(d))
 
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:

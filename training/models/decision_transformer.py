@@ -60,6 +60,7 @@ from training.models.choices import (
     PlanEmbed,
     PlanTokenMode,
 )
+from training.models.config_copy import FromTrainConfig
 
 # Per layout: the token names of one step, in order, and the one whose output predicts a_t.
 TOKEN_LAYOUTS: dict[str, tuple[tuple[str, ...], str]] = {
@@ -71,9 +72,24 @@ TOKEN_LAYOUTS: dict[str, tuple[tuple[str, ...], str]] = {
 
 
 @dataclass(frozen=True)
-class PolicyConfig:
+class BlockConfig:
+    """What one pre-LN :class:`Block` is made of. nanoGPT hands its ``GPTConfig`` to ``Block``; here two
+    models share the block (the policy and the return critic, training/models/return_critic.py) and
+    name their widths differently, so each makes one of these (:meth:`PolicyConfig.block`)."""
+
+    embed_dim: int
+    n_heads: int
+    attn_dropout: float  # on the attention weights
+    resid_dropout: float  # on each branch's (attention, MLP) output before the residual add
+    activation: Activation = "relu"
+    attn_impl: AttnImpl = DEFAULT_ATTN_IMPL
+
+
+@dataclass(frozen=True)
+class PolicyConfig(FromTrainConfig):
     """Everything that shapes a :class:`DecisionTransformer` (nanoGPT's ``GPTConfig``); defaults are
-    the paper's Table 4. training/trainer.py builds it from a run's TrainConfig."""
+    the paper's Table 4. Field names are TrainConfig's, so a run's is a plain copy
+    (:meth:`~training.models.config_copy.FromTrainConfig.from_train_config`)."""
 
     obs_dim: int
     act_dim: int
@@ -84,8 +100,8 @@ class PolicyConfig:
     n_layers: int = 4
     n_heads: int = 4
     dropout: float = 0.1  # embedding dropout; also attention-weight and residual dropout unless set below
-    attn_dropout: float | None = None  # None: same as ``dropout``
-    resid_dropout: float | None = None  # None: same as ``dropout``
+    attn_dropout: float = -1.0  # -1: same as ``dropout``
+    resid_dropout: float = -1.0  # -1: same as the attention-weight rate (see :meth:`block`)
     activation: Activation = "relu"
     plan_token_mode: PlanTokenMode = "fused"
     plan_embed: PlanEmbed = "mlp"
@@ -100,6 +116,17 @@ class PolicyConfig:
             raise ValueError(f"plan_token_mode={self.plan_token_mode!r} needs a positive plan_dim")
         if self.embed_dim % self.n_heads:
             raise ValueError(f"n_heads={self.n_heads} must divide embed_dim={self.embed_dim}")
+        for name in ("attn_dropout", "resid_dropout"):
+            if not (0.0 <= getattr(self, name) < 1.0 or getattr(self, name) == -1.0):
+                raise ValueError(f"{name} must be in [0, 1) or -1, got {getattr(self, name)!r}")
+
+    def block(self) -> BlockConfig:
+        """The blocks' part, with the -1 rates resolved. A -1 ``resid_dropout`` takes the *attention*
+        rate, which is ``dropout`` unless ``attn_dropout`` alone is set; resolving it to ``dropout``
+        instead would change what such a config trains (none is recorded in the ledger)."""
+        attn = self.dropout if self.attn_dropout < 0 else self.attn_dropout
+        resid = attn if self.resid_dropout < 0 else self.resid_dropout
+        return BlockConfig(self.embed_dim, self.n_heads, attn, resid, self.activation, self.attn_impl)
 
 
 class CausalSelfAttention(nn.Module):
@@ -111,17 +138,16 @@ class CausalSelfAttention(nn.Module):
     way.
     """
 
-    def __init__(
-        self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl, resid_dropout: float | None = None
-    ):
+    def __init__(self, config: BlockConfig):
         super().__init__()
-        assert embed_dim % n_heads == 0, "n_heads must divide embed_dim"
-        self.n_heads = n_heads
-        self.qkv = nn.Linear(embed_dim, 3 * embed_dim)
-        self.proj = nn.Linear(embed_dim, embed_dim)
-        self.attn_dropout = nn.Dropout(dropout)
-        self.resid_dropout = nn.Dropout(dropout if resid_dropout is None else resid_dropout)
-        self.attn_impl: AttnImpl = attn_impl
+        c = config
+        assert c.embed_dim % c.n_heads == 0, "n_heads must divide embed_dim"
+        self.n_heads = c.n_heads
+        self.qkv = nn.Linear(c.embed_dim, 3 * c.embed_dim)
+        self.proj = nn.Linear(c.embed_dim, c.embed_dim)
+        self.attn_dropout = nn.Dropout(c.attn_dropout)
+        self.resid_dropout = nn.Dropout(c.resid_dropout)
+        self.attn_impl: AttnImpl = c.attn_impl
 
     def forward(
         self, x: torch.Tensor, allowed: torch.Tensor, queries: slice | None = None
@@ -144,12 +170,13 @@ class CausalSelfAttention(nn.Module):
 
 
 class MLP(nn.Module):
-    def __init__(self, embed_dim: int, dropout: float, activation: str):
+    def __init__(self, config: BlockConfig):
         super().__init__()
-        self.fc = nn.Linear(embed_dim, 4 * embed_dim)
-        self.act = {"relu": nn.ReLU(), "gelu": nn.GELU()}[activation]
-        self.proj = nn.Linear(4 * embed_dim, embed_dim)
-        self.dropout = nn.Dropout(dropout)
+        e = config.embed_dim
+        self.fc = nn.Linear(e, 4 * e)
+        self.act = {"relu": nn.ReLU(), "gelu": nn.GELU()}[config.activation]
+        self.proj = nn.Linear(4 * e, e)
+        self.dropout = nn.Dropout(config.resid_dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.dropout(self.proj(self.act(self.fc(x))))
@@ -158,17 +185,12 @@ class MLP(nn.Module):
 class Block(nn.Module):
     """Pre-LN transformer block (GPT-2 / nanoGPT)."""
 
-    def __init__(
-        self, embed_dim: int, n_heads: int, dropout: float, activation: str, attn_impl: AttnImpl,
-        resid_dropout: float | None = None,
-    ):
+    def __init__(self, config: BlockConfig):
         super().__init__()
-        resid = dropout if resid_dropout is None else resid_dropout
-        self.ln_1 = nn.LayerNorm(embed_dim)
-        # ``dropout`` is on the attention weights; ``resid`` on each branch's output before the residual add
-        self.attn = CausalSelfAttention(embed_dim, n_heads, dropout, attn_impl, resid)
-        self.ln_2 = nn.LayerNorm(embed_dim)
-        self.mlp = MLP(embed_dim, resid, activation)
+        self.ln_1 = nn.LayerNorm(config.embed_dim)
+        self.attn = CausalSelfAttention(config)
+        self.ln_2 = nn.LayerNorm(config.embed_dim)
+        self.mlp = MLP(config)
 
     def forward(
         self, x: torch.Tensor, allowed: torch.Tensor, queries: slice | None = None
@@ -222,10 +244,7 @@ class DecisionTransformer(nn.Module):
         self.embed_action = nn.Linear(c.act_dim, e)
         self.embed_ln = nn.LayerNorm(e)
         self.drop = nn.Dropout(c.dropout)
-        attn_dropout = c.dropout if c.attn_dropout is None else c.attn_dropout
-        self.blocks = nn.ModuleList(
-            Block(e, c.n_heads, attn_dropout, c.activation, c.attn_impl, c.resid_dropout) for _ in range(c.n_layers)
-        )
+        self.blocks = nn.ModuleList(Block(c.block()) for _ in range(c.n_layers))
         self.ln_f = nn.LayerNorm(e)
         self.action_head = nn.Linear(e, c.act_dim)
 

@@ -6,6 +6,7 @@
   subgoal states S^{g_i}. It trains the encoder and is kept for plan visualisation, never to act.
 - :func:`contrastive_plan_loss`: InfoNCE over trajectories (Eq. 3, made exact).
 - :class:`PlanCoder`: encoder + decoder with L_PC = L_Pre + η·L_Reg (Eq. 4).
+- :class:`PlanCoderConfig`: everything that shapes the three, in TrainConfig's names.
 
 Normalization of states and scaling of returns are done by the caller (dataset statistics); every
 tensor here is already normalized/scaled. Plain PyTorch, export-friendly.
@@ -13,12 +14,46 @@ tensor here is already normalized/scaled. Plain PyTorch, export-friendly.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from training.models.attention import attend, merge_heads, split_heads
-from training.models.choices import DECODER_QUERIES, DEFAULT_ATTN_IMPL, AttnImpl, DecoderQueries
+from training.models.choices import ATTN_IMPLS, DECODER_QUERIES, DEFAULT_ATTN_IMPL, AttnImpl, DecoderQueries
+from training.models.config_copy import FromTrainConfig
+
+
+@dataclass(frozen=True)
+class PlanCoderConfig(FromTrainConfig):
+    """Everything that shapes a :class:`PlanCoder` (encoder and decoder), as :class:`PolicyConfig
+    <training.models.decision_transformer.PolicyConfig>` is the policy's; defaults are the paper's
+    Table 5. Field names are TrainConfig's, so a run's is a plain copy
+    (:meth:`~training.models.config_copy.FromTrainConfig.from_train_config`)."""
+
+    obs_dim: int
+    plan_dim: int  # z width: 16 for MuJoCo, 4 for Maze2d (App. C.4)
+    n_subgoals: int  # n: subgoals the decoder predicts
+    contrastive_weight: float = 0.1  # η in L_PC = L_Pre + η·L_Reg; 0 turns the regularizer off
+    temperature: float = 0.1  # τ of the InfoNCE regularizer
+    encoder_hidden: int = 128  # plan-encoder MLP width
+    encoder_layers: int = 2  # hidden layers of the plan-encoder MLP
+    decoder_embed: int = 128  # plan-decoder width
+    decoder_layers: int = 2
+    decoder_heads: int = 16
+    plan_dropout: float = 0.1  # dropout in encoder and decoder
+    decoder_queries: DecoderQueries = "rtg"  # see :class:`PlanDecoder`
+    n_memory: int = 1  # memory tokens z is projected to (not a run key: training always uses 1)
+    attn_impl: AttnImpl = DEFAULT_ATTN_IMPL
+
+    def __post_init__(self) -> None:
+        if self.decoder_queries not in DECODER_QUERIES:
+            raise ValueError(f"decoder_queries must be one of {DECODER_QUERIES}, got {self.decoder_queries!r}")
+        if self.attn_impl not in ATTN_IMPLS:
+            raise ValueError(f"attn_impl must be one of {ATTN_IMPLS}, got {self.attn_impl!r}")
+        if self.decoder_embed % self.decoder_heads:
+            raise ValueError(f"decoder_heads={self.decoder_heads} must divide decoder_embed={self.decoder_embed}")
 
 
 def _init_weights(module: nn.Module) -> None:
@@ -51,28 +86,22 @@ def _adamw(model: nn.Module, weight_decay: float, lr: float, betas: tuple[float,
 class PlanEncoder(nn.Module):
     """f_θ: concat(state_norm (..., obs_dim), rtg_scaled (..., 1)) -> z (..., plan_dim).
 
-    ``n_layers`` hidden layers of width ``hidden`` with ReLU and dropout, then a linear output (no
-    activation: z is unconstrained; the contrastive loss uses cosine similarity, so only its
-    direction matters there). Works for any leading shape, e.g. (B, K, ·) windows.
+    ``encoder_layers`` hidden layers of width ``encoder_hidden`` with ReLU and dropout, then a linear
+    output (no activation: z is unconstrained; the contrastive loss uses cosine similarity, so only
+    its direction matters there). Works for any leading shape, e.g. (B, K, ·) windows.
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        plan_dim: int,
-        hidden: int = 128,
-        n_layers: int = 2,
-        dropout: float = 0.1,
-    ):
+    def __init__(self, config: PlanCoderConfig):
         super().__init__()
+        c = config
         layers: list[nn.Module] = []
-        d_in = obs_dim + 1
-        for _ in range(n_layers):
-            layers += [nn.Linear(d_in, hidden), nn.ReLU(), nn.Dropout(dropout)]
-            d_in = hidden
-        layers.append(nn.Linear(d_in, plan_dim))
+        d_in = c.obs_dim + 1
+        for _ in range(c.encoder_layers):
+            layers += [nn.Linear(d_in, c.encoder_hidden), nn.ReLU(), nn.Dropout(c.plan_dropout)]
+            d_in = c.encoder_hidden
+        layers.append(nn.Linear(d_in, c.plan_dim))
         self.net = nn.Sequential(*layers)
-        self.obs_dim, self.plan_dim = obs_dim, plan_dim
+        self.obs_dim, self.plan_dim = c.obs_dim, c.plan_dim
         self.apply(_init_weights)
 
     def forward(self, states_norm: torch.Tensor, rtg_scaled: torch.Tensor) -> torch.Tensor:
@@ -89,16 +118,16 @@ class Attention(nn.Module):
     (``attention.attend``, shared with the policy).
     """
 
-    def __init__(self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl):
+    def __init__(self, config: PlanCoderConfig):
         super().__init__()
-        assert embed_dim % n_heads == 0, "n_heads must divide embed_dim"
-        self.n_heads = n_heads
-        self.q = nn.Linear(embed_dim, embed_dim)
-        self.kv = nn.Linear(embed_dim, 2 * embed_dim)
-        self.proj = nn.Linear(embed_dim, embed_dim)
-        self.attn_dropout = nn.Dropout(dropout)
-        self.resid_dropout = nn.Dropout(dropout)
-        self.attn_impl: AttnImpl = attn_impl
+        e = config.decoder_embed
+        self.n_heads = config.decoder_heads
+        self.q = nn.Linear(e, e)
+        self.kv = nn.Linear(e, 2 * e)
+        self.proj = nn.Linear(e, e)
+        self.attn_dropout = nn.Dropout(config.plan_dropout)
+        self.resid_dropout = nn.Dropout(config.plan_dropout)
+        self.attn_impl: AttnImpl = config.attn_impl
 
     def forward(
         self, x_q: torch.Tensor, x_kv: torch.Tensor, allowed: torch.Tensor | None = None
@@ -112,18 +141,19 @@ class Attention(nn.Module):
 class DecoderBlock(nn.Module):
     """Pre-LN decoder block: causal self-attention, cross-attention to memory, ReLU MLP."""
 
-    def __init__(self, embed_dim: int, n_heads: int, dropout: float, attn_impl: AttnImpl):
+    def __init__(self, config: PlanCoderConfig):
         super().__init__()
-        self.ln_1 = nn.LayerNorm(embed_dim)
-        self.self_attn = Attention(embed_dim, n_heads, dropout, attn_impl)
-        self.ln_2 = nn.LayerNorm(embed_dim)
-        self.cross_attn = Attention(embed_dim, n_heads, dropout, attn_impl)
-        self.ln_3 = nn.LayerNorm(embed_dim)
+        e = config.decoder_embed
+        self.ln_1 = nn.LayerNorm(e)
+        self.self_attn = Attention(config)
+        self.ln_2 = nn.LayerNorm(e)
+        self.cross_attn = Attention(config)
+        self.ln_3 = nn.LayerNorm(e)
         self.mlp = nn.Sequential(
-            nn.Linear(embed_dim, 4 * embed_dim),
+            nn.Linear(e, 4 * e),
             nn.ReLU(),
-            nn.Linear(4 * embed_dim, embed_dim),
-            nn.Dropout(dropout),
+            nn.Linear(4 * e, e),
+            nn.Dropout(config.plan_dropout),
         )
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, causal: torch.Tensor) -> torch.Tensor:
@@ -136,7 +166,7 @@ class DecoderBlock(nn.Module):
 class PlanDecoder(nn.Module):
     """g_φ: predicts subgoal states from z and the subgoal RTGs (Eq. 1).
 
-    Query token i (1-based, i = 1..n), by ``query_mode``:
+    Query token i (1-based, i = 1..n), by ``decoder_queries``:
 
     - ``"rtg"`` (default): q_i = W_r R̂^{g_i} + p_i. No query sees a true subgoal state, so every
       subgoal must be decoded from z: z has to carry the *whole* plan. Causal self-attention over
@@ -151,48 +181,32 @@ class PlanDecoder(nn.Module):
     p_i is a learned subgoal-index embedding.
 
     Memory (cross-attention keys/values, "K = V = z_t"): z is projected by one Linear to
-    ``n_memory`` tokens of width ``embed_dim``. Default 1 token: z itself is the whole memory, and
+    ``n_memory`` tokens of width ``decoder_embed``. Default 1 token: z itself is the whole memory, and
     cross-attention reduces to a learned per-layer linear read-out of z added to every query
     (softmax over one key is 1); ``n_memory > 1`` gives the attention something to choose between.
 
     Table 5: 2 layers, embed 128, 16 heads, dropout 0.1, ReLU.
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        plan_dim: int,
-        n_subgoals: int,
-        embed_dim: int = 128,
-        n_layers: int = 2,
-        n_heads: int = 16,
-        dropout: float = 0.1,
-        n_memory: int = 1,
-        attn_impl: AttnImpl = DEFAULT_ATTN_IMPL,
-        query_mode: DecoderQueries = "rtg",
-    ):
+    def __init__(self, config: PlanCoderConfig):
         super().__init__()
-        if query_mode not in DECODER_QUERIES:
-            raise ValueError(f"query_mode must be one of {DECODER_QUERIES}, got {query_mode!r}")
-        self.query_mode: DecoderQueries = query_mode
-        if embed_dim % n_heads:
-            raise ValueError(f"n_heads={n_heads} must divide embed_dim={embed_dim}")
-        self.obs_dim, self.plan_dim, self.n_subgoals = obs_dim, plan_dim, n_subgoals
-        self.embed_dim, self.n_memory = embed_dim, n_memory
-        self.embed_target_rtg = nn.Linear(1, embed_dim)
-        self.embed_prev = nn.Linear(1 + obs_dim, embed_dim)
-        self.start = nn.Parameter(torch.zeros(embed_dim))
-        self.pos = nn.Parameter(torch.zeros(n_subgoals, embed_dim))
-        self.z_to_memory = nn.Linear(plan_dim, n_memory * embed_dim)
-        self.drop = nn.Dropout(dropout)
-        self.blocks = nn.ModuleList(
-            DecoderBlock(embed_dim, n_heads, dropout, attn_impl) for _ in range(n_layers)
-        )
-        self.ln_f = nn.LayerNorm(embed_dim)
-        self.head = nn.Linear(embed_dim, obs_dim)
+        c = config
+        e = c.decoder_embed
+        self.query_mode: DecoderQueries = c.decoder_queries
+        self.obs_dim, self.plan_dim, self.n_subgoals = c.obs_dim, c.plan_dim, c.n_subgoals
+        self.embed_dim, self.n_memory = e, c.n_memory
+        self.embed_target_rtg = nn.Linear(1, e)
+        self.embed_prev = nn.Linear(1 + c.obs_dim, e)
+        self.start = nn.Parameter(torch.zeros(e))
+        self.pos = nn.Parameter(torch.zeros(c.n_subgoals, e))
+        self.z_to_memory = nn.Linear(c.plan_dim, c.n_memory * e)
+        self.drop = nn.Dropout(c.plan_dropout)
+        self.blocks = nn.ModuleList(DecoderBlock(c) for _ in range(c.decoder_layers))
+        self.ln_f = nn.LayerNorm(e)
+        self.head = nn.Linear(e, c.obs_dim)
         self.register_buffer(
             "causal",
-            torch.tril(torch.ones(n_subgoals, n_subgoals, dtype=torch.bool)),
+            torch.tril(torch.ones(c.n_subgoals, c.n_subgoals, dtype=torch.bool)),
             persistent=False,
         )
         self.apply(_init_weights)
@@ -282,43 +296,17 @@ class PlanCoder(nn.Module):
 
     L_Pre: MSE between predicted and true normalized subgoal states (mean over B, n, obs_dim).
     L_Reg: :func:`contrastive_plan_loss` between z(S_t, R̂_t) and z(S_{t+1}, R̂_{t+1}). For an
-    episode's last step the caller passes the step itself as "next". ``eta=0`` switches the
+    episode's last step the caller passes the step itself as "next". ``contrastive_weight=0`` switches the
     regularizer off (ablation); it is then still reported, computed without gradient.
     The paper gives no η; 0.1 is our default (L_Reg ~ log B is larger than L_Pre at start).
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        plan_dim: int,
-        n_subgoals: int,
-        eta: float = 0.1,
-        temperature: float = 0.1,
-        encoder_hidden: int = 128,
-        encoder_layers: int = 2,
-        decoder_embed_dim: int = 128,
-        decoder_layers: int = 2,
-        decoder_heads: int = 16,
-        n_memory: int = 1,
-        dropout: float = 0.1,
-        attn_impl: AttnImpl = DEFAULT_ATTN_IMPL,
-        query_mode: DecoderQueries = "rtg",
-    ):
+    def __init__(self, config: PlanCoderConfig):
         super().__init__()
-        self.eta, self.temperature = eta, temperature
-        self.encoder = PlanEncoder(obs_dim, plan_dim, encoder_hidden, encoder_layers, dropout)
-        self.decoder = PlanDecoder(
-            obs_dim,
-            plan_dim,
-            n_subgoals,
-            decoder_embed_dim,
-            decoder_layers,
-            decoder_heads,
-            dropout,
-            n_memory,
-            attn_impl,
-            query_mode,
-        )
+        self.config = config
+        self.eta, self.temperature = config.contrastive_weight, config.temperature
+        self.encoder = PlanEncoder(config)
+        self.decoder = PlanDecoder(config)
 
     def encode(self, states_norm: torch.Tensor, rtg_scaled: torch.Tensor) -> torch.Tensor:
         return self.encoder(states_norm, rtg_scaled)

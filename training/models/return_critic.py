@@ -29,32 +29,43 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from training.models.decision_transformer import Block
+from training.models.config_copy import FromTrainConfig
+from training.models.decision_transformer import Block, BlockConfig
 
 
 @dataclass
-class CriticConfig:
+class CriticConfig(FromTrainConfig):
+    """The critic's shape and its training, in TrainConfig's names (a run's is a plain copy,
+    :meth:`~training.models.config_copy.FromTrainConfig.from_train_config`). Its window and timestep
+    table are the policy's (``context_length``, ``max_timestep``); every other field is the critic's
+    own, so each is named ``critic_*``: a bare ``embed_dim`` or ``n_heads`` would copy the policy's."""
+
     context_length: int = 20  # K: steps a window sees (windows tile each episode)
-    embed_dim: int = 64
-    n_layers: int = 2
-    n_heads: int = 4
-    dropout: float = 0.1
     max_timestep: int = 1000
-    steps: int = 2_000  # optimiser steps
-    batch_episodes: int = 16  # whole episodes per step
-    lr: float = 3e-4
-    weight_decay: float = 1e-4
+    critic_embed: int = 64
+    critic_layers: int = 2
+    critic_heads: int = 4  # not a run key: fixed
+    critic_dropout: float = 0.1  # not a run key: fixed
+    critic_steps: int = 2_000  # optimiser steps
+    critic_batch_episodes: int = 16  # whole episodes per step
+    critic_lr: float = 3e-4
+    critic_weight_decay: float = 1e-4  # not a run key: fixed
+
+    def block(self) -> BlockConfig:
+        """Its blocks: one dropout rate throughout, and matmul attention whatever the run's ``attn_impl``."""
+        return BlockConfig(self.critic_embed, self.critic_heads, self.critic_dropout, self.critic_dropout,
+                           "relu", "matmul")
 
 
 class ReturnDecompositionDT(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, cfg: CriticConfig):
         super().__init__()
         self.cfg = cfg
-        e = cfg.embed_dim
+        e = cfg.critic_embed
         self.embed_step = nn.Linear(obs_dim + act_dim, e)
         self.embed_timestep = nn.Embedding(cfg.max_timestep, e)
-        self.drop = nn.Dropout(cfg.dropout)
-        self.blocks = nn.ModuleList(Block(e, cfg.n_heads, cfg.dropout, "relu", "matmul") for _ in range(cfg.n_layers))
+        self.drop = nn.Dropout(cfg.critic_dropout)
+        self.blocks = nn.ModuleList(Block(cfg.block()) for _ in range(cfg.critic_layers))
         self.ln_f = nn.LayerNorm(e)
         self.head = nn.Linear(e, 1)
         # zero-init: the untrained critic predicts no shares, so R̃ starts as the uniform spread of G
@@ -119,7 +130,7 @@ def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, en
     torch.manual_seed(seed)
     rng = np.random.default_rng([seed, 3])
     model = ReturnDecompositionDT(states.shape[1], actions.shape[1], cfg).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.critic_lr, weight_decay=cfg.critic_weight_decay)
     tiles = _EpisodeTiles(states.astype(np.float32), actions.astype(np.float32), starts, ends,
                           cfg.context_length, cfg.max_timestep)
     g = torch.from_numpy((returns / rtg_scale).astype(np.float32)).to(device)
@@ -127,10 +138,10 @@ def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, en
     n_eps = len(starts)
     t0 = time.perf_counter()
     model.train()
-    for step in range(cfg.steps):
+    for step in range(cfg.critic_steps):
         for grp in opt.param_groups:  # linear warm-up over the first 10%
-            grp["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.steps // 10))
-        eps = rng.integers(0, n_eps, size=min(cfg.batch_episodes, n_eps))
+            grp["lr"] = cfg.critic_lr * min(1.0, (step + 1) / max(1, cfg.critic_steps // 10))
+        eps = rng.integers(0, n_eps, size=min(cfg.critic_batch_episodes, n_eps))
         s, a, ts, m, owner = (x.to(device) for x in tiles.batch(eps))
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             shares = model(s, a, ts)
@@ -141,10 +152,10 @@ def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, en
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
-        if (step + 1) % log_every == 0 or step + 1 == cfg.steps:
+        if (step + 1) % log_every == 0 or step + 1 == cfg.critic_steps:
             rate = (step + 1) / (time.perf_counter() - t0)
-            log(f"[critic] step {step + 1}/{cfg.steps} loss {float(loss.detach()):.3e} {rate:.1f} steps/s "
-                f"ETA {(cfg.steps - step - 1) / rate:.0f}s")
+            log(f"[critic] step {step + 1}/{cfg.critic_steps} loss {float(loss.detach()):.3e} {rate:.1f} steps/s "
+                f"ETA {(cfg.critic_steps - step - 1) / rate:.0f}s")
     model.eval()
     return model
 
