@@ -23,17 +23,14 @@ import argparse
 import json
 import platform
 import statistics
-import sys
 import time
 from contextlib import nullcontext
 from pathlib import Path
 
 import torch
+from record import header, utc_now, write  # benchmarks/record.py: a script's folder is on sys.path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from record import header, utc_now, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
-
-from training.models.decision_transformer import DecisionTransformer, PolicyConfig  # noqa: E402
+from training.models.decision_transformer import DecisionTransformer, PolicyConfig
 
 OBS, ACT, PLAN = 17, 6, 16  # walker2d-sized
 

@@ -18,21 +18,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import record  # benchmarks/record.py: the header every record carries
+from loadbench.asgi_call import asgi_call
+
+from serving.app import create_app
+from serving.settings import ServerSettings
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import record  # noqa: E402  (benchmarks/record.py: the header every record carries)
-from loadbench.asgi_call import asgi_call  # noqa: E402
-
-from serving.app import create_app  # noqa: E402
-from serving.settings import ServerSettings  # noqa: E402
 
 
 def _cpu_s() -> float:

@@ -48,24 +48,32 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
 # the parts, in benchmarks/loadbench/ next to this script (so on sys.path when it runs)
-from loadbench.floor import best_floor, model_floor  # noqa: E402
-from loadbench.naive_server import naive_main  # noqa: E402
-from loadbench.parity import compare_actions, episode_actions  # noqa: E402
-from loadbench.profiler import profile_app, profile_stages, profile_under_load  # noqa: E402
-from record import finish, header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
+from loadbench.floor import best_floor, model_floor
+from loadbench.naive_server import naive_main
+from loadbench.parity import compare_actions, episode_actions
+from loadbench.profiler import profile_app, profile_stages, profile_under_load
+from loadbench.report import closed_table, evaluate_targets, peer_targets
+from loadbench.servers import (
+    available,
+    drop_redis_keys,
+    installed_version,
+    naive_server,
+    peer_server,
+    workers_server,
+)
+from record import finish, header, write  # benchmarks/record.py: a script's folder is on sys.path
 
-from clients import loadtest as lt  # noqa: E402
-from dtpro_core.bundle import read_manifest  # noqa: E402
+from clients import loadtest as lt
+from dtpro_core.bundle import read_manifest
+from dtpro_core.revision import git_rev
+
+ROOT = Path(__file__).resolve().parents[1]
 
 DEFAULT_OUT = ROOT / "benchmarks" / "results"
 
@@ -122,63 +130,6 @@ def run_interleaved(servers: dict[str, lt.SpawnedServer], env_pool: list[Any], t
                     print(f"{label}: past capacity at {rate:.0f}/s; higher rates skipped", flush=True)
                     saturated.add(label)
     return runs
-
-
-def peer_targets(runs: list[dict], ours: str, peers: list[str], concurrency: int = 64) -> dict[str, Any]:
-    """The peer target, measured: ours ≥ 2× the best peer's steps/s at ``concurrency`` episodes."""
-    def rate(label: str) -> float | None:
-        r = next((r for r in runs if r["label"] == label and r["mode"] == "closed" and r["concurrency"] == concurrency), None)
-        return r["achieved_rate"] if r else None
-
-    o = rate(ours)
-    got = {p: rate(p) for p in peers if rate(p) is not None}
-    if o is None or not got:
-        return {}
-    best = max(got, key=lambda p: got[p] or 0.0)
-    ratio = o / max(got[best] or 0.0, 1e-9)
-    return {f"{concurrency} episodes >= 2x the best peer": {"value": ratio, "ours": o, "best_peer": best, "best_peer_steps_per_s": got[best],
-                                                          "met": ratio >= 2}}
-
-
-def closed_table(runs: list[dict]) -> str:
-    """The closed-loop runs as a Markdown table: one row per server, per concurrency steps/s, p50/p99, server CPU per step."""
-    closed = [r for r in runs if r["mode"] == "closed"]
-    conc = sorted({r["concurrency"] for r in closed})
-    head = "| server | " + " | ".join(f"{c} ep: steps/s, p50 / p99 ms, server CPU µs/step" for c in conc) + " |"
-    lines = [head, "|---|" + "---|" * len(conc)]
-    for lab in dict.fromkeys(r["label"] for r in closed):
-        cells = []
-        for c in conc:
-            r = next((r for r in closed if r["label"] == lab and r["concurrency"] == c), None)
-            if r is None:
-                cells.append("—")
-                continue
-            lat, cpu = r["latency"], r["cpu"].get("server_cpu_us_per_step", float("nan"))
-            err = f", {r['error_count']} errors" if r["error_count"] else ""
-            cells.append(f"{r['achieved_rate']:.0f}, {lat['p50_ms']:.1f} / {lat['p99_ms']:.1f}, {cpu:.0f}{err}")
-        lines.append(f"| {lab} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def evaluate_targets(runs: list[dict], floor: dict[int, float], ours: str, naive: str) -> dict[str, Any]:
-    def get(label: str, c: int) -> dict | None:
-        return next((r for r in runs if r["label"] == label and r["mode"] == "closed" and r["concurrency"] == c), None)
-
-    o1, o64, n64 = get(ours, 1), get(ours, 64), get(naive, 64)
-    t: dict[str, Any] = {}
-    if o1:
-        t["1 episode p99 <= 5 ms"] = {"value_ms": o1["latency"]["p99_ms"], "met": o1["latency"]["p99_ms"] <= 5.0}
-    if o64:
-        t["64 episodes >= 1000 steps/s"] = {"value": o64["achieved_rate"], "met": o64["achieved_rate"] >= 1000}
-        t["64 episodes p99 <= 100 ms"] = {"value_ms": o64["latency"]["p99_ms"], "met": o64["latency"]["p99_ms"] <= 100}
-        t["64 episodes 0 errors"] = {"value": o64["error_count"], "met": o64["error_count"] == 0}
-        if n64:
-            ratio = o64["achieved_rate"] / max(n64["achieved_rate"], 1e-9)
-            t["64 episodes >= 3x naive"] = {"value": ratio, "met": ratio >= 3}
-        if 64 in floor:
-            share = o64["achieved_rate"] / floor[64]
-            t["64 episodes >= 80% of model floor"] = {"value": share, "floor_steps_per_s": floor[64], "met": share >= 0.8}
-    return t
 
 
 def main() -> int:
@@ -279,10 +230,10 @@ def main() -> int:
 
     batched_env = {"DTPRO_BATCH_MAX_SIZE": "16", **settings(args.batch_setting)}
 
-    base_rev = _git_rev(args.ab_src) if args.ab_src else None
+    base_rev = git_rev(args.ab_src) if args.ab_src else None
     redis_prefix = f"dtpro-bench-{os.getpid()}"  # our own keys on the shared Redis, removed afterwards
     servers = {
-        "naive": lambda: _naive_server(bundle, args.run_dir),
+        "naive": lambda: naive_server(bundle, args.run_dir),
         # the other checkout's code: python -m uvicorn imports `serving` from its working directory first
         "base": lambda: lt.SpawnedServer({**common, **batched_env}, cwd=args.ab_src),
         # the same batched server, its episodes stepped over WebSocket streams instead of HTTP requests
@@ -291,10 +242,10 @@ def main() -> int:
         "batched": lambda: lt.SpawnedServer({**common, **batched_env}),
         "redis": lambda: lt.SpawnedServer({**common, **batched_env, "DTPRO_STORE": "redis", "DTPRO_REDIS_PREFIX": redis_prefix}),
         # several worker processes share episodes only through Redis (dtpro serve refuses workers > 1 with the memory store)
-        "workers": lambda: _workers_server({**common, **batched_env, "DTPRO_STORE": "redis", "DTPRO_REDIS_PREFIX": redis_prefix + "-w"},
+        "workers": lambda: workers_server({**common, **batched_env, "DTPRO_STORE": "redis", "DTPRO_REDIS_PREFIX": redis_prefix + "-w"},
                                            args.workers),
-        "ray": lambda: _peer_server("--ray-server", bundle, "/readyz"),
-        "litserve": lambda: _peer_server("--litserve-server", bundle, "/health"),
+        "ray": lambda: peer_server("--ray-server", bundle, "/readyz"),
+        "litserve": lambda: peer_server("--litserve-server", bundle, "/health"),
     }
     labels = {"naive": "naive baseline", "unbatched": "ours, unbatched", "batched": "ours, batched",
               "base": f"ours, batched @ {base_rev}", "stream": "ours, batched, WebSocket stream",
@@ -303,7 +254,7 @@ def main() -> int:
     unknown = [v for v in args.variants.split(",") if v not in servers]
     if unknown:
         raise SystemExit(f"error: --variants: unknown {', '.join(unknown)} (known: {', '.join(servers)})")
-    chosen, skipped = _available(args.variants.split(","))
+    chosen, skipped = available(args.variants.split(","))
     for v, why in skipped.items():
         print(f"skipped {labels[v]!r}: {why}", flush=True)
     if args.ab_src and "base" not in chosen:
@@ -320,7 +271,7 @@ def main() -> int:
                                     args.duration, args.warmup, args.slots, clients=clients, parity=(episodes, manifest.env_id), idle=idle)
     finally:
         if "redis" in chosen or "workers" in chosen:
-            _drop_redis_keys(redis_prefix)  # also the workers' ("<prefix>-w")
+            drop_redis_keys(redis_prefix)  # also the workers' ("<prefix>-w")
     parity = compare_actions(episodes, labels["batched"] if "batched" in chosen else labels[chosen[0]])
     profiles: dict[str, Any] = {}
     if args.profile:
@@ -375,9 +326,9 @@ def main() -> int:
                   "servers": "each in its own subprocess, uvicorn (httptools, uvloop), loopback, access log off",
                   "duration_s": args.duration, "warmup_s": args.warmup, "open_loop_slots": args.slots,
                   "batched_settings": batched_env, "ab_src": args.ab_src, "ab_rev": base_rev,
-                  "rev": _git_rev(str(ROOT)),
+                  "rev": git_rev(ROOT),
                   "unbatched_settings": {"DTPRO_BATCH_MAX_SIZE": "0", **settings(args.unbatched_setting)},
-                  "peers": {"ray": _version("ray"), "litserve": _version("litserve"),
+                  "peers": {"ray": installed_version("ray"), "litserve": installed_version("litserve"),
                             "batching": "peers batch up to 16 rows with a 1 ms wait (@serve.batch, LitServe max_batch_size), as ours"}},
         "model_floor": {"start": floor_start, "end": floor_end, "best_steps_per_s": {str(k): v for k, v in floor.items()}},
         "stage_profile_us": stages,
@@ -407,85 +358,6 @@ def main() -> int:
     print(f"wrote {out_png}")
     return 0
 
-
-def _git_rev(src: str) -> str:
-    """``<short rev>`` of a checkout, ``+dirty`` when its tracked files differ from it."""
-    def git(*a: str) -> str:
-        return subprocess.run(["git", "-C", src, *a], capture_output=True, text=True).stdout.strip()
-
-    rev = git("rev-parse", "--short", "HEAD") or "unknown"
-    return rev + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
-
-
-def _available(variants: list[str]) -> tuple[list[str], dict[str, str]]:
-    """The variants this install and tree can run, and why the others cannot (a clear line each, no traceback)."""
-    import importlib.util
-
-    from serving.settings import ServerSettings
-
-    why: dict[str, str] = {}
-    for v in variants:
-        if v in ("ray", "litserve"):
-            mod = "ray.serve" if v == "ray" else "litserve"
-            try:
-                found = importlib.util.find_spec(mod) is not None
-            except ModuleNotFoundError:
-                found = False
-            if not found:
-                why[v] = f"{mod} is not installed (pip install -c constraints.txt -e '.[peers]')"
-        elif v == "workers" and "workers" not in ServerSettings.model_fields:
-            why[v] = "this tree's ServerSettings has no `workers` setting (DTPRO_WORKERS); run it on a tree that has"
-        if v in ("redis", "workers") and v not in why:
-            try:
-                import redis
-
-                redis.Redis.from_url(ServerSettings().redis_url, socket_timeout=1).ping()
-            except Exception as exc:  # noqa: BLE001 - any failure means: no Redis to benchmark against
-                why[v] = f"no Redis at {ServerSettings().redis_url} ({type(exc).__name__})"
-    return [v for v in variants if v not in why], why
-
-
-def _drop_redis_keys(prefix: str) -> None:
-    """Delete the benchmark's own keys (``prefix*``) from the shared Redis; nothing else."""
-    import redis
-
-    from serving.settings import ServerSettings
-
-    r = redis.Redis.from_url(ServerSettings().redis_url)
-    keys = list(r.scan_iter(match=f"{prefix}*", count=1000))
-    for i in range(0, len(keys), 500):
-        r.delete(*keys[i : i + 500])
-
-
-def _version(dist: str) -> str | None:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(dist)
-    except PackageNotFoundError:
-        return None
-
-
-def _workers_server(env: dict[str, str], workers: int) -> lt.SpawnedServer:
-    """Ours through ``dtpro serve`` with ``DTPRO_WORKERS`` (several uvicorn processes need the CLI, not one uvicorn app)."""
-    port = lt.free_port()
-    cmd = [sys.executable, "-c", "import sys; from dtpro_cli.main import main; sys.exit(main(sys.argv[1:]))", "serve"]
-    return lt.SpawnedServer({**env, "DTPRO_WORKERS": str(workers), "DTPRO_HOST": "127.0.0.1", "DTPRO_PORT": str(port),
-                             "DTPRO_ACCESS_LOG": "false"}, cmd=cmd, port=port)
-
-
-def _peer_server(flag: str, bundle: Path, ready_path: str) -> lt.SpawnedServer:
-    port = lt.free_port()
-    cmd = [sys.executable, str(Path(__file__).resolve()), flag, "--bundle", str(bundle), "--port", str(port)]
-    return lt.SpawnedServer(cmd=cmd, port=port, ready_path=ready_path, ready_timeout_s=300.0)
-
-
-def _naive_server(bundle: Path, run_dir: str | None) -> lt.SpawnedServer:
-    port = lt.free_port()
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--naive-server", "--bundle", str(bundle), "--port", str(port)]
-    if run_dir:
-        cmd += ["--run-dir", run_dir]
-    return lt.SpawnedServer(cmd=cmd, port=port)
 
 
 if __name__ == "__main__":

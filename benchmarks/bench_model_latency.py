@@ -42,26 +42,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnxruntime as ort
+import torch
+from model_latency_parts import ShadowActor, optimize_policy_onnx  # benchmarks/model_latency_parts.py
+from record import header, write  # benchmarks/record.py: a script's folder is on sys.path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import onnxruntime as ort  # noqa: E402
-import torch  # noqa: E402
-from record import header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
-
-from dtpro_core.bundle import Bundle, load_bundle  # noqa: E402
-from training.quantize import (  # noqa: E402
-    ShadowActor,
+from dtpro_core.bundle import Bundle, load_bundle
+from training.quantize import (
     action_error,
     batch_invariance,
     bundle_score,
     bundle_windows,
     dataset_windows,
-    optimize_policy_onnx,
     quantize_bundle,
 )
-from training.torch_actor import TorchActor  # noqa: E402
+from training.torch_actor import TorchActor
+
+ROOT = Path(__file__).resolve().parents[1]
 
 DEFAULT_BUNDLE = ROOT / "exported_models" / "maze2d-umaze-dense"
 DEFAULT_RUN = ROOT / "runs" / "maze2d-umaze-dense" / "dtpro-s0"

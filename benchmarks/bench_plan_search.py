@@ -33,24 +33,21 @@ import argparse
 import os
 import platform
 import statistics
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from record import finish, header, write  # benchmarks/record.py: a script's folder is on sys.path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from record import finish, header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
-
-from training.data.dataset import OfflineDataset  # noqa: E402
-from training.plan_search import (  # noqa: E402
+from training.data.dataset import OfflineDataset
+from training.plan_search import (
     build_subgoal_dataset,
     decay_factors,
     subgoal_indices,
     subgoal_indices_naive,
 )
-from training.rtg_search import episode_shapes, rtg_search  # noqa: E402
+from training.rtg_search import episode_shapes, rtg_search
 
 SHAPE_NAMES = ("non_increasing", "non_decreasing", "general")
 

@@ -30,15 +30,13 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from record import finish, header, write  # benchmarks/record.py: a script's folder is on sys.path
+
+from clients.driver import make_env
+from serving.client import DTProClient
+from serving.model_registry import LoadedModel
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from record import finish, header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
-
-from clients.driver import make_env  # noqa: E402
-from serving.client import DTProClient  # noqa: E402
-from serving.model_registry import LoadedModel  # noqa: E402
 
 
 def make_bundle(out_root: Path) -> Path:

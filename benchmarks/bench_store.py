@@ -40,7 +40,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 import uuid
@@ -49,11 +48,11 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from clients import loadtest as lt
+from dtpro_core.revision import git_rev
+from serving.episode_store import ContextRing, EpisodeState, EpisodeStore, InProcessEpisodeStore
 
-from clients import loadtest as lt  # noqa: E402
-from serving.episode_store import ContextRing, EpisodeState, EpisodeStore, InProcessEpisodeStore  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 # ------------------------------------------------------------------------------ the servers
@@ -189,14 +188,6 @@ def run_store_ops(args: argparse.Namespace, prefix: str) -> dict[str, dict]:
             for n, recs in out.items()}
 
 
-def _git_rev(src: str) -> str:
-    def git(*a: str) -> str:
-        return subprocess.run(["git", "-C", src, *a], capture_output=True, text=True).stdout.strip()
-
-    rev = git("rev-parse", "--short", "HEAD") or "unknown"
-    return rev + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
-
-
 def _clean(redis_url: str, prefix: str) -> None:
     import redis
 
@@ -279,7 +270,7 @@ def main() -> int:
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
                     "loadavg_start": load_start, "loadavg_end": os.getloadavg()},
-        "rev": _git_rev(str(ROOT)), "ab_src": args.ab_src, "ab_rev": _git_rev(args.ab_src) if args.ab_src else None,
+        "rev": git_rev(ROOT), "ab_src": args.ab_src, "ab_rev": git_rev(args.ab_src) if args.ab_src else None,
         "model": {"name": default, "context_length": manifest.get("context_length"), "method": manifest.get("method")},
         "workload": {"concurrency": args.concurrency, "duration_s": args.duration, "warmup_s": args.warmup, "rounds": args.rounds,
                      "client": "clients.loadtest closed loop, lean HTTP/1.1, one keep-alive connection per episode, real envs",

@@ -22,10 +22,9 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from record import header, write  # benchmarks/record.py: a script's folder is on sys.path
 
-from record import header, write  # noqa: E402  (benchmarks/record.py: a script's folder is on sys.path)
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _rss_kib(pid: int) -> int:

@@ -7,6 +7,10 @@ benchmark adds its own fields next to them. Some records name the load average u
 of their own as well; :func:`load_average` gives its value.
 
 Torch-free (the serving benchmarks run without torch): a benchmark passes its library versions in.
+
+Every benchmark runs as ``python benchmarks/NAME.py`` from an install of this checkout (``pip install
+-e``, scripts/test.sh): our packages come from the install, and this module and ``loadbench/`` from the
+script's own folder, which Python puts on ``sys.path`` first; no benchmark edits ``sys.path``.
 """
 
 from __future__ import annotations
@@ -15,11 +19,12 @@ import datetime as dt
 import json
 import os
 import platform
-import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from dtpro_core.revision import git_rev
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -48,18 +53,6 @@ def load_average() -> list[float] | None:
     return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
 
 
-def git_rev() -> str:
-    """Short HEAD commit, ``-dirty`` when tracked files have uncommitted changes ("unknown" outside git)."""
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                             check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True).stdout.strip()
-        return rev + ("-dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def machine(**extra: Any) -> dict[str, Any]:
     """What ran it: platform, Python, CPU count and the load average now, plus the benchmark's own
     facts (library versions, threads, device)."""
@@ -70,7 +63,7 @@ def machine(**extra: Any) -> dict[str, Any]:
 def header(benchmark: str, argv: Sequence[str] | None = None, **machine_extra: Any) -> dict[str, Any]:
     """The keys every record starts with; call it when the measurement starts (the load average
     in ``machine`` is the one at that moment)."""
-    return {"benchmark": benchmark, "command": command(argv), "date": utc_now(), "git_rev": git_rev(),
+    return {"benchmark": benchmark, "command": command(argv), "date": utc_now(), "git_rev": git_rev(ROOT),
             "machine": machine(**machine_extra)}
 
 

@@ -264,7 +264,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if args.int8:
         from training.quantize import quantize_bundle, record_bundle_score
 
-        q = quantize_bundle(out, out.with_name(out.name + "-int8"), method=args.int8_method)
+        q = quantize_bundle(out, out.with_name(out.name + "-int8"), method=args.int8_method,
+                            data_dir=args.calibration_data)
         qev = record_bundle_score(q, args.episodes, command=command)
         print(f"wrote {q}: normalized score (int8) {qev.get('normalized_score_mean', float('nan')):.1f} "
               f"± {qev.get('normalized_score_std', float('nan')):.1f}")
@@ -286,6 +287,9 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("--int8-method", choices=("static", "dynamic"), default="static",
                     help="static (default): activation scales calibrated on the dataset and fixed at export, so an "
                          "episode's action does not depend on its batch; dynamic: per-call scales (batch-dependent)")
+    ex.add_argument("--calibration-data", default=None, metavar="DIR",
+                    help="--int8 static: the folder holding the run's dataset, whose windows fix the activation "
+                         "scales (default: the data_dir of the run's training config)")
 
 
 

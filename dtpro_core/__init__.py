@@ -12,6 +12,10 @@
   the one function that writes the model's inputs from it), for evaluation, both episode stores,
   micro-batching and int8 calibration.
 - :mod:`dtpro_core.errors`: :class:`~dtpro_core.errors.UserError`, what the CLI prints as one line.
+- :mod:`dtpro_core.revision`: the commit (``-dirty`` or not) that ledger rows, bundles and benchmark
+  records carry.
+- :mod:`dtpro_core.parent_death`: child processes that die with their parent (server workers, sweep
+  trials).
 
 Never imports ``training``, ``serving``, ``clients`` or ``dtpro_cli`` (tests/test_import_layers.py),
 and never torch. Heavy optional dependencies (gymnasium, onnxruntime) are imported only by the

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dtpro_core.revision import git_rev
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -51,13 +53,6 @@ def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 120.0) -> N
     raise SystemExit(f"dtpro serve not ready after {timeout_s:.0f} s")
 
 
-def _git_rev() -> str:
-    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "exported_models"],
-                           cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    return out.stdout.strip() + ("-dirty" if dirty else "")
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("models", nargs="+", help="bundle names in --models-dir")
@@ -76,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         "command": "python " + " ".join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])]),
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
-        "git_rev": _git_rev(), "episodes": args.episodes,
+        # -dirty only for changed bundles: the scores are the bundles', whatever else the tree holds
+        "git_rev": git_rev(ROOT, only=("exported_models",)), "episodes": args.episodes,
         "seeds": f"{args.seed}..{args.seed + args.episodes - 1}", "transport": "http", "models": {},
     }
     try:

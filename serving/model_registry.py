@@ -16,6 +16,7 @@ import numpy as np
 
 from dtpro_core.bundle import MANIFEST, Bundle, BundleError, load_bundle, verify_bundle
 from dtpro_core.context_window import ContextRing
+from dtpro_core.errors import UserError
 from dtpro_core.manifest import Manifest
 from dtpro_core.observation import ObservationLayout
 from serving.bounds import ModelBounds
@@ -23,8 +24,9 @@ from serving.errors import ApiError, ErrorCode
 from serving.schemas import ModelInfo
 
 
-class RegistryError(RuntimeError):
-    """The models folder cannot be served (missing, empty, a bad bundle, unknown default)."""
+class RegistryError(UserError, RuntimeError):
+    """The models folder cannot be served (missing, empty, a bad bundle, unknown default): the user's to fix,
+    so ``dtpro serve`` prints it as its one ``error:`` line and exits 2 (dtpro_cli/main.py)."""
 
 
 # A models folder may name its own default in this file (one bundle name, one line; ``#`` comments and blank

@@ -33,8 +33,9 @@ exchange there is no lease, no lock to lose with a killed replica or worker, and
 tokens after a stall. All calls of a process share one pipelined connection
 (:mod:`serving.redis_conn`): the scripts serialize what needs serializing.
 
-Every multi-key change is one Lua script, so it is atomic with respect to other replicas; all
-times that replicas compare come from Redis's ``TIME``. Keys of one deployment must live on one
+Every multi-key change is one Lua script (:mod:`serving.redis_scripts`), so it is atomic with respect
+to other replicas; all times that replicas compare come from Redis's ``TIME``. The fields and the
+packed window are encoded by :mod:`serving.redis_codec`. Keys of one deployment must live on one
 Redis node (the live set is shared by all episodes): Redis Cluster is not supported.
 
 Redis unreachable (refused, timed out, loading, read-only): :class:`serving.errors.StoreUnavailable`,
@@ -45,20 +46,14 @@ Redis, and Redis runs them when it comes back: a read refreshes a TTL, a commit 
 its 503 said may have been applied, a create makes an episode nobody uses (it expires). None of
 them holds anything up.
 
-**The old format, format 1** (``P:ep:<id>`` a string, ``EpisodeState.to_bytes``, and
-``P:lock:<id>``): read, and converted on first touch. The step, status or delete that finds an
-old-format episode converts it in two scripts (read the blob unless an old replica's lock holds
-it, then replace it only if it is still that blob and unlocked), keeping its remaining TTL. Old and
-new replicas must not serve one prefix at once: an old replica answers a converted episode with a
-500 (``WRONGTYPE``). Stop the old ones, then start the new ones; live episodes carry on.
+**The old format, format 1** (``P:ep:<id>`` a string, and ``P:lock:<id>``): read, and converted on
+first touch (:mod:`serving.redis_format1`, which says how to upgrade replicas over a live Redis).
 """
 
 from __future__ import annotations
 
 import asyncio
-import functools
 import json
-import logging
 import math
 import secrets
 import time
@@ -67,9 +62,7 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from typing import Any
 
-import numpy as np
-
-from dtpro_core.context_window import ContextRing
+from serving import redis_format1, redis_scripts
 from serving.episode_store import (
     Clock,
     EpisodeNotFound,
@@ -81,223 +74,19 @@ from serving.episode_store import (
     visible_to,
 )
 from serving.errors import StoreUnavailable
+from serving.redis_codec import (  # noqa: F401 (re-exported: the codec's names are the store's too)
+    fields_of,
+    pack_record,
+    pack_window,
+    record_dtype,
+    state_of,
+    unpack_window,
+)
 from serving.redis_conn import RedisConnection, RedisUnavailable
+from serving.redis_scripts import COMMIT, COUNT, CREATE, DELETE, NOTHING_CHANGED, OUTCOME, PEEK, READ, SWEEP
 
-log = logging.getLogger("dtpro.serving")
-
-FORMAT = "2"
-
-# What a failed call means for the client: a write whose reply never came may have been applied.
-_NOTHING_CHANGED = "nothing was changed; retry shortly"
-_OUTCOME = {
-    "save": "the step may have been applied; resend the same body (if it was applied, the resend gets the same action back)",
-    "create": "the episode may have been created (unused, it expires after its idle TTL); retry shortly",
-    "delete": "the episode may have been ended; resend the DELETE (a 404 then means it was)",
-    "convert": "the episode may have been converted to the new format (nothing else changed); retry shortly",
-}
-
-_NOW = """
-local t = redis.call('TIME')
-local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000)
-"""
-
-# the fields a state is built from, in this order, in every script that returns a state
-_FIELDS = ("own", "inc", "hdr", "n", "rtg", "tot", "h", "r", "w")
-_HMGET = "redis.call('HMGET', KEYS[1], " + ", ".join(f"'{f}'" for f in _FIELDS) + ")"
-
-# KEYS: state, live, owner set. ARGV: ttl_ms, cap, id, owner cap (0: none), state key prefix, then the
-# fields. -> {code, retry_ms, trimmed}; 0 created, 1 exists, 2 full, 3 the owner's cap is reached
-_CREATE = _NOW + """
-local trimmed = redis.call('ZREMRANGEBYSCORE', KEYS[2], '-inf', now)
-if redis.call('EXISTS', KEYS[1]) == 1 then return {1, 0, trimmed} end
-if redis.call('ZCARD', KEYS[2]) >= tonumber(ARGV[2]) then
-  local first = redis.call('ZRANGE', KEYS[2], 0, 0, 'WITHSCORES')
-  return {2, tonumber(first[2]) - now, trimmed}
-end
-local owner_cap = tonumber(ARGV[4])
-if owner_cap > 0 then
-  local n, soonest = 0, -1
-  for _, id in ipairs(redis.call('SMEMBERS', KEYS[3])) do
-    local pttl = redis.call('PTTL', ARGV[5] .. id)
-    if pttl < 0 then redis.call('SREM', KEYS[3], id) else
-      n = n + 1
-      if soonest < 0 or pttl < soonest then soonest = pttl end
-    end
-  end
-  if n >= owner_cap then return {3, soonest, trimmed} end
-  redis.call('SADD', KEYS[3], ARGV[3])
-end
-redis.call('HSET', KEYS[1], 'f', '""" + FORMAT + """', 'own', ARGV[6], 'inc', ARGV[7], 'hdr', ARGV[8], 'n', ARGV[9],
-           'rtg', ARGV[10], 'tot', ARGV[11], 'h', ARGV[12], 'r', ARGV[13], 'w', ARGV[14])
-redis.call('PEXPIRE', KEYS[1], ARGV[1])
-redis.call('ZADD', KEYS[2], now + tonumber(ARGV[1]), ARGV[3])
-return {0, 0, trimmed}
-"""
-
-# KEYS: state, live. ARGV: ttl_ms, id, owner ('' = anyone). -> {0} no such episode (or another key's:
-# nothing is touched), {9} the old string format (format 1), {2, fields} read (and the idle timer reset)
-_READ = """
-local kind = redis.call('TYPE', KEYS[1]).ok
-if kind == 'none' then return {0} end
-if kind ~= 'hash' then return {9} end
-local s = """ + _HMGET + """
-if ARGV[3] ~= '' and s[1] ~= ARGV[3] then return {0} end
-""" + _NOW + """
-redis.call('PEXPIRE', KEYS[1], ARGV[1])
-redis.call('ZADD', KEYS[2], now + tonumber(ARGV[1]), ARGV[2])
-return {2, s}
-"""
-
-# KEYS: state, live. ARGV: incarnation, step index n (as read), byte offset of slot n mod K, the record,
-# rtg, tot, request hash, response, ttl_ms, id. -> {2} committed; {1, fields} the episode is not that
-# incarnation at index n any more (nothing written; fields: as it is now); {0} gone. The one write of
-# a step: the record into its slot (the oldest step's, once the window is full) and the counters.
-_COMMIT = """
-local kind = redis.call('TYPE', KEYS[1]).ok
-if kind == 'none' then return {0} end
-if kind ~= 'hash' then return {1} end
-local cur = redis.call('HMGET', KEYS[1], 'inc', 'n', 'w')
-if cur[1] ~= ARGV[1] or cur[2] ~= ARGV[2] then return {1, """ + _HMGET + """} end
-local w, off, rec = cur[3], tonumber(ARGV[3]), ARGV[4]
-if #w < off then w = w .. string.rep('\\0', off - #w) end
-w = string.sub(w, 1, off) .. rec .. string.sub(w, off + #rec + 1)
-redis.call('HSET', KEYS[1], 'n', tostring(tonumber(ARGV[2]) + 1), 'rtg', ARGV[5], 'tot', ARGV[6], 'h', ARGV[7], 'r', ARGV[8], 'w', w)
-""" + _NOW + """
-redis.call('PEXPIRE', KEYS[1], ARGV[9])
-redis.call('ZADD', KEYS[2], now + tonumber(ARGV[9]), ARGV[10])
-return {2}
-"""
-
-# KEYS: state, live. ARGV: id, owner ('' = anyone). -> {0} no such episode (or another key's), {9} old
-# format, {2, fields} deleted (the final state)
-_DELETE = """
-local kind = redis.call('TYPE', KEYS[1]).ok
-if kind == 'none' then return {0} end
-if kind ~= 'hash' then return {9} end
-local s = """ + _HMGET + """
-if ARGV[2] ~= '' and s[1] ~= ARGV[2] then return {0} end
-redis.call('DEL', KEYS[1])
-redis.call('ZREM', KEYS[2], ARGV[1])
-return {2, s}
-"""
-
-# KEYS: state. -> {0} none, {2, fields, pttl}, {9, old blob, pttl}
-_PEEK = """
-local kind = redis.call('TYPE', KEYS[1]).ok
-if kind == 'hash' then return {2, """ + _HMGET + """, redis.call('PTTL', KEYS[1])} end
-if kind == 'string' then return {9, redis.call('GET', KEYS[1]), redis.call('PTTL', KEYS[1])} end
-return {0}
-"""
-
-# The old string format (format 1). KEYS: state, its old lock. -> {8} not (or no longer) old, {1, lock pttl}
-# an old replica holds its lock, {2, blob}
-_OLD_READ = """
-if redis.call('TYPE', KEYS[1]).ok ~= 'string' then return {8} end
-if redis.call('EXISTS', KEYS[2]) == 1 then return {1, redis.call('PTTL', KEYS[2])} end
-return {2, redis.call('GET', KEYS[1])}
-"""
-
-# KEYS: state, its old lock. ARGV: the old blob as read, then the fields. Replaces the blob by the hash,
-# keeping the TTL, only if it is still that blob and unlocked. -> 1 converted, 0 changed meanwhile
-_OLD_CONVERT = """
-if redis.call('TYPE', KEYS[1]).ok ~= 'string' or redis.call('EXISTS', KEYS[2]) == 1 then return 0 end
-if redis.call('GET', KEYS[1]) ~= ARGV[1] then return 0 end
-local pttl = redis.call('PTTL', KEYS[1])
-redis.call('DEL', KEYS[1])
-redis.call('HSET', KEYS[1], 'f', '""" + FORMAT + """', 'own', ARGV[2], 'inc', ARGV[3], 'hdr', ARGV[4], 'n', ARGV[5],
-           'rtg', ARGV[6], 'tot', ARGV[7], 'h', ARGV[8], 'r', ARGV[9], 'w', ARGV[10])
-if pttl > 0 then redis.call('PEXPIRE', KEYS[1], pttl) end
-return 1
-"""
-
-# KEYS: live. -> live episodes (expired ones not counted; read-only)
-_COUNT = _NOW + """
-return redis.call('ZCOUNT', KEYS[1], '(' .. now, '+inf')
-"""
-
-# KEYS: live. -> how many expired ids were trimmed
-_SWEEP = _NOW + """
-return redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now)
-"""
-
-SCRIPTS = (_CREATE, _READ, _COMMIT, _DELETE, _PEEK, _OLD_READ, _OLD_CONVERT, _COUNT, _SWEEP)
-
-
-# ------------------------------------------------------------------------------ packed windows
-@functools.lru_cache(maxsize=64)
-def record_dtype(obs_dim: int, act_dim: int, plan_width: int) -> np.dtype:
-    """One window slot, packed (no padding), little-endian: what ``w`` holds K of."""
-    return np.dtype([("rtg", "<f4"), ("state", "<f4", (obs_dim,)), ("plan", "<f4", (plan_width,)),
-                     ("action", "<f4", (act_dim,)), ("timestep", "<i8")])
-
-
-# the record's fields, in the order of ContextRing.arrays() (dtpro_core.context_window.RING_FIELDS)
-_RECORD_FIELDS = ("rtg", "state", "plan", "action", "timestep")
-
-
-def _dims(ring: ContextRing) -> tuple[int, int, int]:
-    return ring.obs_dim, ring.act_dim, ring.plan_width
-
-
-def pack_window(ring: ContextRing, next_step: int) -> bytes:
-    """The ring as K records, step t in slot t mod K (whatever the ring's own head; bit-exact float32)."""
-    k = ring.k
-    recs = np.zeros(k, record_dtype(*_dims(ring)))
-    n = min(ring.count, k, next_step)
-    steps = np.arange(next_step - n, next_step)
-    src = (ring.head - next_step + steps) % k  # where the ring keeps step t
-    dst = steps % k
-    for name, arr in zip(_RECORD_FIELDS, ring.arrays()):
-        recs[name][dst] = arr[0, src].reshape(n, *recs.dtype[name].shape)
-    return recs.tobytes()
-
-
-def pack_record(ring: ContextRing) -> bytes:
-    """The ring's newest step as one record (what a commit writes): the fields' bytes in record order."""
-    i = ring.slot_of_newest()
-    return b"".join(arr[0, i].tobytes() for arr in ring.arrays())
-
-
-def unpack_window(data: bytes, k: int, obs_dim: int, act_dim: int, plan_width: int, next_step: int) -> ContextRing:
-    dt = record_dtype(obs_dim, act_dim, plan_width)
-    full = k * dt.itemsize
-    if len(data) > full:
-        raise ValueError(f"stored window has {len(data)} bytes, more than {k} records of {dt.itemsize}")
-    recs = np.frombuffer(data if len(data) == full else data + bytes(full - len(data)), dt)
-    return ContextRing.of_slots(*(recs[f] for f in _RECORD_FIELDS), head=next_step % k, count=min(next_step, k))
-
-
-@functools.lru_cache(maxsize=4096)
-def _header(raw: bytes) -> dict[str, Any]:
-    # parsed once per episode, not per step (the header never changes); callers copy what they change
-    return json.loads(raw)
-
-
-def fields_of(state: EpisodeState, incarnation: str) -> list[bytes | str]:
-    """The hash fields of ``state`` in :data:`_FIELDS` order (what create and the conversion write)."""
-    r = state.ring
-    obs, act, pw = _dims(r)
-    hdr = {"episode_id": state.episode_id, "model": state.model, "target_return": state.target_return,
-           "created_at": state.created_at, "extra": state.extra, "k": r.k, "obs_dim": obs, "act_dim": act, "plan_width": pw}
-    return [owner_of(state) or "", incarnation, json.dumps(hdr, separators=(",", ":")), str(state.next_step), repr(state.rtg),
-            repr(state.total_reward), state.last_request_hash or "",
-            json.dumps(state.last_response, separators=(",", ":")) if state.last_response is not None else "",
-            pack_window(r, state.next_step)]
-
-
-def state_of(fields: list, clock_now: float) -> EpisodeState:
-    own, inc, hdr_raw, n_raw, rtg, tot, h, r, w = fields
-    if hdr_raw is None or n_raw is None or w is None:
-        raise ValueError("stored episode is incomplete")
-    hdr = _header(hdr_raw)
-    n = int(n_raw)
-    ring = unpack_window(w, hdr["k"], hdr["obs_dim"], hdr["act_dim"], hdr["plan_width"], n)
-    return EpisodeState(
-        episode_id=hdr["episode_id"], model=hdr["model"], target_return=hdr["target_return"], rtg=float(rtg), ring=ring,
-        created_at=hdr["created_at"], last_seen=clock_now, next_step=n, total_reward=float(tot),
-        last_request_hash=h.decode() if h else None, last_response=json.loads(r) if r else None,
-        extra=dict(hdr["extra"]), store_version=(inc, n_raw),
-    )
+# every script a store runs, loaded on each new connection
+SCRIPTS = (*redis_scripts.SCRIPTS, *redis_format1.SCRIPTS)
 
 
 class RedisEpisodeStore(EpisodeStore):
@@ -343,7 +132,7 @@ class RedisEpisodeStore(EpisodeStore):
             return await self._conn.evalsha(script, keys, args)
         except RedisUnavailable as exc:
             raise StoreUnavailable(f"the episode store (Redis) did not answer in time or cannot be reached ({what}: {exc.kind}); "
-                                   f"{_OUTCOME.get(what, _NOTHING_CHANGED)}") from exc
+                                   f"{OUTCOME.get(what, NOTHING_CHANGED)}") from exc
 
     def _trimmed(self, n: int) -> None:
         if n and self.on_expired is not None:
@@ -361,7 +150,7 @@ class RedisEpisodeStore(EpisodeStore):
         owner = owner_of(state)
         owner_cap = self.max_per_owner if owner is not None else 0
         owner_key = f"{self.prefix}:owner:{owner or '-'}"
-        code, retry_ms, trimmed = await self._call("create", _CREATE, [self._key(state.episode_id), self._live, owner_key],
+        code, retry_ms, trimmed = await self._call("create", CREATE, [self._key(state.episode_id), self._live, owner_key],
                                                    [self.ttl_ms, self.max_episodes, state.episode_id, owner_cap, f"{self.prefix}:ep:",
                                                     *fields_of(state, secrets.token_hex(8))])
         self._trimmed(trimmed)
@@ -373,13 +162,13 @@ class RedisEpisodeStore(EpisodeStore):
 
     async def _read(self, episode_id: str, owner: str | None) -> EpisodeState:
         for _ in range(3):  # a second time only after converting an old-format episode
-            res = await self._call("acquire", _READ, [self._key(episode_id), self._live], [self.ttl_ms, episode_id, owner or ""])
+            res = await self._call("acquire", READ, [self._key(episode_id), self._live], [self.ttl_ms, episode_id, owner or ""])
             if res[0] == 2:
                 return state_of(res[1], self.clock())
             if res[0] == 0:
                 raise EpisodeNotFound(episode_id)
             await self._convert(episode_id, owner)
-        raise StoreUnavailable(f"episode {episode_id[:64]!r} keeps changing format (an old replica on this prefix?); {_NOTHING_CHANGED}")
+        raise StoreUnavailable(f"episode {episode_id[:64]!r} keeps changing format (an old replica on this prefix?); {NOTHING_CHANGED}")
 
     # ------------------------------------------------------------------ the step: cache, read, commit
     def _remember(self, state: EpisodeState, inc: bytes, n_raw: bytes) -> None:
@@ -454,7 +243,7 @@ class RedisEpisodeStore(EpisodeStore):
         state.store_version = None  # one commit per read, whatever the outcome
         ring = state.ring
         rec = pack_record(ring)
-        res = await self._call("save", _COMMIT, [self._key(state.episode_id), self._live],
+        res = await self._call("save", COMMIT, [self._key(state.episode_id), self._live],
                                [inc, n_raw, (n % ring.k) * len(rec), rec, repr(state.rtg), repr(state.total_reward),
                                 state.last_request_hash or "",
                                 json.dumps(state.last_response, separators=(",", ":")) if state.last_response is not None else "",
@@ -469,10 +258,10 @@ class RedisEpisodeStore(EpisodeStore):
         raise StateChanged(fresh)
 
     async def peek(self, episode_id: str, owner: str | None = None) -> EpisodeState:
-        res = await self._call("peek", _PEEK, [self._key(episode_id)], [])
+        res = await self._call("peek", PEEK, [self._key(episode_id)], [])
         if res[0] == 0:
             raise EpisodeNotFound(episode_id)
-        state = state_of(res[1], self.clock()) if res[0] == 2 else EpisodeState.from_bytes(res[1])
+        state = state_of(res[1], self.clock()) if res[0] == 2 else redis_format1.read_blob(res[1])
         if not visible_to(state, owner):  # a read changes nothing in Redis, so the check can be here
             raise EpisodeNotFound(episode_id)
         pttl = int(res[2])
@@ -483,43 +272,28 @@ class RedisEpisodeStore(EpisodeStore):
     async def delete(self, episode_id: str, owner: str | None = None) -> EpisodeState:
         self._cache.pop(episode_id, None)
         for _ in range(3):
-            res = await self._call("delete", _DELETE, [self._key(episode_id), self._live], [episode_id, owner or ""])
+            res = await self._call("delete", DELETE, [self._key(episode_id), self._live], [episode_id, owner or ""])
             if res[0] == 2:
                 return state_of(res[1], self.clock())
             if res[0] == 0:
                 raise EpisodeNotFound(episode_id)
             await self._convert(episode_id, owner)
-        raise StoreUnavailable(f"episode {episode_id[:64]!r} keeps changing format (an old replica on this prefix?); {_NOTHING_CHANGED}")
+        raise StoreUnavailable(f"episode {episode_id[:64]!r} keeps changing format (an old replica on this prefix?); {NOTHING_CHANGED}")
 
     async def _convert(self, episode_id: str, owner: str | None) -> None:
-        """Turn an episode of the old string format (format 1) into this one (see the module's docstring)."""
-        key, old_lock = self._key(episode_id), f"{self.prefix}:lock:{episode_id}"
-        deadline = time.monotonic() + self.lock_ms / 1000 + 1.0  # an old replica's lease lapses by then
-        while True:
-            res = await self._call("convert", _OLD_READ, [key, old_lock], [])
-            if res[0] == 8:  # converted by another process, or gone: the caller reads again
-                return
-            if res[0] == 2:
-                old = EpisodeState.from_bytes(res[1])
-                if not visible_to(old, owner):  # another key's: nothing may change for it
-                    raise EpisodeNotFound(episode_id)
-                if await self._call("convert", _OLD_CONVERT, [key, old_lock], [res[1], *fields_of(old, secrets.token_hex(8))]):
-                    log.info("episode %s converted from the old Redis string format to format 2", episode_id[:64])
-                    return
-            elif time.monotonic() > deadline:
-                raise StoreUnavailable(f"episode {episode_id[:64]!r} stayed locked by an old-version replica for over "
-                                       f"{self.lock_ms} ms; stop old replicas before serving their prefix; {_NOTHING_CHANGED}")
-            await asyncio.sleep(0.01)
+        """Turn an episode of the old string format (format 1) into this one (:mod:`serving.redis_format1`)."""
+        await redis_format1.convert(self._call, self._key(episode_id), redis_format1.lock_key(self.prefix, episode_id),
+                                    episode_id, owner, self.lock_ms)
 
     async def sweep(self) -> int:
         # Redis expires the episodes themselves; this only trims their ids from the live set (creating
         # does it too), so that the live count and the gauge stay exact between creates
-        n = int(await self._call("sweep", _SWEEP, [self._live], []))
+        n = int(await self._call("sweep", SWEEP, [self._live], []))
         self._trimmed(n)
         return n
 
     async def count(self) -> int:
-        return int(await self._call("count", _COUNT, [self._live], []))
+        return int(await self._call("count", COUNT, [self._live], []))
 
     async def close(self) -> None:
         await self._conn.close()

@@ -13,12 +13,15 @@ import sys
 
 import uvicorn
 
-from serving.model_registry import ModelRegistry, RegistryError
+from serving.model_registry import ModelRegistry
 from serving.settings import ServerSettings
 from serving.uvicorn_setup import uvicorn_config
 
 
 def serve(settings: ServerSettings) -> int:
+    """Serve until stopped; returns the exit status of ``dtpro serve`` (2: a setting to fix, 3: a bundle
+    onnxruntime refuses at startup). A models folder that cannot be served raises
+    :class:`~serving.model_registry.RegistryError`, a ``UserError``, which the CLI prints as its one line."""
     # fail fast with one line for the common mistakes (no folder, no bundles, unknown default, an
     # edited or corrupt bundle: hashes checked here); what only onnxruntime can find wrong in a
     # consistent bundle is still refused at startup, by the lifespan, naming the file (exit 3)
@@ -41,11 +44,7 @@ def serve(settings: ServerSettings) -> int:
     if problem is not None:
         print(f"error: {problem}", file=sys.stderr)
         return 2
-    try:
-        ModelRegistry.verify_dir(settings.resolved_models_dir(), settings.default_model)
-    except RegistryError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    ModelRegistry.verify_dir(settings.resolved_models_dir(), settings.default_model)
     if settings.workers > 1:
         from serving.workers import serve_workers
 

@@ -36,6 +36,7 @@ import subprocess
 import sys
 import time
 
+from dtpro_core.parent_death import parent_death_signal
 from serving.settings import ServerSettings
 
 _STARTUP_FAILED = 3
@@ -112,23 +113,17 @@ def serve_workers(settings: ServerSettings) -> int:
     return rc
 
 
-def _die_with_parent() -> None:
-    """Linux: SIGTERM this worker when the supervisor dies (even by SIGKILL), so no worker is left orphaned."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # pragma: no cover - not Linux: the supervisor's own stop still applies
-        pass
-
-
 def worker_main(argv: list[str] | None = None) -> int:
     """One worker: settings from stdin, the inherited socket, the app under uvicorn (serving/uvicorn_setup.py)."""
     p = argparse.ArgumentParser(prog="python -m serving.workers")
     p.add_argument("--fd", type=int, required=True)
     p.add_argument("--index", type=int, required=True)
     args = p.parse_args(argv)
-    _die_with_parent()
+    # SIGTERM this worker when the supervisor dies (even by SIGKILL), so no worker is left orphaned;
+    # off Linux the supervisor's own stop still applies
+    die = parent_death_signal()
+    if die is not None:
+        die()
     settings = ServerSettings(**json.loads(sys.stdin.read()))
     import uvicorn
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -100,3 +101,15 @@ def test_a_tampered_bundle_at_serve_is_one_line_and_exit_2(tamper, needle, smoke
     assert main(["serve", "--models-dir", str(bundle.parent), "--port", "1"]) == 2
     err = _err(capsys)
     assert err.startswith(f"error: bundle {bundle}: ") and needle in err and len(err.splitlines()) == 1, err
+
+
+def test_serve_with_a_missing_models_dir_is_one_error_line_naming_it(tmp_path):
+    """The real command in its own process: the registry's error reaches the CLI's one printer (exit 2)."""
+    missing = tmp_path / "no-models-here"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DTPRO_")}
+    out = subprocess.run([sys.executable, "-m", "dtpro_cli", "serve", "--models-dir", str(missing), "--port", "1"],
+                         capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(missing) in lines[0], out.stderr
+    assert "does not exist" in lines[0] and "Traceback" not in out.stderr

@@ -167,6 +167,23 @@ def test_static_int8_without_its_dataset_is_refused_in_one_line(smoke_bundle_dir
     assert not (tmp_path / "q").exists() and not (tmp_path / "q.partial").exists()
 
 
+def test_dtpro_export_int8_takes_its_calibration_data_from_the_flag(smoke_bundle_dir: Path, tiny_dataset_dir: Path,
+                                                                    tmp_path: Path, capsys) -> None:
+    """The one int8 command line: `dtpro export RUN --int8 [--calibration-data DIR]` writes NAME and NAME-int8, both scored."""
+    from dtpro_cli.main import main
+
+    run = smoke_bundle_dir.parent / "run-dtpro"  # the smoke bundle's training run (tests/conftest.py)
+    base = ["export", str(run), "--name", "q-smoke", "--episodes", "1", "--int8"]
+    assert main([*base, "--out", str(tmp_path / "a" / "q-smoke"), "--calibration-data", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: static int8 calibrates on the bundle's dataset") and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "a" / "q-smoke-int8").exists()
+    assert main([*base, "--out", str(tmp_path / "b" / "q-smoke"), "--calibration-data", str(tiny_dataset_dir)]) == 0
+    int8 = load_bundle(tmp_path / "b" / "q-smoke-int8")
+    assert int8.manifest.name == "q-smoke-int8" and "normalized_score_mean" in int8.manifest.evaluation
+    assert int8.manifest.evaluation["quantization"]["method"].endswith("quantize_static")
+
+
 def test_int8_action_depends_on_the_batch_but_within_tolerance(smoke_bundle_dir: Path, dynamic_dir: Path) -> None:
     """Dynamic quantization scales each activation tensor by its own range, and that tensor spans the
     batch: an episode's int8 action changes (slightly) with the episodes batched beside it, while

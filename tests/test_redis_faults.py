@@ -29,7 +29,8 @@ import pytest
 from test_replicas import OwnRedis
 
 redis = pytest.importorskip("redis", reason="redis-py is not installed (the serve extra)")
-from serving.redis_store import _COMMIT, RedisEpisodeStore  # noqa: E402  (needs redis-py)
+from serving.redis_scripts import COMMIT  # noqa: E402
+from serving.redis_store import RedisEpisodeStore  # noqa: E402  (needs redis-py)
 
 OBS = [0.5, -0.25, 0.0, 0.1]
 
@@ -98,7 +99,7 @@ class ReplyDroppingRelay:
 
     def __init__(self, upstream_port: int) -> None:
         self.upstream_port = upstream_port
-        self.trigger = hashlib.sha1(_COMMIT.encode()).hexdigest().encode()  # EVALSHA carries the commit script's sha1
+        self.trigger = hashlib.sha1(COMMIT.encode()).hexdigest().encode()  # EVALSHA carries the commit script's sha1
         self.armed = threading.Event()
         self.fired = threading.Event()
         self._srv = socket.create_server(("127.0.0.1", 0))

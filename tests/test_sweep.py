@@ -209,11 +209,11 @@ def test_trials_run_block_by_block_and_seed_by_seed():
 
 
 def test_a_trial_trains_at_the_sweeps_priority_not_at_ray_workers_nice_15():
-    from training.sweep import _driver_priority
+    from training.trial import _driver_priority
 
     code = "import os, subprocess, sys; os.nice(15); print(subprocess.run([sys.executable, '-c', " \
            "'import os; print(os.nice(0))'], preexec_fn=PRE, capture_output=True, text=True).stdout.strip())"
-    script = ("from training.sweep import _driver_priority\nPRE = _driver_priority(0)\n" + code)
+    script = ("from training.trial import _driver_priority\nPRE = _driver_priority(0)\n" + code)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
                          cwd=Path(__file__).resolve().parent.parent)
     assert out.returncode == 0, out.stderr

@@ -13,12 +13,12 @@ import json
 import os
 import platform
 import re
-import subprocess
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dtpro_core import revision
 from dtpro_core.errors import UserError
 
 LEDGER = Path("results/ledger.jsonl")  # the committed ledger: rows from clean commits only (results/README.md)
@@ -53,18 +53,13 @@ README_END = "<!-- results:end -->"
 
 
 def git_rev() -> str:
-    """Short HEAD commit, with ``-dirty`` when tracked files have uncommitted changes.
+    """The current checkout's :func:`dtpro_core.revision.git_rev`: short HEAD commit, ``-dirty`` when
+    tracked files have uncommitted changes.
 
     The committed ledger itself does not count: a study appends its rows one run at a time and
     commits them afterwards, and a row does not change the code that trains the next run.
     """
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/",
-                                f":(exclude,top){LEDGER.as_posix()}"], capture_output=True, text=True).stdout
-        return out.stdout.strip() + ("-dirty" if dirty.strip() else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    return revision.git_rev(exclude=(LEDGER.as_posix(),))
 
 
 def append(entry: dict[str, Any], path: Path = LEDGER, rev: str | None = None) -> None:

@@ -1,4 +1,4 @@
-"""int8 copies of policy bundles, and the offline graph measurements behind ``docs/onnx.md``.
+"""int8 copies of policy bundles: writing, checking and scoring them, and measuring their error.
 
 :func:`quantize_bundle` writes a copy of a bundle (docs/design.md, the policy bundle) whose ``policy.onnx`` is int8. Two
 methods, both onnxruntime's own quantizer:
@@ -7,7 +7,7 @@ methods, both onnxruntime's own quantizer:
   weights QInt8 with per-channel scales, activations QUInt8 with **scales fixed at export**,
   calibrated (MinMax) on windows of the bundle's own dataset (:func:`dataset_windows`), MatMul
   outputs left float; then each quantized MatMul and its bias become one onnxruntime
-  ``MatMulIntegerToFloat`` (:func:`fuse_int8_matmuls`). Every quantize step is a fixed elementwise
+  ``MatMulIntegerToFloat`` (:func:`training.quantize_graph.fuse_int8_matmuls`). Every quantize step is a fixed elementwise
   map and the int8 products accumulate exactly in int32, so a row's result cannot depend on the
   other rows of its batch: an episode's int8 action is **bit-identical** alone and in any batch mix
   (checked at export by :func:`batch_invariance`, and in ``tests/test_quantize.py``). A server may
@@ -21,18 +21,9 @@ The copy is a complete bundle of its own: new sha256s, the ``quantization`` labe
 files, a new name and version, and an ``evaluation`` that says it was *not* scored yet (the fp32 score
 does not carry over; :func:`record_bundle_score` measures and writes the int8 one).
 
-Choices, each measured (numbers and commands in ``docs/onnx.md``; ``benchmarks/bench_model_latency.py
---quant`` / ``--int8`` rerun them):
+Which nodes are quantized, and how, is the graph passes' choice (:mod:`training.quantize_graph`,
+measured there). The bundle's choice, measured too (``docs/onnx.md``):
 
-- only the transformer blocks' Linear layers (MatMul with a weight of at least 32×32, see
-  :func:`weight_matmuls`): that is where the time goes. The thin layers (token embeddings with 1–4
-  inputs, the 2-output action head) cost nothing, and quantizing them multiplied the worst-case
-  action error by 2.5–3.5 (random windows 0.18 vs 0.051); ORT's default op set also takes the
-  timestep ``Gather``.
-- per-channel weight scales (``per_channel=True``): the same graph and speed as per-tensor, and a
-  smaller error on the trained policy.
-- no ``quant_pre_process``: its symbolic shape inference and folding produced the same quantized
-  graph (same ops, same actions to the bit) for these exports, which already carry full shapes.
 - only ``policy.onnx``: the plan encoder is a 5→128→128→4 MLP whose cost is dominated by per-call
   overhead, so quantizing it adds error (in z, which every later token sees) and saves nothing;
   the plan decoder is not on the acting path.
@@ -45,9 +36,9 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -55,170 +46,23 @@ from dtpro_core.bundle import MANIFEST, Bundle, load_bundle, sha256_file
 from dtpro_core.context_window import ContextRing, PolicyInputs
 from dtpro_core.errors import UserError
 from dtpro_core.manifest import Manifest
+from training.quantize_graph import (  # noqa: F401 (re-exported: callers take every int8 name from here)
+    MIN_WEIGHT_DIM,
+    QUANT_LABEL,
+    QUANT_OP_TYPES,
+    QuantMethod,
+    fuse_int8_matmuls,
+    quantize_onnx,
+    weight_matmuls,
+)
 
-QUANT_OP_TYPES: tuple[str, ...] = ("MatMul",)
-MIN_WEIGHT_DIM = 32  # thinner weights (token embeddings, action head) stay fp32: error, no speed
 INT8_SUFFIX = "-int8"
-QuantMethod = Literal["static", "dynamic"]
-QUANT_LABEL: dict[str, str] = {"static": "int8-static", "dynamic": "int8-dynamic"}
 CALIBRATION_WINDOWS = 512  # dataset windows whose activation ranges fix the static scales
 CALIBRATION_BATCH = 64
 
 
 class CalibrationDataMissing(UserError, FileNotFoundError):
     """Static int8 needs the bundle's dataset (its windows fix the activation scales) and it is not there."""
-
-
-def weight_matmuls(path: str | Path) -> dict[str, tuple[int, int]]:
-    """``{node name: (inner, outer) weight dims}`` of the MatMul/Gemm nodes with a constant weight.
-
-    The dims tell the transformer's Linear layers (embed_dim × 3·/1·/4·embed_dim) from the token
-    embeddings (inner dim 1, obs_dim, act_dim or plan_dim) and the action head (outer dim act_dim).
-    Those thin ones cost next to nothing, so int8 saves nothing there, while on the trained maze2d
-    policy the embeddings' int8 error was as large as all the blocks' together.
-    Activation×activation MatMuls (attention scores and values) are not listed: dynamic
-    quantization leaves them fp32 anyway.
-
-    A Gemm is listed twice, also as ``<name>_MatMul``: ``quantize_dynamic`` first rewrites every
-    Gemm into MatMul + Add under that name, and selects nodes by the rewritten name.
-    """
-    import onnx
-
-    model = onnx.load(str(path))
-    shapes = {i.name: list(i.dims) for i in model.graph.initializer}
-    out: dict[str, tuple[int, int]] = {}
-    for node in model.graph.node:
-        if node.op_type not in ("MatMul", "Gemm") or len(node.input) < 2 or node.input[1] not in shapes:
-            continue
-        dims = shapes[node.input[1]]
-        if len(dims) != 2:
-            continue
-        trans_b = node.op_type == "Gemm" and any(a.name == "transB" and a.i == 1 for a in node.attribute)
-        inner, outer = (dims[1], dims[0]) if trans_b else (dims[0], dims[1])
-        out[node.name] = (int(inner), int(outer))
-        if node.op_type == "Gemm":
-            out[node.name + "_MatMul"] = (int(inner), int(outer))
-    return out
-
-
-def quantize_onnx(
-    src: str | Path,
-    dst: str | Path,
-    *,
-    method: QuantMethod = "static",
-    calibration: Iterable[dict[str, np.ndarray]] | None = None,
-    op_types: Sequence[str] | None = QUANT_OP_TYPES,
-    min_weight_dim: int = MIN_WEIGHT_DIM,
-    per_channel: bool = True,
-    preprocess: bool = False,
-) -> Path:
-    """int8 quantization of one ONNX file (weights QInt8); ``op_types=None`` = ORT's default set.
-
-    ``method="static"``: QDQ ``quantize_static``, activation scales calibrated (MinMax) on the
-    ``calibration`` feeds (required) and fixed in the file, so results do not depend on the batch.
-    ``method="dynamic"``: ``quantize_dynamic``, activation scales computed per call over the batch.
-    Only MatMul/Gemm nodes whose constant weight is at least ``min_weight_dim`` wide in both dims
-    are quantized (0 = every node of ``op_types``): see :func:`weight_matmuls`.
-    ``preprocess`` runs ``quant_pre_process`` (shape inference + ORT basic optimizations) first,
-    as onnxruntime recommends; it is kept optional because for our exports it changes nothing.
-    """
-    from onnxruntime.quantization import QuantType
-
-    if method not in QUANT_LABEL:
-        raise ValueError(f"quantize_onnx: method must be static|dynamic, got {method!r}")
-    src, dst = Path(src), Path(dst)
-    model_in = src
-    if preprocess:
-        from onnxruntime.quantization.shape_inference import quant_pre_process
-
-        model_in = dst.with_suffix(".pre.onnx")
-        quant_pre_process(str(src), str(model_in))
-    nodes = None
-    if min_weight_dim > 0:  # chosen on the graph that is quantized: pre-processing may rename nodes
-        nodes = [n for n, dims in weight_matmuls(model_in).items() if min(dims) >= min_weight_dim]
-        if not nodes:
-            raise ValueError(f"quantize_onnx: {src.name} has no weight of at least {min_weight_dim}x{min_weight_dim}")
-    common = {"op_types_to_quantize": list(op_types) if op_types is not None else None, "nodes_to_quantize": nodes,
-              "per_channel": per_channel, "weight_type": QuantType.QInt8}
-    if method == "dynamic":
-        from onnxruntime.quantization import quantize_dynamic
-
-        quantize_dynamic(str(model_in), str(dst), **common)
-    else:
-        from onnxruntime.quantization import CalibrationMethod, QuantFormat, quantize_static
-
-        if calibration is None:
-            raise ValueError("quantize_onnx: static quantization needs calibration feeds")
-        # MatMul outputs stay float (no requantization after each Linear: less error, and no Q/DQ pass)
-        quantize_static(str(model_in), str(dst), _FeedReader(calibration), quant_format=QuantFormat.QDQ,
-                        activation_type=QuantType.QUInt8, calibrate_method=CalibrationMethod.MinMax,
-                        extra_options={"OpTypesToExcludeOutputQuantization": ["MatMul"]}, **common)
-        fuse_int8_matmuls(dst)
-    if preprocess:
-        model_in.unlink(missing_ok=True)
-    return dst
-
-
-def fuse_int8_matmuls(path: str | Path) -> int:
-    """Rewrite each ``DequantizeLinear(x_q) · DequantizeLinear(W_q) [+ bias]`` of a static QDQ graph into one
-    onnxruntime ``com.microsoft.MatMulIntegerToFloat(x_q, W_q, scales, zero points, bias)``; returns the count.
-
-    onnxruntime fuses the MatMul itself at load, but leaves the bias ``Add`` as a separate pass over the
-    activations; folded in, the static graph runs as fast as the dynamic one (measured: 0.81–0.86× fp32
-    on the trained bundle vs 0.90–0.95× unfused, docs/onnx.md). The arithmetic is the same
-    (bit-identical outputs); the file then needs onnxruntime, which every bundle does anyway.
-    """
-    import onnx
-    from onnx import helper
-
-    model = onnx.load(str(path))
-    g = model.graph
-    inits = {i.name for i in g.initializer}
-    producer = {o: n for n in g.node for o in n.output}
-    consumers: dict[str, list[Any]] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
-    drop: set[int] = set()
-    fused: dict[int, Any] = {}
-    for n in g.node:
-        if n.op_type != "MatMul":
-            continue
-        a, w = producer.get(n.input[0]), producer.get(n.input[1])
-        if a is None or w is None or a.op_type != "DequantizeLinear" or w.op_type != "DequantizeLinear" or w.input[0] not in inits:
-            continue
-        inputs, out = [a.input[0], w.input[0], a.input[1], w.input[1], a.input[2], w.input[2]], n.output[0]
-        after = consumers.get(out, [])
-        if len(after) == 1 and after[0].op_type == "Add":
-            bias = [i for i in after[0].input if i != out]
-            if len(bias) == 1 and bias[0] in inits:
-                inputs.append(bias[0])
-                out = after[0].output[0]
-                drop.add(id(after[0]))
-        fused[id(n)] = helper.make_node("MatMulIntegerToFloat", inputs, [out], name=n.name + "_int8", domain="com.microsoft")
-        drop.add(id(w))
-    for n in g.node:  # an activation DequantizeLinear goes once no un-fused node reads it
-        if n.op_type == "DequantizeLinear" and id(n) not in drop:
-            readers = consumers.get(n.output[0], [])
-            if readers and all(id(r) in fused for r in readers):
-                drop.add(id(n))
-    nodes = [fused.get(id(n), n) for n in g.node if id(n) not in drop]
-    del g.node[:]
-    g.node.extend(nodes)
-    if not any(o.domain == "com.microsoft" for o in model.opset_import):
-        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
-    onnx.save(model, str(path))
-    return len(fused)
-
-
-class _FeedReader:
-    """onnxruntime's ``CalibrationDataReader`` protocol (``get_next`` → a feed dict, or None at the end)."""
-
-    def __init__(self, feeds: Iterable[dict[str, np.ndarray]]) -> None:
-        self._it = iter(feeds)
-
-    def get_next(self) -> dict[str, np.ndarray] | None:
-        return next(self._it, None)
 
 
 def dataset_windows(bundle: Bundle, data_dir: str | Path | None = None, n_windows: int = CALIBRATION_WINDOWS,
@@ -243,8 +87,8 @@ def dataset_windows(bundle: Bundle, data_dir: str | Path | None = None, n_window
         ds = load_dataset(m.dataset_id, where, obs_keys=list(layout.keys) if layout is not None else None)
     except DatasetError as exc:
         raise CalibrationDataMissing(f"static int8 calibrates on the bundle's dataset {m.dataset_id!r}: {exc} "
-                                     "(pass its folder with --calibration-data DIR, or quantize dynamically: --method dynamic, "
-                                     "dtpro export --int8-method dynamic)") from None
+                                     "(pass its folder: dtpro export --int8 --calibration-data DIR, or quantize dynamically: "
+                                     "dtpro export --int8 --int8-method dynamic)") from None
     norm = bundle.normalizer
     states = norm.states(ds.observations)
     rtg = norm.rtg(ds.returns_to_go())
@@ -393,7 +237,7 @@ def _calibration_for(key: str, fp32: Bundle, feeds: list[dict[str, np.ndarray]] 
     raise ValueError(f"quantize_bundle: static int8 of {key!r} is not supported (only policy, plan_encoder)")
 
 
-# ---------------------------------------------------------------------------- measurement helpers
+# ---------------------------------------------------------------------------- measuring an int8 copy
 
 
 def random_windows(
@@ -420,6 +264,7 @@ def random_windows(
 
 
 def bundle_windows(bundle: Bundle, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """:func:`random_windows` of the bundle's shapes."""
     m = bundle.manifest
     return random_windows(batch, m.context_length, m.obs_dim, m.act_dim, m.plan_dim, m.max_timestep, seed)
 
@@ -432,34 +277,6 @@ def action_error(a: Bundle, b: Bundle, n_windows: int = 1024, batch: int = 64, s
         diffs.append(np.abs(a.act(**w) - b.act(**w)).ravel())
     d = np.concatenate(diffs)
     return {"max_abs": float(d.max()), "mean_abs": float(d.mean()), "p99_abs": float(np.quantile(d, 0.99)), "n_windows": n_windows}
-
-
-class ShadowActor:
-    """Acts with ``primary`` and records how far ``shadow`` is from it on the very same windows.
-
-    Comparing two rollouts' actions is meaningless once the trajectories diverge; this measures the
-    error on the on-policy windows the served model actually sees.
-    """
-
-    def __init__(self, primary: Bundle, shadow: Bundle) -> None:
-        self.primary, self.shadow = primary, shadow
-        self.context_length = primary.context_length
-        self.max_timestep = primary.max_timestep
-        self.plan_dim = primary.plan_dim
-        self.diffs: list[np.ndarray] = []
-
-    def plan(self, states_norm: np.ndarray, rtg_scaled: np.ndarray, timesteps: np.ndarray | None = None) -> np.ndarray:
-        return self.primary.plan(states_norm, rtg_scaled, timesteps)
-
-    def act(self, rtg, states, plans, actions, timesteps, attention_mask) -> np.ndarray:
-        args = (rtg, states, plans, actions, timesteps, attention_mask)
-        out = self.primary.act(*args)
-        self.diffs.append(np.abs(out - self.shadow.act(*args)).ravel())
-        return out
-
-    def summary(self) -> dict[str, float]:
-        d = np.concatenate(self.diffs)
-        return {"max_abs": float(d.max()), "mean_abs": float(d.mean()), "p99_abs": float(np.quantile(d, 0.99)), "n_actions": int(d.size)}
 
 
 def bundle_score(actor: Any, bundle: Bundle, n_episodes: int, eval_seed: int | None = None) -> dict[str, Any]:
@@ -500,64 +317,3 @@ def record_bundle_score(bundle_dir: str | Path, n_episodes: int = 100, command: 
     Manifest.model_validate(raw)
     (root / MANIFEST).write_text(json.dumps(raw, indent=2) + "\n")
     return ev
-
-
-def optimize_policy_onnx(src: str | Path, dst: str | Path, *, embed_dim: int = 0, n_heads: int = 0, method: str = "onnxscript") -> Path:
-    """Offline transformer fusions for ``policy.onnx`` (onnxruntime-specific ``com.microsoft`` ops).
-
-    ``method="onnxscript"``: ``onnxscript.rewriter.ort_fusions.optimize_for_ort``, the fusion pass
-    written for torch's dynamo exports. On ours it turns each attention (the SDPA decomposition)
-    into ``MultiHeadAttention`` and residual Add + LayerNormalization into
-    ``SkipLayerNormalization``.
-    ``method="ort-transformers"``: ``onnxruntime.transformers.optimizer.optimize_model`` (model type
-    "bert", ``n_heads``/``embed_dim`` given): on our export it only finds the SkipLayerNormalizations;
-    its attention patterns are those of the older TorchScript exporter.
-    Measured in ``benchmarks/bench_model_latency.py --graph``: neither is worth using on our exports
-    (see ``docs/onnx.md``); kept so that the claim can be re-checked on a new model or runtime.
-    """
-    src, dst = Path(src), Path(dst)
-    if method == "onnxscript":
-        import onnx_ir as ir
-        from onnxscript.rewriter.ort_fusions import optimize_for_ort
-
-        model, _counts = optimize_for_ort(ir.load(str(src)))
-        ir.save(model, str(dst))
-    elif method == "ort-transformers":
-        from onnxruntime.transformers.optimizer import optimize_model
-
-        # opt_level=0: leave the runtime fusions to the session, so the file stays portable
-        model = optimize_model(str(src), model_type="bert", num_heads=n_heads, hidden_size=embed_dim, opt_level=0)
-        model.save_model_to_file(str(dst))
-    else:
-        raise ValueError(f"optimize_policy_onnx: method must be onnxscript|ort-transformers, got {method!r}")
-    return dst
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m training.quantize SRC DST [--name N] [--method static|dynamic] [--score EPISODES]``."""
-    import argparse
-    import sys
-
-    ap = argparse.ArgumentParser(prog="python -m training.quantize", description="int8 copy of a policy bundle")
-    ap.add_argument("src", type=Path, help="the fp32 bundle folder")
-    ap.add_argument("dst", type=Path, help="where the int8 bundle goes (replaced)")
-    ap.add_argument("--name", default=None, help="bundle name (default: <source name>-int8)")
-    ap.add_argument("--method", choices=("static", "dynamic"), default="static",
-                    help="static (default): activation scales fixed at export, batch-invariant; dynamic: per-call scales")
-    ap.add_argument("--calibration-data", type=Path, default=None, metavar="DIR",
-                    help="folder holding the bundle's dataset (static; default: the training config's data_dir)")
-    ap.add_argument("--score", type=int, default=0, metavar="EPISODES", help="also evaluate it and record the score")
-    args = ap.parse_args(argv)
-    try:
-        out = quantize_bundle(args.src, args.dst, args.name, method=args.method, data_dir=args.calibration_data)
-    except UserError as exc:
-        raise SystemExit(f"error: {exc}") from None
-    print(f"wrote {out}")
-    if args.score > 0:
-        cmd = " ".join(["python -m training.quantize", *(sys.argv[1:] if argv is None else argv)])
-        ev = record_bundle_score(out, args.score, command=cmd)
-        print(f"normalized score {ev.get('normalized_score_mean', float('nan')):.2f} over {args.score} episodes")
-
-
-if __name__ == "__main__":
-    main()
