@@ -122,6 +122,14 @@ def test_replay_snapshots_of_a_short_run_regenerate_medium_replay(tmp_path, caps
     assert [(f["file"], f["sha256"]) for f in side["replay_snapshots"]["files"]] == [
         (n, rs.sha256_file(snaps / n)) for n in names]
 
+    # its card names the SAC run that acted it, not the committed medium actor
+    from training.dataset_card import write_card
+
+    card = write_card("hopper-medium-replay", tmp_path / "d1", tmp_path / "cards", behaviour_dir=root)
+    text = Path(card).read_text()
+    assert "from scratch to its medium stop at step 100" in text and "3 actor snapshots" in text
+    assert "Saved as `behaviour_policies" not in text
+
     # the same seed gives the same file, without the first run's chunks; another seed other data
     assert make(tmp_path / "d2") == 0
     assert (tmp_path / "d1" / "hopper-medium-replay.hdf5").read_bytes() == \

@@ -53,7 +53,12 @@ def card_summary(dataset_id: str, data_dir: str | Path, behaviour_dir: str | Pat
                    normalized_max=float(norm.max()))
     env_name = str(dataset_id).split("-")[0]
     pj = Path(behaviour_dir) / env_name / "policy.json"
-    if meta.get("generator", "").startswith("dtpro.locomotion") and pj.is_file():
+    snaps = meta.get("replay_snapshots") if meta.get("replay_source") == "snapshots" else None
+    if isinstance(snaps, dict):
+        # rebuilt from a SAC run's snapshots: that run, not the committed medium actor, acted the data
+        out["replay_run"] = {k: snaps.get(k) for k in ("dir", "files", "sac_seed", "medium_stop_step",
+                                                       "run_total_steps", "snapshot_every", "learning_starts")}
+    elif meta.get("generator", "").startswith("dtpro.locomotion") and pj.is_file():
         p = json.loads(pj.read_text())
         out["behaviour"] = {k: p.get(k) for k in ("algorithm", "gym_id", "seed", "target_return", "stop_step",
                                                   "reached_target", "final_eval", "train_wall_s")}
@@ -107,6 +112,12 @@ def write_card(dataset_id: str, data_dir: str | Path, out_dir: str | Path = "doc
                   f"± {fe.get('eval_std', float('nan')):.1f} (target {b['target_return']:.1f}, the D4RL medium level; "
                   f"reached: {b['reached_target']}); SAC training took {b['train_wall_s']:.0f} s. "
                   f"Saved as `behaviour_policies/{b['gym_id'].split('-')[0].lower()}/policy.npz`.", ""]
+    if "replay_run" in s:
+        r = s["replay_run"]
+        lines += [f"Acted by a stable-baselines3 SAC run (seed {r['sac_seed']}) from scratch to its medium stop at step "
+                  f"{r['medium_stop_step']:,}: uniform-random actions for the first {r['learning_starts']:,} steps, then "
+                  f"each step by the nearest of its {len(r['files'] or [])} actor snapshots (every {r['snapshot_every']:,} steps) in "
+                  f"`{r['dir']}/`, rolled out with seeded stochastic actions (docs/datasets.md).", ""]
     lines += ["| | |", "|---|---|",
               f"| steps | {s['n_steps']:,} |", f"| episodes | {s['n_episodes']:,} |",
               f"| obs / act dims | {s['obs_dim']} / {s['act_dim']} |",
