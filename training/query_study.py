@@ -259,6 +259,23 @@ def render_replay(v: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def render_probes(root: Path = ROOT / "results") -> str:
+    """The query probes' records (training/query_probe.py), one row per dataset, their rule's call."""
+    lines = ["| dataset | runs (DT-Pro / DT) | DT-Pro, query 0.5·R̂ / R̂ / 1.5·R̂ | S(1.5) − S(0.5) [95% CI] | "
+             "S(1.5) − S(1) [95% CI] | DT, target 0.5·G / G / 1.5·G | the rule's call | record |",
+             "|---|---|---|---|---|---|---|---|"]
+    for path in sorted(root.glob("query_probe_*.json")):
+        rec = json.loads(path.read_text())
+        v, d = rec["verdict"], rec["probes"][0]["dataset"]
+        means = " / ".join(f"{v['dtpro_mean'][c]:.1f}" for c in ("0.5", "1.0", "1.5")) if "dtpro_mean" in v else "–"
+        dt = " / ".join(f"{v['dt_mean'][c]:.1f}" for c in ("0.5", "1.0", "1.5")) if "dt_mean" in v else "–"
+        ci = [f"{v[k + '_mean']:+.1f} [{v[k + '_ci'][0]:+.1f}, {v[k + '_ci'][1]:+.1f}]" if k + "_ci" in v else "–"
+              for k in ("range", "bolder")]
+        lines.append(f"| {d} | {v['n_dtpro']} / {v['n_dt']} | {means} | {ci[0]} | {ci[1]} | {dt} | {v['call']} | "
+                     f"`{path.relative_to(ROOT)}` ({rec['git_rev']}) |")
+    return "\n".join(lines) if len(lines) > 2 else "No probe has run yet."
+
+
 # The regimes the README speaks of, each its datasets and the overrides of the CPU preset's default
 # design that make it (fp32 everywhere: results.DEFAULT_OVERRIDES).
 REGIMES: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
@@ -364,6 +381,12 @@ def render_sections(rows: list[dict[str, Any]]) -> list[str]:
         "and Welch's p < 0.05; the plan does the work only if real z beats zeroed and shuffled z (paired 95% t "
         "intervals above 0). The paper's own numbers are beside it, not part of the rule.",
         render_replay(replay_verdict(rows, load_study(REPLAY_STUDY))),
+        "## Does z carry the return request? (training/query_probe.py)",
+        "Trained runs re-evaluated on the validation seeds 5000–5049 (never the ledger's or the held-out "
+        "seeds) with the plan encoder asked for c·R̂_t and the policy's own tokens unchanged; DT, beside it, "
+        "given the target c·G. If the plan carries the return request the score moves with c; if z acts as a "
+        "state feature it does not. The call is the rule in the probe's docstring, written before it ran.",
+        render_probes(),
     ]
 
 
