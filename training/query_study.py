@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "studies" / "plan_query.yaml"
 PEER_STUDY = ROOT / "studies" / "peer_dt.yaml"
 REPLAY_STUDY = ROOT / "studies" / "medium_replay.yaml"
+REPLAY_QUERY_STUDY = ROOT / "studies" / "medium_replay_query.yaml"
 # The paper's Table 1 (DT, DT-Pro), reported beside the medium-replay calls, never part of a rule.
 PAPER_TABLE1 = {"hopper-medium-replay": (43.3, 92.9), "walker2d-medium-replay": (58.9, 76.0)}
 CANDIDATES = ("value", "min_value")
@@ -119,7 +120,7 @@ def _f(x: float | None, signed: bool = False) -> str:
     return "–" if x is None else (f"{x:+.1f}" if signed else f"{x:.1f}")
 
 
-def render(v: dict[str, Any]) -> str:
+def render(v: dict[str, Any], decides_default: bool = True) -> str:
     lines = ["| dataset | seeds | DT | paper query | value | min_value | value − paper [95% CI], p, P(impr.) | "
              "min_value − paper [95% CI], p, P(impr.) | zeroed z | shuffled z |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -145,7 +146,12 @@ def render(v: dict[str, Any]) -> str:
                 lines.append(f"| {d} | {m} | {c['query_p50_reward_units']:.1f} | {c['pct_global_p50']:.1f} | "
                              f"{c['pct_near_state_p50']:.1f} | {c['pct_near_state_time_p50']:.1f} | "
                              f"{c['share_above_near_state_time_max']:.0%} | {c['share_above_data_max']:.0%} |")
-    if v["default"] is None:
+    if not decides_default:
+        wins = [f"{c} {'wins' if x[c]['wins'] else 'loses' if x[c]['loses'] else 'neither wins nor loses'} on {d}"
+                for d, x in v["datasets"].items() if x["complete"] for c in CANDIDATES]
+        verdict_line = ("**The study's rule:** " + ("; ".join(wins) if wins else "not applied yet: the study is incomplete")
+                        + ". It changes no default by itself (its study file).")
+    elif v["default"] is None:
         verdict_line = "**Verdict:** not yet: the study is incomplete (the rule needs every seed of every dataset)."
     elif v["settled_early"]:
         verdict_line = ("**Verdict (the study's rule):** default plan query = `paper`, settled before the study's last "
@@ -381,6 +387,11 @@ def render_sections(rows: list[dict[str, Any]]) -> list[str]:
         "and Welch's p < 0.05; the plan does the work only if real z beats zeroed and shuffled z (paired 95% t "
         "intervals above 0). The paper's own numbers are beside it, not part of the rule.",
         render_replay(replay_verdict(rows, load_study(REPLAY_STUDY))),
+        "## The plan query on medium-replay (studies/medium_replay_query.yaml)",
+        "The paper's query is off the data's support on every step of hopper-medium-replay (its best episode "
+        "returns 1,290; the target is 3,600). The plan-query study's paired design on that dataset: one training "
+        "per seed scored with the three queries on the same episodes.",
+        render(verdict(rows, load_study(REPLAY_QUERY_STUDY)), decides_default=False),
         "## Does z carry the return request? (training/query_probe.py)",
         "Trained runs re-evaluated on the validation seeds 5000–5049 (never the ledger's or the held-out "
         "seeds) with the plan encoder asked for c·R̂_t and the policy's own tokens unchanged; DT, beside it, "
