@@ -27,6 +27,7 @@ import argparse
 import datetime as dt
 import json
 import platform
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -116,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)
-    rec: dict[str, Any] = {"command": "python -m training.query_probe " + " ".join(argv or []),
+    words = sys.argv[1:] if argv is None else argv
+    rec: dict[str, Any] = {"command": "python -m training.query_probe " + " ".join(words),
                            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
                            "machine": f"{platform.machine()} {platform.node()}", "git_rev": git_rev(),
                            "validation_seeds": [VALIDATION_SEED, VALIDATION_SEED + args.episodes - 1],
@@ -124,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     prior = json.loads(out.read_text()) if out.is_file() else {}
     done = {p["run_dir"]: p for p in prior.get("probes", [])}  # resumable: a run already probed is kept
     for rd in args.run_dirs:
-        rec["probes"].append(done.get(str(rd)) or probe_run(rd, episodes=args.episodes))
+        # a run probed by an earlier invocation keeps its entry, and the commit it was probed at
+        rec["probes"].append(done.get(str(rd)) or probe_run(rd, episodes=args.episodes) | {"git_rev": rec["git_rev"]})
         rec["verdict"] = verdict(rec["probes"])
         out.write_text(json.dumps(rec, indent=2) + "\n")
     print(json.dumps(rec["verdict"], indent=2))
