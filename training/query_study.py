@@ -131,7 +131,8 @@ def render(v: dict[str, Any], decides_default: bool = True) -> str:
         cells = [f"{_f(x[m]['mean'])} ± {_f(x[m]['std'])}" for m in ("paper", *CANDIDATES)]
         diffs = [f"{_f(x[c]['delta_mean'], True)} [{_f(x[c]['delta_ci95'][0], True)}, {_f(x[c]['delta_ci95'][1], True)}], "
                  f"{x[c]['paired_p_one_sided']:.3f}, {x[c]['p_improvement']:.2f}"
-                 f"{' **wins**' if x[c]['wins'] else ''}{' **loses**' if x[c]['loses'] else ''}" for c in CANDIDATES]
+                 f"{' **wins**' if x[c]['wins'] and x['complete'] else ''}"
+                 f"{' **loses**' if x[c]['loses'] and x['complete'] else ''}" for c in CANDIDATES]  # the rule needs every seed
         dt = f"{_f(x['dt']['mean'])} ± {_f(x['dt']['std'])} (n={x['dt']['n']})" if x["dt"]["n"] else "–"
         lines.append(f"| {d} | {len(x['seeds_done'])}/{len(x['seeds_planned'])} | {dt} | " + " | ".join(cells + diffs)
                      + f" | {_f(float(np.mean(x['zeroed_z'])))} | {_f(float(np.mean(x['shuffled_z'])))} |")
