@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.stats
+
+from training import statistics as st
 
 SCALES = (0.5, 1.0, 1.5)
 VALIDATION_SEED, EPISODES = 5000, 50
@@ -76,11 +77,6 @@ def probe_run(run_dir: str | Path, scales: tuple[float, ...] = SCALES, episodes:
     return out
 
 
-def _interval(d: np.ndarray) -> list[float]:
-    half = float(scipy.stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
-    return [float(d.mean() - half), float(d.mean() + half)]
-
-
 def verdict(probes: list[dict[str, Any]]) -> dict[str, Any]:
     """The module docstring's rule over the DT-Pro probes of one dataset; DT's beside it."""
     pro = [p for p in probes if p["method"] == "dtpro"]
@@ -92,9 +88,9 @@ def verdict(probes: list[dict[str, Any]]) -> dict[str, Any]:
         out["call"] = f"not applied: {len(pro)} DT-Pro runs (< {MIN_RUNS})"
         return out
     s = {c: np.array([p["scores"][c] for p in pro]) for c in ("0.5", "1.0", "1.5")}
-    lo, hi = out["range_ci"] = _interval(s["1.5"] - s["0.5"])
+    lo, hi = out["range_ci"] = list(st.paired_t_interval(s["1.5"] - s["0.5"]))
     out["range_mean"] = float((s["1.5"] - s["0.5"]).mean())
-    blo, bhi = out["bolder_ci"] = _interval(s["1.5"] - s["1.0"])
+    blo, bhi = out["bolder_ci"] = list(st.paired_t_interval(s["1.5"] - s["1.0"]))
     out["bolder_mean"] = float((s["1.5"] - s["1.0"]).mean())
     out["request"] = ("z carries the return request" if lo > 0 else
                       "z answers the request backwards" if hi < 0 else "not shown")

@@ -69,11 +69,9 @@ def dataset_verdict(rows: list[dict[str, Any]], dt_rows: list[dict[str, Any]], s
         entry: dict[str, Any] = {"mean": float(x.mean()), "std": st.sample_std(x)}
         if m != "paper":
             d = x - score["paper"]
-            n = d.size
-            half = scipy.stats.t.ppf(0.975, n - 1) * d.std(ddof=1) / np.sqrt(n) if d.std(ddof=1) > 0 else 0.0
             p_one = float(scipy.stats.ttest_rel(x, score["paper"], alternative="greater").pvalue) if d.std(ddof=1) > 0 else float("nan")
             pi = st.probability_of_improvement(x, score["paper"])
-            ci = (float(d.mean() - half), float(d.mean() + half))
+            ci = st.paired_t_interval(d)
             entry |= {"delta_mean": float(d.mean()), "delta_ci95": ci, "paired_p_one_sided": p_one,
                       "p_improvement": pi, "wins": bool(p_one < ALPHA and pi > MIN_P_IMPROVEMENT),
                       "loses": bool(ci[1] < 0)}
@@ -203,12 +201,6 @@ def render_peer(v: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _t_interval(d: np.ndarray) -> tuple[float, float]:
-    """Two-sided 95% t interval of the mean of paired differences."""
-    half = float(scipy.stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("inf")
-    return float(d.mean() - half), float(d.mean() + half)
-
-
 def replay_verdict(all_rows: list[dict[str, Any]], study: Study) -> dict[str, Any]:
     """studies/medium_replay.yaml's rule per dataset: DT-Pro against DT (both the study's design, which
     is today's default), and whether the plan does the work (real z against zeroed and shuffled z)."""
@@ -230,7 +222,7 @@ def replay_verdict(all_rows: list[dict[str, Any]], study: Study) -> dict[str, An
                 lo, hi = c.difference_ci
                 real = np.array(pro)
                 abl = {k: real - np.array([r[f"normalized_score_{k}_z"] for r in pro_rows]) for k in ("zeroed", "shuffled")}
-                ci = {k: _t_interval(v) for k, v in abl.items()}
+                ci = {k: st.paired_t_interval(v) for k, v in abl.items()}
                 plan_works = all(ci[k][0] > 0 for k in ci)
                 call = ("HELPS" if lo > 0 and c.welch_p < ALPHA else "HURTS" if hi < 0 and c.welch_p < ALPHA else "TIE")
                 e |= {"dt_mean": c.mean_y, "dt_std": c.std_y, "dtpro_mean": c.mean_x, "dtpro_std": c.std_x,

@@ -105,6 +105,16 @@ def sample_std(scores: Scores) -> float:
     return float(np.std(np.asarray(scores, dtype=float), ddof=1))
 
 
+def paired_t_interval(d: Scores) -> tuple[float, float]:
+    """Two-sided 95% t interval of the mean of paired per-seed differences (one seed: unbounded;
+    identical differences: the point itself)."""
+    a = np.asarray(d, dtype=float)
+    if a.size < 2:
+        return float("-inf"), float("inf")
+    half = float(scipy.stats.t.ppf(0.975, a.size - 1) * a.std(ddof=1) / np.sqrt(a.size))
+    return float(a.mean() - half), float(a.mean() + half)
+
+
 @dataclass(frozen=True)
 class Comparison:
     """Method X (DT-Pro) against method Y (DT) over independent seeds."""
