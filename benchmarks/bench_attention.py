@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 from record import header, utc_now, write  # benchmarks/record.py: a script's folder is on sys.path
 
-from training.models.decision_transformer import DecisionTransformer, PolicyConfig
+from training.method.models.decision_transformer import DecisionTransformer, PolicyConfig
 
 OBS, ACT, PLAN = 17, 6, 16  # walker2d-sized
 

@@ -1,6 +1,6 @@
 """The return critic's training step (``rtg_source=critic``) in fp32 against bf16 autocast.
 
-Each variant is ``training.models.return_critic.train_critic`` itself, with the critic settings of
+Each variant is ``training.method.models.return_critic.train_critic`` itself, with the critic settings of
 ``dtpro train --dataset hopper-medium-delayed --preset cpu`` (K, width, layers, episodes per step), on
 a synthetic dataset shaped like hopper-medium (11-dim states, 3-dim actions, episodes of 300-1000
 steps). The baseline is fp32 (``critic_numerics: run`` with ``bf16`` off, the default since session 11);
@@ -26,7 +26,7 @@ from record import finish, header, write  # benchmarks/record.py (the script's f
 
 from training.config import build_config
 from training.device import device_info, native_bf16
-from training.models.return_critic import CriticConfig, train_critic
+from training.method.models.return_critic import CriticConfig, train_critic
 
 
 def synthetic_episodes(n_eps: int, seed: int = 0) -> tuple[np.ndarray, ...]:

@@ -7,7 +7,7 @@ runs in this process on the same machine.
    at batch B = each concurrency (full K-step windows), no HTTP: the most steps/s the model allows.
    Measured at the start and again at the end; the better of the two is kept (a ceiling for us).
 2. **naive baseline** (written below, :func:`naive_app`): the design a user writes first — FastAPI,
-   torch eager (:class:`training.torch_actor.TorchActor`), the episode's *full* history kept in
+   torch eager (:class:`training.method.torch_actor.TorchActor`), the episode's *full* history kept in
    Python lists and the window rebuilt from it on every request, computed inside the ``async``
    handler so one request runs at a time.
 3. **ours, unbatched** — ``serving.app`` with ``batch_max_size=0`` (each step its own onnxruntime call).

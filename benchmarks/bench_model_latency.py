@@ -48,7 +48,7 @@ from model_latency_parts import ShadowActor, optimize_policy_onnx  # benchmarks/
 from record import header, write  # benchmarks/record.py: a script's folder is on sys.path
 
 from dtpro_core.bundle import Bundle, load_bundle
-from training.quantize import (
+from training.export.quantize import (
     action_error,
     batch_invariance,
     bundle_score,
@@ -56,7 +56,7 @@ from training.quantize import (
     dataset_windows,
     quantize_bundle,
 )
-from training.torch_actor import TorchActor
+from training.method.torch_actor import TorchActor
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -131,7 +131,7 @@ def paper_size_artifacts(tmp: Path) -> Any:
     from dtpro_core.features import Normalizer
     from training.config import build_config
     from training.data.loading import load_dataset
-    from training.trainer import RunArtifacts, build_plan_coder, build_policy
+    from training.method.trainer import RunArtifacts, build_plan_coder, build_policy
 
     torch.manual_seed(0)
     cfg = build_config(dataset="maze2d-umaze-dense", data_dir=str(ROOT / "datasets"), run_dir=str(tmp / "run"))
@@ -145,8 +145,8 @@ def paper_size_artifacts(tmp: Path) -> Any:
 
 def export_artifacts(art: Any, out: Path, **kwargs: Any) -> Path:
     from dtpro_core.envs.maze2d import get_spec, make_eval_env
-    from training.evaluate import env_id_of, reference_scores
-    from training.export import export_bundle
+    from training.export.export import export_bundle
+    from training.method.evaluate import env_id_of, reference_scores
 
     env_id = env_id_of(art.dataset, art.cfg)
     env = make_eval_env(env_id)
@@ -158,9 +158,9 @@ def export_artifacts(art: Any, out: Path, **kwargs: Any) -> Path:
 
 
 def export_policy(policy: torch.nn.Module, path: Path, k: int, obs: int, plan: int, act: int, skip_final_layer: bool) -> Path:
-    """policy.onnx alone, exported exactly as ``training.export`` does (same helper, same settings)."""
-    from training.export import POLICY_INPUTS, export_onnx
-    from training.models.decision_transformer import LastActionPolicy
+    """policy.onnx alone, exported exactly as ``training.export.export`` does (same helper, same settings)."""
+    from training.export.export import POLICY_INPUTS, export_onnx
+    from training.method.models.decision_transformer import LastActionPolicy
 
     b = 2
     window = (torch.zeros(b, k, 1), torch.zeros(b, k, obs), torch.zeros(b, k, plan), torch.zeros(b, k, act),
@@ -385,7 +385,7 @@ def main() -> None:
     elif not args.no_latency or args.graph:  # the torch side: the run the bundle came from
         if not args.bundle.is_dir() or not args.run_dir.is_dir():
             sys.exit(f"no bundle at {args.bundle} or no run at {args.run_dir}: pass them, or --paper-size")
-        from training.trainer import load_run
+        from training.method.trainer import load_run
 
         art = load_run(args.run_dir)
         bundle_dir = args.bundle

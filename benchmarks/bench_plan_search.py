@@ -2,7 +2,7 @@
 
 For each dataset variant it times, in the same process:
 
-- ``naive``: :func:`training.plan_search.subgoal_indices_naive` episode by episode (Algorithm 1
+- ``naive``: :func:`training.method.plan_search.subgoal_indices_naive` episode by episode (Algorithm 1
   transcribed literally: a Python loop over t and over the n targets, numpy argmin over j);
 - ``naive_vec_i``: a stronger reference that is still O(T²): loop over t, one numpy argmin over all
   (j, i) pairs at once (reported for context, so the speed-up is not only Python overhead);
@@ -41,13 +41,13 @@ import numpy as np
 from record import finish, header, write  # benchmarks/record.py: a script's folder is on sys.path
 
 from training.data.dataset import OfflineDataset
-from training.plan_search import (
+from training.method.exact_plan_search import episode_shapes, rtg_search
+from training.method.plan_search import (
     build_subgoal_dataset,
     decay_factors,
     subgoal_indices,
     subgoal_indices_naive,
 )
-from training.rtg_search import episode_shapes, rtg_search
 
 SHAPE_NAMES = ("non_increasing", "non_decreasing", "general")
 

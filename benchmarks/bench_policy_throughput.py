@@ -42,9 +42,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from record import finish, header, write  # benchmarks/record.py: a script's folder is on sys.path
 
-from training.models.decision_transformer import DecisionTransformer, PolicyConfig
-from training.models.plan_coder import PlanCoder, PlanCoderConfig
-from training.trainer import native_bf16
+from training.method.models.decision_transformer import DecisionTransformer, PolicyConfig
+from training.method.models.plan_coder import PlanCoder, PlanCoderConfig
+from training.method.trainer import native_bf16
 
 OBS, ACT, PLAN, K, B = 4, 2, 4, 20, 64
 
@@ -172,7 +172,7 @@ def time_it(step, iters: int) -> float:
 def plan_search_seconds() -> float:
     """Plan search on a generated-shape dataset: 1M steps, episodes of 300, positive rewards."""
     from training.data.dataset import OfflineDataset
-    from training.plan_search import build_subgoal_dataset
+    from training.method.plan_search import build_subgoal_dataset
 
     n, L = 999_900, 300
     rng = np.random.default_rng(0)
@@ -190,7 +190,7 @@ CPU_SHAPE = {"embed": 64, "layers": 3, "heads": 4, "attn_impl": "matmul", "max_t
 
 def synthetic_prepared(n: int = 1_000_000, length: int = 300, seed: int = 0):
     """A PreparedData of maze2d-umaze shape (episodes of 300 steps) for sampling cost."""
-    from training.sequence_data import PreparedData
+    from training.method.sequence_data import PreparedData
 
     rng = np.random.default_rng(seed)
     n = n // length * length
@@ -209,7 +209,7 @@ def synthetic_prepared(n: int = 1_000_000, length: int = 300, seed: int = 0):
 def make_cpu_step(variant: str, data=None, plans: np.ndarray | None = None):
     """One CPU-preset training step. ``variant``: dt-fp32 | dt-bf16 | dt-bf16-nodropout |
     dt-bf16-fused-adamw | dtpro-fused-bf16 | trainer-dt-bf16 | trainer-dtpro-fused-bf16."""
-    from training.sequence_data import sample_policy_batch
+    from training.method.sequence_data import sample_policy_batch
 
     dtpro = "dtpro" in variant
     bf16 = "bf16" in variant
@@ -231,7 +231,7 @@ def make_cpu_step(variant: str, data=None, plans: np.ndarray | None = None):
     trainer = variant.startswith("trainer")
 
     def step():
-        if trainer:  # as training/trainer.py: sample, convert, warm-up lr, then the model step
+        if trainer:  # as training/method/trainer.py: sample, convert, warm-up lr, then the model step
             b = sample_policy_batch(data, plans if dtpro else None, B, K, rng)
             b = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in b.items()}
             for g in opt.param_groups:

@@ -47,8 +47,8 @@ def make_bundle(out_root: Path) -> Path:
     from training.config import build_config
     from training.data.d4rl_io import write_d4rl_hdf5
     from training.datagen.maze2d import compute_reference_scores, generate_maze2d
-    from training.export import export_bundle
-    from training.trainer import train
+    from training.export.export import export_bundle
+    from training.method.trainer import train
 
     ds_id = "maze2d-umaze-dense"
     tmp = Path(tempfile.mkdtemp(prefix="bench-server-"))

@@ -1,6 +1,6 @@
 """What `dtpro sweep` costs before any training: Ray's start-up, its memory, and Tune's time per trial.
 
-Starts Ray exactly as a local sweep does (``training.sweep.start_ray``), then runs a grid of no-op
+Starts Ray exactly as a local sweep does (``training.lab.sweep.start_ray``), then runs a grid of no-op
 trials through Tune with the sweep's settings (one CPU each) and compares their wall time with the
 same number of no-op subprocesses started directly (the baseline: what the old bash lanes paid).
 Memory is the resident set (RSS) of every process Ray started, summed by kind: once idle after the
@@ -95,7 +95,7 @@ def main() -> None:
 
     rss0 = _rss_kib(os.getpid())
     t = time.perf_counter()
-    from training.sweep import start_ray
+    from training.lab.sweep import start_ray
 
     start_ray()
     import ray

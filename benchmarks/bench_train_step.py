@@ -1,7 +1,7 @@
 """The policy-stage training step as ``dtpro train`` runs it, per device and per speed switch.
 
 Each variant is the trainer's own step: ``DeviceBatches`` gathering a batch on the device from a
-1M-step dataset, the config's policy (``training.trainer.build_policy``), bf16 autocast or fp32,
+1M-step dataset, the config's policy (``training.method.trainer.build_policy``), bf16 autocast or fp32,
 AdamW, gradient clipping, one loss kept on the device. The baseline is the default config's step in
 fp32 on the same device, measured in the same process in interleaved rounds (noise hits all alike):
 
@@ -30,8 +30,8 @@ from record import finish, header, load_average, write  # benchmarks/record.py (
 
 from training.config import build_config
 from training.device import autocast, device_info, native_bf16, resolve_device, synchronize
-from training.sequence_data import DeviceBatches, PreparedData
-from training.trainer import build_policy
+from training.method.sequence_data import DeviceBatches, PreparedData
+from training.method.trainer import build_policy
 
 VARIANTS = {
     "fp32": {"bf16": False},

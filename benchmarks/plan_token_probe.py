@@ -115,9 +115,9 @@ def main() -> int:
     import torch
 
     from dtpro_core.rollout import ReplacedPlans
-    from training.evaluate import env_id_of, evaluate_actor, reference_scores
-    from training.torch_actor import TorchActor
-    from training.trainer import load_run
+    from training.method.evaluate import env_id_of, evaluate_actor, reference_scores
+    from training.method.torch_actor import TorchActor
+    from training.method.trainer import load_run
 
     torch.set_num_threads(1)
     art = load_run(args.run_dir)

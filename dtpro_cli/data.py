@@ -79,7 +79,7 @@ def _cmd_data_behaviour(args: argparse.Namespace) -> int:
 
 
 def _cmd_data_card(args: argparse.Namespace) -> int:
-    from training.dataset_card import write_card
+    from training.lab.dataset_card import write_card
 
     for did in args.dataset_ids:
         print(f"wrote {write_card(did, args.data_dir, args.out_dir, args.behaviour_dir)}")

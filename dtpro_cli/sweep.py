@@ -1,4 +1,4 @@
-"""``dtpro sweep STUDY``: a study file's grid of training runs as Ray Tune trials (:mod:`training.sweep`)."""
+"""``dtpro sweep STUDY``: a study file's grid of training runs as Ray Tune trials (:mod:`training.lab.sweep`)."""
 
 from __future__ import annotations
 
@@ -25,8 +25,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     one of its nodes): every node needs this repository and its venv at the same path as here, and
     the datasets in --data-dir.
     """
-    from training.ledger import LEDGER
-    from training.sweep import run_sweep, summary
+    from training.lab.ledger import LEDGER
+    from training.lab.sweep import run_sweep, summary
 
     try:
         import ray  # noqa: F401  (imported again where Tune runs; checked here before any planning)

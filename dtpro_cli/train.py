@@ -79,7 +79,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     """
     from training.config import resolve_numerics
     from training.device import resolve_device
-    from training.ledger import LEDGER, SCRATCH_LEDGER
+    from training.lab.ledger import LEDGER, SCRATCH_LEDGER
 
     cfg = _resolve_config(args, announce=True)
     resolve_device(cfg.device)  # a device this torch cannot use is refused before anything runs
@@ -87,14 +87,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
-    from training.pipeline import train_and_record
+    from training.lab.pipeline import train_and_record
 
     _check_observation_keys(cfg)
     if sys.argv[1:2] == ["train"]:
         cfg.extra.setdefault("command", " ".join(["dtpro", *sys.argv[1:]]))
     ledger_path = Path(args.ledger) if args.ledger else (LEDGER if args.record else SCRATCH_LEDGER)
     if args.skip_if_recorded:
-        from training.ledger import load
+        from training.lab.ledger import load
 
         same = [r for r in load(ledger_path) if r.get("config_hash") == cfg.hash()]
         if same:
@@ -111,7 +111,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _check_observation_keys(cfg: TrainConfig) -> None:
     """The data read as the run will read it, before anything trains: with ``--obs-keys``, the keys in the
     data and the evaluation env observing them, each problem one line; without it, a note when the data's
-    dict observations hold keys the policy will not see (the goal). (training/pipeline.py's preflight
+    dict observations hold keys the policy will not see (the goal). (training/lab/pipeline.py's preflight
     reads the data without the keys; this check covers them.)"""
     from training.data.env_resolution import check_against_env, resolve_eval_env
     from training.data.errors import DatasetError
@@ -137,8 +137,8 @@ def _check_observation_keys(cfg: TrainConfig) -> None:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from training.evaluate import env_id_of, evaluate_actor, reference_scores, suite_reference
-    from training.trainer import load_run
+    from training.method.evaluate import env_id_of, evaluate_actor, reference_scores, suite_reference
+    from training.method.trainer import load_run
 
     art = load_run(args.run_dir)
     actor = art.actor()
@@ -146,7 +146,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     out, _ = evaluate_actor(
         actor, art.normalizer, env_id_of(art.dataset, art.cfg), args.episodes or art.cfg.eval_episodes,
         args.seed if args.seed is not None else art.cfg.eval_seed, target, reference_scores(art.dataset, art.cfg),
-        progress_label="eval", suite=suite_reference(art.dataset, art.cfg),
+        progress_label="eval", suite=suite_reference(art.dataset, art.cfg), reward_model=art.reward_model(),
     )
     print(json.dumps(out, indent=2))
     return 0
@@ -156,8 +156,8 @@ def _cmd_results(args: argparse.Namespace) -> int:
     """Prints the headline table (or, with --ablations, the ablation tables). --readme rewrites the
     README's results block and writes docs/results.md beside it with its figures, so that the README's
     table and the doc it points to always come from the same ledger."""
-    from training import ledger, results
-    from training.ablations import render_ablations
+    from training.lab import ledger, results
+    from training.lab.ablations import render_ablations
 
     rows = ledger.load(Path(args.ledger))
     doc = Path(args.doc) if args.doc else (Path(args.readme).parent / "docs" / "results.md" if args.readme else None)
@@ -166,13 +166,13 @@ def _cmd_results(args: argparse.Namespace) -> int:
         print(render_ablations(clean, args.datasets or results.study_datasets(clean)))
     if args.readme:
         link = os.path.relpath(doc, Path(args.readme).parent).replace(os.sep, "/")
-        from training.query_study import regimes, render_regimes
+        from training.lab.query_study import regimes, render_regimes
 
         changed = ledger.update_readme(Path(args.readme), results.readme_block(rows, link, render_regimes(regimes(rows))))
         print(f"{args.readme}: {'updated' if changed else 'already up to date'}", file=sys.stderr)
     if doc is not None:
         figures = Path(args.figures) if args.figures else doc.parent / "figures"
-        from training.query_study import render_sections
+        from training.lab.query_study import render_sections
 
         for path in results.write_all(rows, doc, figures, args.datasets, source=args.ledger,
                                       extra_sections=render_sections(rows)):
@@ -189,7 +189,7 @@ def _cmd_plans(args: argparse.Namespace) -> int:
     """For a few start states of a DT-Pro Maze2d run: the subgoals plan search found in
     the data next to the subgoals the plan decoder produces from z alone (paper D.4).
     """
-    from training.plan_figure import draw_plans
+    from training.lab.plan_figure import draw_plans
 
     if not (Path(args.run_dir) / "config.json").is_file():
         print(f"error: {args.run_dir} is not a run folder (no config.json); train one with dtpro train", file=sys.stderr)
@@ -248,7 +248,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     """
     import shlex
 
-    from training.export import check_bundle_name, default_bundle_name, export_and_evaluate
+    from training.export.export import check_bundle_name, default_bundle_name, export_and_evaluate
 
     command = "dtpro export " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["export"] else ""
     name = args.name or default_bundle_name(args.run_dir)
@@ -262,7 +262,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     print(f"wrote {out}: normalized score (onnxruntime) {ev.get('normalized_score_mean', float('nan')):.1f} "
           f"± {ev.get('normalized_score_std', float('nan')):.1f} over {ev['n_episodes']} episodes")
     if args.int8:
-        from training.quantize import quantize_bundle, record_bundle_score
+        from training.export.quantize import quantize_bundle, record_bundle_score
 
         q = quantize_bundle(out, out.with_name(out.name + "-int8"), method=args.int8_method,
                             data_dir=args.calibration_data)

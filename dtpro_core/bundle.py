@@ -133,7 +133,7 @@ class Bundle:
         if m.plan_mean is not None and m.plan_std is not None:
             self.plan_standardizer = PlanStandardizer(np.asarray(m.plan_mean, np.float32), np.asarray(m.plan_std, np.float32))
 
-    # ---- the Actor interface (same contract as training.torch_actor.TorchActor)
+    # ---- the Actor interface (same contract as training.method.torch_actor.TorchActor)
     @property
     def context_length(self) -> int:
         return self.manifest.context_length

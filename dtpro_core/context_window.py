@@ -1,7 +1,7 @@
 """The policy's context window, in one place: every path that feeds ``policy.onnx`` builds it here.
 
 Evaluation (:func:`dtpro_core.rollout.run_episodes`), the server (both episode stores, the unbatched
-and the micro-batched step) and int8 calibration (``training/quantize.py``) hold the last K steps of
+and the micro-batched step) and int8 calibration (``training/export/quantize.py``) hold the last K steps of
 an episode in a :class:`ContextRing` and get the model's inputs from :meth:`PolicyInputs.write`,
 so "the served action equals the evaluated action" rests on one implementation of the padding, the
 slot order and the new step's placement, not on several kept in step by tests.
@@ -10,7 +10,7 @@ A window, as the policy reads it (docs/design.md, "The policy and its token layo
 oldest step first, the newest step last with its action slot 0 (not chosen yet); before the
 episode's first step the slots are zeros with attention mask 0 (left padding). The six inputs and
 their dtypes are :data:`POLICY_INPUTS` / :data:`INPUT_DTYPES`, the names ``policy.onnx`` is
-exported with (``training/export.py``).
+exported with (``training/export/export.py``).
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ class OnnxFile(BaseModel):
     quantization: Literal["none", "int8-static", "int8-dynamic"] = "none"
 
 
-# What the plan encoder is asked with at run time (training/models/plan_query.py; docs/decisions.md,
+# What the plan encoder is asked with at run time (training/method/models/plan_query.py; docs/decisions.md,
 # "The plan query"): the paper's R̂_t, or an in-support return from a value net folded into
 # plan_encoder.onnx, which then takes the step's timestep as a third input. A bundle naming any other
 # mode is refused at load: this server does not know how to feed it.

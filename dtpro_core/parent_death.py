@@ -1,7 +1,7 @@
 """Child processes that do not outlive their parent (Linux ``PR_SET_PDEATHSIG``).
 
 Both halves start long-lived children: ``dtpro serve --workers N`` its server workers
-(serving/workers.py), ``dtpro sweep`` its training runs (training/trial.py). Killed parents (even by
+(serving/workers.py), ``dtpro sweep`` its training runs (training/lab/trial.py). Killed parents (even by
 SIGKILL) must not leave those running unseen, and this is the one place that asks the kernel for it;
 it lives below both halves because serving may not import training.
 """

@@ -6,7 +6,8 @@ code, not of two implementations kept in step by hand. The window itself, here a
 is :mod:`dtpro_core.context_window`'s.
 
 Per step t of an episode (docs/design.md, "Evaluation" and "Episodes"):
-  1. R̂_t = target_return − Σ_{i<t} r_i   (reward units; scaled only when fed to a network)
+  1. R̂_t = target_return − Σ_{i<t} r_i   (reward units; scaled only when fed to a network; a run
+     whose RTG tokens are its critic's counts down by the critic's r̂_i instead: ``reward_model``)
   2. z_t = std(f_θ(norm(S_t), q_t)) — one-step replanning (DT-Pro only), standardized with the
      dataset's z mean/std; the query q_t is R̂_t / rtg_scale (the paper's) or, for a bundle whose
      plan query says so, a value net's in-support return from (S_t, t), folded into the encoder
@@ -48,6 +49,14 @@ class Actor(Protocol):
         attention_mask: np.ndarray,
     ) -> np.ndarray:
         """A batch of left-padded windows -> the last step's action (B, act_dim)."""
+
+
+class RewardModel(Protocol):
+    """A reward estimate that replaces the env's reward in R̂ (``rtg_tokens="critic"``: the critic's
+    share of each step, training/method/models/return_critic.py). Called once per step, from t = 0."""
+
+    def __call__(self, t: int, states_norm: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Step t's normalised states (B, obs_dim) and the actions taken (B, act_dim) -> r̂ (B,), reward units."""
 
 
 PLAN_SOURCES = ("real", "zeroed", "shuffled")
@@ -115,10 +124,13 @@ def run_episodes(
     action_high: np.ndarray,
     record_actions: bool = False,
     progress: Callable[[int, int, int], None] | None = None,
+    reward_model: RewardModel | None = None,
 ) -> EpisodeResults:
     """Run one episode in each env (in lockstep, one batched model call per step).
 
     ``progress(t, episodes_done, n_episodes)`` is called after every env step t (for a progress line).
+    With a ``reward_model``, R̂ counts down by its estimate r̂_t instead of the env's reward r_t (the
+    returns reported are still the env's).
     """
     b = len(envs)
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds)]).astype(np.float32)
@@ -141,6 +153,7 @@ def run_episodes(
         action = actor.act(**window.arrays())
         action = np.clip(action, action_low, action_high).astype(np.float32)
         window.set_last_action(action)
+        spent = reward_model(t, states_norm, action) if reward_model is not None else None
         for i in np.flatnonzero(alive):
             o, r, term, trunc, info = envs[i].step(action[i])
             if "success" in info:
@@ -151,7 +164,7 @@ def run_episodes(
                 recorded[i].append(action[i].copy())
             returns[i] += r
             lengths[i] += 1
-            rtg[i] -= r
+            rtg[i] -= r if spent is None else spent[i]
             obs[i] = o
             if term or trunc:
                 alive[i] = False

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The prepared GPU check: DT and DT-Pro at the paper's sizes on maze2d-medium-dense,
-# seed 0, as many of the 100k policy steps as fit in the budget (training/gpu_check.py says how).
+# seed 0, as many of the 100k policy steps as fit in the budget (training/lab/gpu_check.py says how).
 #
 #   bash scripts/gpu_check.sh wheels      # here, before the call: the cp312 wheels the GPU image lacks -> .whl/
-#   bash scripts/gpu_check.sh run OUT [training.gpu_check flags...]   # there: install .whl, run, write OUT
+#   bash scripts/gpu_check.sh run OUT [training.lab.gpu_check flags...]   # there: install .whl, run, write OUT
 #
 # With the session's device tool, one call (carry [".whl"], timeout_s 600, ~9 min of work):
 #   DTPRO_GIT_REV=<clean commit> bash scripts/gpu_check.sh run $OUT --budget-s 480 --bench
@@ -37,10 +37,10 @@ case "${1:-}" in
     mkdir -p "$out"
     (command -v nvidia-smi >/dev/null && nvidia-smi) > "$out/nvidia-smi.txt" 2>&1 || true
     set -o pipefail
-    python3 -m training.gpu_check --out "$out" "$@" 2>&1 | tee "$out/gpu_check.log"
+    python3 -m training.lab.gpu_check --out "$out" "$@" 2>&1 | tee "$out/gpu_check.log"
     ;;
   *)
-    echo "usage: $0 wheels | run OUT [training.gpu_check flags]" >&2
+    echo "usage: $0 wheels | run OUT [training.lab.gpu_check flags]" >&2
     exit 2
     ;;
 esac

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from dtpro_core.scoring import normalized_score
-from training.evaluate import env_id_of, evaluate_actor, reference_scores
-from training.plan_figure import draw_maze
-from training.trainer import load_run
+from training.lab.plan_figure import draw_maze
+from training.method.evaluate import env_id_of, evaluate_actor, reference_scores
+from training.method.trainer import load_run
 
 
 class _PathRecorder:

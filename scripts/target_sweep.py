@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from training.evaluate import env_id_of, evaluate_actor, reference_scores
-from training.ledger import git_rev
-from training.trainer import load_run
+from training.method.evaluate import env_id_of, evaluate_actor, reference_scores
+from training.method.trainer import load_run
+from training.provenance import git_rev
 
 
 def main() -> int:

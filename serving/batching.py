@@ -57,7 +57,7 @@ def batchable(model: LoadedModel) -> tuple[bool, str]:
     checks every row bit for bit alone and in batches before it writes the bundle). Dynamically
     quantized graphs do not: ``DynamicQuantizeLinear`` scales an activation tensor by its range
     *across the batch*, so an episode's action would depend on which other episodes it was batched
-    with (``training/quantize.py``). Such models run each step alone.
+    with (``training/export/quantize.py``). Such models run each step alone.
     """
     dynamic = [f.file for f in model.manifest.files() if f.quantization == "int8-dynamic"]
     if dynamic:

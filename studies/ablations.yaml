@@ -1,6 +1,6 @@
 # The ablation and robustness studies (paper §5.3, App. D.2-D.3; what
 # `scripts/ablation_study.sh` ran in session 6): each variant changes one key of the reference DT-Pro
-# (the dataset config + CPU preset; training/ablations.py assigns a row to its study by that key).
+# (the dataset config + CPU preset; training/lab/ablations.py assigns a row to its study by that key).
 # DT and the default DT-Pro are the reference rows. fp32 (bf16=false) as in session 6, on a CPU without
 # native bf16; the tables keep fp32 and bf16 rows apart. ~15 min per run in fp32 on one thread.
 #   dtpro sweep studies/ablations.yaml                                      # maze2d-umaze-dense, seeds 0 1

@@ -21,7 +21,7 @@
 # THE RULE (applied as written once a dataset has all ten seeds of both methods; before that the row
 # reads "not called"):
 #   With Δ = mean(DT-Pro) − mean(DT) over the seeds and its 95% stratified-bootstrap interval
-#   (training/statistics.py, as the results tables) and Welch's two-sided p:
+#   (training/lab/statistics.py, as the results tables) and Welch's two-sided p:
 #   - DT-Pro HELPS on d if the interval lies above 0 and p < 0.05;
 #   - DT-Pro HURTS on d if the interval lies below 0 and p < 0.05;
 #   - otherwise they TIE (no difference resolved at n = 10).

@@ -10,7 +10,7 @@
 # streams), every row evaluated on the ledger's 50 evaluation seeds with the paper's query, V_τ(S_t, t)
 # and min(R̂_t, V_τ): a paired comparison per seed. Ten seeds.
 #
-# THE RULE (applied as written once all ten seeds are in; training/query_study.py computes it, as for
+# THE RULE (applied as written once all ten seeds are in; training/lab/query_study.py computes it, as for
 # studies/plan_query.yaml): with δ_s = score_c(s) − score_paper(s), c in {value, min_value}:
 #   - c WINS on hopper-medium-replay if the one-sided paired t-test of mean δ > 0 has p < 0.05 AND
 #     P(c > paper) over the seed scores is > 0.7; c LOSES if the two-sided 95% t interval of mean δ

@@ -1,4 +1,4 @@
-# The run-time plan query (training/models/plan_query.py; docs/decisions.md, "The plan query").
+# The run-time plan query (training/method/models/plan_query.py; docs/decisions.md, "The plan query").
 # Written, with its rule, before any of its runs (session 13).
 #
 # Question: does asking the plan encoder for an in-support return beat the paper's query R̂_t?
@@ -12,12 +12,12 @@
 # seed s (a check that the training path did not change; reported, not part of the rule).
 # V_τ: expectile τ = 0.9, 3,000 Adam steps, fixed before the runs (never tuned on evaluation seeds).
 #
-# THE RULE (applied as written, whatever it says; training/query_study.py computes it, and
+# THE RULE (applied as written, whatever it says; training/lab/query_study.py computes it, and
 # `dtpro results --readme README.md` puts it in docs/results.md):
 #   For each dataset d and candidate c in {value, min_value}, with δ_s = score_c(s) − score_paper(s)
 #   over the seeds of d (all ten, or the rule is not applied):
 #   - c WINS on d if the one-sided paired t-test of mean δ > 0 has p < 0.05 AND the probability of
-#     improvement P(c > paper) over the seed scores (training/statistics.py) is > 0.7;
+#     improvement P(c > paper) over the seed scores (training/lab/statistics.py) is > 0.7;
 #   - c LOSES on d if the two-sided 95% t interval of mean δ lies entirely below 0.
 #   c becomes the DT-Pro default (plan_query in the presets) iff it wins on at least one dataset and
 #   loses on none, over ALL datasets of this file (blocks 1 and 2). If both qualify, the one with the

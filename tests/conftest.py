@@ -69,8 +69,8 @@ def _smoke_bundle(data_dir: Path, out: Path, method: str) -> Path:
 
     from dtpro_core.envs.maze2d import make_eval_env
     from training.config import build_config
-    from training.export import export_bundle
-    from training.trainer import train
+    from training.export.export import export_bundle
+    from training.method.trainer import train
 
     cfg = build_config(dataset=DATASET, preset="smoke", data_dir=str(data_dir), run_dir=str(out.parent / f"run-{method}"),
                        eval_episodes=1, method=method)

@@ -7,13 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from training import ledger, results
-from training.ablations import collect, render_ablations
 from training.config import build_config
 from training.data.loading import load_dataset
-from training.pipeline import train_and_record
-from training.plan_search import build_subgoal_dataset
-from training.subgoal_noise import add_subgoal_noise
+from training.lab import ledger, results
+from training.lab.ablations import collect, render_ablations
+from training.lab.pipeline import train_and_record
+from training.method.plan_search import build_subgoal_dataset
+from training.method.subgoal_noise import add_subgoal_noise
 
 DATASET = "maze2d-umaze-dense"
 
@@ -136,7 +136,7 @@ def test_a_seed_rerun_at_a_clean_commit_replaces_the_dirty_row_in_tables(tmp_pat
 
 
 def test_dirty_rows_are_in_no_generated_table_and_the_doc_counts_them(tmp_path):
-    from training.results import render_doc
+    from training.lab.results import render_doc
 
     led = tmp_path / "ledger.jsonl"
     rows = [_row("dt", 0, 30.0), _row("dt", 1, 32.0), _row("dtpro", 0, 40.0), _row("dtpro", 1, 44.0),

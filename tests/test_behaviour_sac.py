@@ -123,7 +123,7 @@ def test_replay_snapshots_of_a_short_run_regenerate_medium_replay(tmp_path, caps
         (n, rs.sha256_file(snaps / n)) for n in names]
 
     # its card names the SAC run that acted it, not the committed medium actor
-    from training.dataset_card import write_card
+    from training.lab.dataset_card import write_card
 
     card = write_card("hopper-medium-replay", tmp_path / "d1", tmp_path / "cards", behaviour_dir=root)
     text = Path(card).read_text()

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from training.budget_study import budget_points, draw_budget_figures
 from training.config import build_config
+from training.lab.budget_study import budget_points, draw_budget_figures
 
 DS = "maze2d-medium-dense"
 

@@ -61,7 +61,7 @@ def test_evaluation_reports_progress_while_it_runs(tiny_dataset_dir, capsys):
     """A long evaluation is not silent: run_episodes feeds a progress line (every 10 s; here every step)."""
     from dtpro_core.features import Normalizer
     from dtpro_core.rollout import run_episodes
-    from training.evaluate import make_envs, progress_printer
+    from training.method.evaluate import make_envs, progress_printer
 
     class Zero:
         context_length, max_timestep, plan_dim = 4, 300, 0

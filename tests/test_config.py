@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from dtpro_cli.main import main
-from training import ledger
 from training.config import ConfigError, TrainConfig, build_config
 from training.config_hash import config_hash
+from training.lab import ledger
 
 LEDGER = Path(__file__).resolve().parents[1] / "results" / "ledger.jsonl"
 DATASET = "maze2d-umaze-dense"

@@ -196,7 +196,7 @@ def test_every_acting_path_feeds_the_policy_the_one_window(sequence, smoke_bundl
 
 def test_calibration_windows_are_the_windows_the_server_acts_on(sequence, smoke_bundle_dir: Path, monkeypatch):
     from training.data.dataset import OfflineDataset
-    from training.quantize import dataset_windows
+    from training.export.quantize import dataset_windows
 
     seq, k = sequence, sequence.k
     n = len(seq.observations)

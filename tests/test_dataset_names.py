@@ -107,7 +107,7 @@ def _write_d4rl_hopper(path: Path, n_episodes: int = 2, seed: int = 0) -> None:
 
 
 def test_dtpro_train_on_a_d4rl_file_prints_and_uses_its_config(tmp_path, capsys, monkeypatch):
-    from training.trainer import default_run_dir
+    from training.method.trainer import default_run_dir
 
     path = tmp_path / "hopper-medium-v2.hdf5"
     _write_d4rl_hopper(path)
@@ -148,7 +148,7 @@ def test_safe_names_hold_no_path():
 
 
 def test_the_sweep_names_a_minari_ids_runs_and_logs_by_the_safe_name(tmp_path):
-    from training.sweep import Study, plan_trials
+    from training.lab.sweep import Study, plan_trials
 
     study = Study.model_validate({"name": "minari", "preset": "smoke", "grid": [
         {"datasets": ["mujoco/hopper/medium-v0", "maze2d-umaze-dense"], "methods": ["dt"], "seeds": [0]}]})

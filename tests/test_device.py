@@ -15,9 +15,9 @@ from dtpro_core.features import Normalizer
 from training.config import ConfigError, build_config, resolve_numerics
 from training.data.loading import load_dataset
 from training.device import native_bf16, resolve_device
-from training.plan_search import build_subgoal_dataset
-from training.sequence_data import DeviceBatches, PreparedData, sample_plan_batch, sample_policy_batch
-from training.trainer import train
+from training.method.plan_search import build_subgoal_dataset
+from training.method.sequence_data import DeviceBatches, PreparedData, sample_plan_batch, sample_policy_batch
+from training.method.trainer import train
 
 DATASET = "maze2d-umaze-dense"
 

@@ -13,8 +13,8 @@ from dtpro_core.bundle import BundleError, load_bundle
 from dtpro_core.envs.maze2d import make_eval_env
 from dtpro_core.features import Normalizer
 from dtpro_core.rollout import run_episodes
-from training.torch_actor import TorchActor
-from training.trainer import load_run
+from training.method.torch_actor import TorchActor
+from training.method.trainer import load_run
 
 DATASET = "maze2d-umaze-dense"
 

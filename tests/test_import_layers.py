@@ -76,7 +76,7 @@ def test_the_walker_sees_lazy_and_module_level_imports():
     # not vacuous: known edges of both kinds are found
     seen = {(m, t, top) for _, m, t, _, top, _ in _graph()}
     assert ("serving.model_registry", "dtpro_core.bundle", True) in seen
-    assert ("dtpro_cli.train", "training.evaluate", False) in seen
+    assert ("dtpro_cli.train", "training.method.evaluate", False) in seen
 
 
 @pytest.mark.parametrize("package", PACKAGES)
@@ -87,6 +87,35 @@ def test_a_package_imports_only_the_layers_below_it(package: str):
         if pkg == package and (top := target.split(".")[0]) in PACKAGES and top != package and top not in ALLOWED[package]
     ]
     assert not wrong, f"{package} may import only {sorted(ALLOWED[package]) or 'none of our packages'}:\n" + "\n".join(wrong)
+
+
+# Inside training, by role (docs/design.md): the method (plan search, sequence data, models, trainer,
+# evaluation) knows nothing of the lab (studies, ledger, statistics, figures) or of export; export
+# reads trained runs but not the lab; the lab may use both. The shared base (training.config,
+# training.device, training.errors, training.provenance, training.data, training.datagen) is below all three.
+TRAINING_ROLES: dict[str, set[str]] = {
+    "training.method": {"training.method"},
+    "training.export": {"training.method", "training.export"},
+    "training.lab": {"training.method", "training.export", "training.lab"},
+}
+
+
+def _role(module: str) -> str | None:
+    return next((r for r in TRAINING_ROLES if module == r or module.startswith(r + ".")), None)
+
+
+@pytest.mark.parametrize("role", sorted(TRAINING_ROLES))
+def test_training_roles_import_one_way(role: str):
+    wrong = [
+        f"{module}:{line} imports {target}"
+        for pkg, module, target, line, _, _ in _graph()
+        if _role(module) == role and (other := _role(target)) is not None and other not in TRAINING_ROLES[role]
+    ]
+    assert not wrong, f"{role} may import only {sorted(TRAINING_ROLES[role])} of training's roles:\n" + "\n".join(wrong)
+    # the base imports no role at all
+    base = [f"{module}:{line} imports {target}" for pkg, module, target, line, _, _ in _graph()
+            if pkg == "training" and _role(module) is None and _role(target) is not None]
+    assert not base, "training's shared base must not import a role:\n" + "\n".join(base)
 
 
 def test_the_cli_dispatches_lazily():
@@ -233,4 +262,4 @@ def test_the_circle_check_sees_a_lazy_two_file_circle():
     assert _circles(edges) == [{"a", "b"}]
     assert _circles({"a": {"b"}, "b": set()}) == []
     seen = _runtime_edges()
-    assert "training.config" in seen["training.trainer"] and "training.config" not in seen["training.device"]
+    assert "training.config" in seen["training.method.trainer"] and "training.config" not in seen["training.device"]

@@ -202,7 +202,7 @@ def test_medium_replay_without_snapshots_or_buffer_says_what_is_missing(tmp_path
 def test_delayed_dtpro_run_relabels_rtg_with_the_critic_and_records_it(tmp_path, behaviour_dir):
     from dtpro_cli.main import main
     from training.config import build_config
-    from training.pipeline import train_and_record
+    from training.lab.pipeline import train_and_record
 
     out = tmp_path / "data"
     for did in ("hopper-medium", "hopper-medium-delayed"):
@@ -256,8 +256,8 @@ def test_a_delayed_hopper_bundle_is_served_and_driven_over_http(tmp_path, behavi
     from clients.driver import drive
     from dtpro_cli.main import main
     from training.config import build_config
-    from training.export import export_bundle
-    from training.trainer import train
+    from training.export.export import export_bundle
+    from training.method.trainer import train
 
     out = tmp_path / "data"
     assert main(["data", "make", "hopper-medium-delayed", "--steps", "600", "--out-dir", str(out),
@@ -279,10 +279,52 @@ def test_a_delayed_hopper_bundle_is_served_and_driven_over_http(tmp_path, behavi
     # over HTTP, step by step, the same episodes as the bundle run in process on the same seeds
     from dtpro_core.bundle import load_bundle
     from dtpro_core.features import Normalizer
-    from training.evaluate import evaluate_actor
+    from training.method.evaluate import evaluate_actor
 
     bundle = load_bundle(models / "hopper-smoke")
     norm = Normalizer.from_dict(bundle.manifest.model_dump())
     ev, res = evaluate_actor(bundle, norm, "hopper-medium-delayed", 2, 5, report.target_return, None)
     assert [e.length for e in report.episodes] == res.lengths.tolist()
     np.testing.assert_allclose([e.return_ for e in report.episodes], res.returns, rtol=1e-6)
+
+
+def test_critic_tokens_train_on_the_critics_rtg_act_with_its_estimate_and_refuse_export(tmp_path, behaviour_dir):
+    """Alg. 2 in full on a delayed dataset: tokens and encoder input are R̃, evaluation needs the critic
+    (load_run restores it), and a bundle, which cannot carry it yet, is refused by name."""
+    from dtpro_cli.main import main
+    from training.config import build_config
+    from training.errors import UnsupportedExportError
+    from training.export.export import export_bundle
+    from training.lab.pipeline import train_and_record
+    from training.method.evaluate import evaluate_run
+    from training.method.models.return_critic import predict_rtg
+    from training.method.trainer import load_run, train
+
+    out = tmp_path / "data"
+    for did in ("hopper-medium", "hopper-medium-delayed"):
+        assert main(["data", "make", did, "--steps", "800", "--out-dir", str(out), "--behaviour-dir",
+                     str(behaviour_dir), "--no-progress"]) == 0
+    cfg = build_config(dataset="hopper-medium-delayed", preset="smoke", data_dir=str(out),
+                       overrides=["critic_steps=20", "critic_lr=3e-3", "rtg_tokens=critic", "bf16=false"],
+                       run_dir=str(tmp_path / "run"))
+    res = train_and_record(cfg, ledger_path=tmp_path / "ledger.jsonl", quiet=True)
+    assert res["method"] == "dtpro-critic-rtg-critic-tokens"
+    assert res["normalized_score_zeroed_z"] is not None and res["normalized_score_shuffled_z"] is not None
+    art = load_run(tmp_path / "run")
+    assert art.critic is not None and art.reward_model() is not None
+    ds = art.dataset
+    starts, ends = ds.episode_bounds()
+    flat = ds.returns_to_go()
+    assert np.all(flat[starts] == flat[ends - 1])  # the delayed data's own RTG: G, flat to the last step
+    tilde = predict_rtg(art.critic, art.normalizer.states(ds.observations), ds.actions.astype(np.float32), starts,
+                        ends, ds.episode_returns(), art.cfg.rtg_scale)
+    assert np.abs(tilde - flat).max() > 1.0  # the critic's R̃ differs from the flat RTG
+    resumed = train(art.cfg, quiet=True)  # finished: every stage loads; the arrays both stages sampled from
+    np.testing.assert_allclose(resumed.data.rtg, art.normalizer.rtg(tilde).astype(np.float32), rtol=1e-6)
+    with pytest.raises(ValueError, match="needs critic="):
+        evaluate_run(art.policy, art.coder, art.normalizer, ds, art.cfg, art.target_return, art.plan_stats)
+    again = evaluate_run(art.policy, art.coder, art.normalizer, ds, art.cfg, art.target_return, art.plan_stats,
+                         critic=art.critic)
+    assert again["normalized_score_mean"] == pytest.approx(res["normalized_score"], abs=1e-6)
+    with pytest.raises(UnsupportedExportError, match="rtg_tokens='critic'"):
+        export_bundle(art, tmp_path / "bundle", "b", {}, 1000, np.full(3, -1.0), np.full(3, 1.0))

@@ -199,7 +199,7 @@ def test_a_d4rl_maze2d_file_is_converted_into_the_env_frame_and_says_so(d4rl_dir
     goal = np.array(conv["goal_after_conversion"])
     np.testing.assert_allclose(ds.rewards, maze2d_reward(ds.observations[:, :2], goal, "dense"), atol=1e-5)
     # ... and the dataset card says what was converted
-    from training.dataset_card import write_card
+    from training.lab.dataset_card import write_card
 
     card = write_card("maze2d-umaze-dense-v1", d4rl_dir, d4rl_dir / "cards").read_text()
     assert "| frame conversion | observations, actions, infos/goal (for the checks; not kept) from `d4rl-maze2d-mujoco-py` to `gymnasium-robotics-pointmaze`" in card

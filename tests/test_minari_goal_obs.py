@@ -273,7 +273,7 @@ def test_a_manifest_layout_must_name_obs_dim_values_in_good_keys(trained):
 def test_an_int8_copy_calibrates_on_the_keys_and_is_scored_on_the_keyed_env(trained, tmp_path):
     """Static int8 calibrates on the bundle's dataset read with its layout, and scores on the env observing it."""
     from dtpro_core.bundle import load_bundle
-    from training.quantize import bundle_score, quantize_bundle
+    from training.export.quantize import bundle_score, quantize_bundle
 
     bundle = load_bundle(quantize_bundle(trained["models"] / GOAL, tmp_path / "int8", method="static", calibration_windows=64))
     assert [p.model_dump() for p in bundle.manifest.observation_layout] == LAYOUT

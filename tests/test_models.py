@@ -10,8 +10,8 @@ import math
 import pytest
 import torch
 
-from training.models.decision_transformer import DecisionTransformer, LastActionPolicy, PolicyConfig
-from training.models.plan_coder import (
+from training.method.models.decision_transformer import DecisionTransformer, LastActionPolicy, PolicyConfig
+from training.method.models.plan_coder import (
     PlanCoder,
     PlanCoderConfig,
     PlanDecoder,
@@ -362,7 +362,7 @@ def test_rtg_decoder_reads_every_subgoal_from_z(impl: str) -> None:
 def test_subgoal_decode_errors_show_z_carries_the_plan() -> None:
     """After a little training on a plan that is a function of the state, a shuffled z decodes every
     subgoal worse than the real z with RTG queries."""
-    from training.models.plan_coder import subgoal_decode_errors
+    from training.method.models.plan_coder import subgoal_decode_errors
 
     torch.manual_seed(0)
     coder = PlanCoder(PlanCoderConfig(OBS, PLAN, N_SUB, contrastive_weight=0.0, encoder_hidden=32, decoder_embed=32,
@@ -494,7 +494,7 @@ def test_one_attention_default_and_one_set_of_choices_for_config_and_models() ->
     from typing import get_args
 
     from training.config import TrainConfig
-    from training.models.choices import DEFAULT_ATTN_IMPL, PLAN_TOKEN_MODES
+    from training.config_choices import DEFAULT_ATTN_IMPL, PLAN_TOKEN_MODES
 
     assert TrainConfig().attn_impl == PolicyConfig(OBS, ACT, PLAN).attn_impl == DEFAULT_ATTN_IMPL
     assert PlanCoderConfig(OBS, PLAN, N_SUB).attn_impl == DEFAULT_ATTN_IMPL
@@ -503,12 +503,12 @@ def test_one_attention_default_and_one_set_of_choices_for_config_and_models() ->
 
 
 def test_each_model_config_is_a_plain_copy_of_the_run_configs_same_named_fields() -> None:
-    """One vocabulary (training/models/config_copy.py): the fields each model config shares with
+    """One vocabulary (training/method/models/config_copy.py): the fields each model config shares with
     TrainConfig, by name, and their values copied as they are. A new field on either side that takes
     a name of the other fails here, before it silently copies (say a critic ``n_heads`` the policy's)."""
     from training.config import TrainConfig, build_config
-    from training.models.return_critic import CriticConfig
-    from training.trainer import build_plan_coder, build_policy, policy_config
+    from training.method.models.return_critic import CriticConfig
+    from training.method.trainer import build_plan_coder, build_policy, policy_config
 
     shared = {
         PolicyConfig: {"plan_dim", "context_length", "max_timestep", "embed_dim", "n_layers", "n_heads", "dropout",

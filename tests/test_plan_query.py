@@ -1,4 +1,4 @@
-"""The run-time plan query (training/models/plan_query.py): each mode computes the same z in the torch
+"""The run-time plan query (training/method/models/plan_query.py): each mode computes the same z in the torch
 evaluation, the ONNX bundle and the server; V_τ fits an upper expectile; the coverage figures say
 where queries fall; a bundle with a mode the server does not know is refused; and the critic takes
 stage 1's seed."""
@@ -21,7 +21,7 @@ from dtpro_core.features import Normalizer
 from dtpro_core.rollout import run_episodes
 from serving.client import DTProClient
 from training.config import ConfigError, build_config
-from training.trainer import load_run, train
+from training.method.trainer import load_run, train
 
 DATASET = "maze2d-umaze-dense"
 HORIZON = 300
@@ -30,7 +30,7 @@ HORIZON = 300
 @pytest.fixture(scope="module")
 def value_bundle(tiny_dataset_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A smoke DT-Pro run with the min(R̂, V) query and its bundle: (run dir, bundle dir)."""
-    from training.export import export_bundle
+    from training.export.export import export_bundle
 
     root = tmp_path_factory.mktemp("value-query")
     cfg = build_config(dataset=DATASET, preset="smoke", data_dir=str(tiny_dataset_dir), run_dir=str(root / "run"),
@@ -131,7 +131,7 @@ def test_the_paper_query_keeps_the_hash_it_had():
 
 
 def test_v_fits_the_upper_expectile_of_the_return_from_each_state():
-    from training.models.plan_query import fit_value
+    from training.method.models.plan_query import fit_value
 
     # two kinds of state: returns-to-go U(0, 1) from one, U(2, 3) from the other
     rng = np.random.default_rng(0)
@@ -148,8 +148,8 @@ def test_v_fits_the_upper_expectile_of_the_return_from_each_state():
 
 
 def test_coverage_places_queries_against_the_data():
-    from training.plan_coverage import CoverageIndex, coverage
-    from training.sequence_data import PreparedData
+    from training.method.plan_coverage import CoverageIndex, coverage
+    from training.method.sequence_data import PreparedData
 
     n = 2000
     rng = np.random.default_rng(0)
@@ -186,7 +186,7 @@ def test_a_run_with_stage1_seed_trains_the_critic_of_the_run_with_that_seed(tiny
 def test_the_peer_dt_of_transformers_trains_in_our_loop_and_acts_through_our_evaluator(tiny_dataset_dir, tmp_path):
     from transformers import DecisionTransformerModel
 
-    from training.evaluate import evaluate_run
+    from training.method.evaluate import evaluate_run
 
     cfg = build_config(dataset=DATASET, preset="smoke", method="dt-transformers", data_dir=str(tiny_dataset_dir),
                        run_dir=str(tmp_path / "peer"), eval_episodes=1,
@@ -206,7 +206,7 @@ def test_the_peer_dt_of_transformers_trains_in_our_loop_and_acts_through_our_eva
 
 
 def test_a_row_trained_with_eval_every_carries_its_learning_curve_ending_at_its_score(tiny_dataset_dir, tmp_path):
-    from training.pipeline import train_and_record
+    from training.lab.pipeline import train_and_record
 
     cfg = build_config(dataset=DATASET, preset="smoke", method="dt", data_dir=str(tiny_dataset_dir),
                        run_dir=str(tmp_path / "curve"), eval_episodes=1,
@@ -221,8 +221,8 @@ def test_a_row_trained_with_eval_every_carries_its_learning_curve_ending_at_its_
 def _study_rows(delta_value: dict[str, float], seeds=range(10), drop: tuple[str, int] | None = None) -> list[dict]:
     """Ledger rows of studies/plan_query.yaml: paper ~ N(40, 5) per seed; value = paper + delta (+ noise);
     min_value = paper exactly."""
-    from training.query_study import STUDY, study_cells, study_variant
-    from training.sweep import load_study
+    from training.lab.query_study import STUDY, study_cells, study_variant
+    from training.lab.sweep import load_study
 
     study = load_study(STUDY)
     rng = np.random.default_rng(0)
@@ -244,8 +244,8 @@ def _study_rows(delta_value: dict[str, float], seeds=range(10), drop: tuple[str,
 
 
 def test_the_plan_query_rule_is_applied_as_the_study_file_writes_it():
-    from training.query_study import STUDY, study_cells, verdict
-    from training.sweep import load_study
+    from training.lab.query_study import STUDY, study_cells, verdict
+    from training.lab.sweep import load_study
 
     study = load_study(STUDY)
     datasets = [d for d, _ in study_cells(study)]
@@ -270,8 +270,8 @@ def test_the_plan_query_rule_is_applied_as_the_study_file_writes_it():
 def _replay_rows(dtpro_gain: float, zeroed_drop: float, seeds: range = range(10)) -> list[dict]:
     """Ledger rows of studies/medium_replay.yaml's first dataset: DT ~ N(50, 5); DT-Pro = DT's seed + gain
     (+ noise); zeroed z scores `zeroed_drop` below real z, shuffled z 10 below."""
-    from training.query_study import REPLAY_STUDY, study_variant
-    from training.sweep import load_study
+    from training.lab.query_study import REPLAY_STUDY, study_variant
+    from training.lab.sweep import load_study
 
     study = load_study(REPLAY_STUDY)
     d = study.grid[0].datasets[0]
@@ -290,8 +290,8 @@ def _replay_rows(dtpro_gain: float, zeroed_drop: float, seeds: range = range(10)
 
 
 def test_the_medium_replay_rule_calls_help_only_with_the_plan_doing_the_work():
-    from training.query_study import REPLAY_STUDY, replay_verdict
-    from training.sweep import load_study
+    from training.lab.query_study import REPLAY_STUDY, replay_verdict
+    from training.lab.sweep import load_study
 
     study = load_study(REPLAY_STUDY)
     d = study.grid[0].datasets[0]

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import training.rtg_search as rtg_search_module
+import training.method.exact_plan_search as rtg_search_module
 from training.data.dataset import OfflineDataset
-from training.plan_search import (
+from training.method.plan_search import (
     SubgoalDataset,
     build_subgoal_dataset,
     decay_factors,

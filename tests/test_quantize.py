@@ -1,4 +1,4 @@
-"""int8 bundles (training.quantize): a verified, honestly labelled copy whose actions stay close to fp32,
+"""int8 bundles (training.export.quantize): a verified, honestly labelled copy whose actions stay close to fp32,
 and (static, the default) do not depend on which episodes share a batch.
 
 Tolerances come from measurement (docs/onnx.md, ``benchmarks/bench_model_latency.py --quant``): on the
@@ -23,7 +23,7 @@ import pytest
 from dtpro_core.bundle import Bundle, BundleError, load_bundle
 from dtpro_core.features import Normalizer
 from dtpro_core.rollout import run_episodes
-from training.quantize import (
+from training.export.quantize import (
     CalibrationDataMissing,
     action_error,
     batch_invariance,
@@ -204,10 +204,10 @@ def test_matmul_attention_export_keeps_parity(smoke_bundle_dir: Path, tmp_path: 
     import onnxruntime as ort
     import torch
 
-    from training.export import POLICY_INPUTS, export_onnx
-    from training.models.decision_transformer import LastActionPolicy
-    from training.torch_actor import TorchActor
-    from training.trainer import load_run
+    from training.export.export import POLICY_INPUTS, export_onnx
+    from training.method.models.decision_transformer import LastActionPolicy
+    from training.method.torch_actor import TorchActor
+    from training.method.trainer import load_run
 
     art = load_run(smoke_bundle_dir.parent / "run-dtpro")
     policy, k = art.policy.eval(), art.cfg.context_length

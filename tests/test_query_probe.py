@@ -1,8 +1,8 @@
-"""The plan-query probe (training/query_probe.py): what it changes, and its rule."""
+"""The plan-query probe (training/lab/query_probe.py): what it changes, and its rule."""
 
 import numpy as np
 
-from training.query_probe import ScaledQuery, verdict
+from training.lab.query_probe import ScaledQuery, verdict
 
 
 class _Recorder:

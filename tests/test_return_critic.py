@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from training.models.return_critic import CriticConfig, predict_rtg, train_critic, uniform_rtg
+from training.method.models.return_critic import CriticConfig, predict_rtg, train_critic, uniform_rtg
 
 
 def _delayed_problem(seed: int = 0, n_eps: int = 150):
@@ -46,7 +46,7 @@ def test_critic_recovers_the_reward_timing_that_uniform_spreading_misses():
 
 
 def test_untrained_critic_is_the_uniform_spread():
-    from training.models.return_critic import ReturnDecompositionDT
+    from training.method.models.return_critic import ReturnDecompositionDT
 
     states, actions, starts, ends, returns, _ = _delayed_problem(n_eps=5)
     model = ReturnDecompositionDT(3, 2, CriticConfig(context_length=8, critic_embed=16, critic_layers=1,
@@ -105,8 +105,8 @@ def test_critic_numerics_follow_bf16_and_enter_the_hash_only_where_they_change_t
 
 
 def test_tables_tell_the_old_bf16_critic_apart_only_where_it_differs():
-    from training.ablations import config_diff
     from training.config import build_config
+    from training.lab.ablations import config_diff
 
     def saved(dataset: str, *sets: str) -> tuple[dict, dict]:
         """(as a row from before the key saved it, the current config as a table's reference)"""

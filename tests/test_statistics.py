@@ -1,5 +1,5 @@
-"""The results statistics (training/statistics.py) on hand-checkable inputs, and the tables and figure
-that `dtpro results` generates from them (training/results.py): default variant only, clean rows only."""
+"""The results statistics (training/lab/statistics.py) on hand-checkable inputs, and the tables and figure
+that `dtpro results` generates from them (training/lab/results.py): default variant only, clean rows only."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from training import ledger, results
-from training import statistics as st
 from training.config import build_config
+from training.lab import ledger, results
+from training.lab import statistics as st
 
 DATASET = "maze2d-umaze-dense"
 
@@ -162,7 +162,7 @@ def test_results_command_writes_the_headline_readme_the_doc_and_the_seed_plot(tm
     text = readme.read_text()
     block = text.split(ledger.README_START)[1].split(ledger.README_END)[0]
     assert f"| {DATASET} | 3 / 3 | 31.0 ± 1.0 | 42.0 ± 2.0 |" in block
-    # above it, the plain statement per regime (training/query_study.py), from the same rows
+    # above it, the plain statement per regime (training/lab/query_study.py), from the same rows
     assert f"| maze, dense rewards | {DATASET} | 31.0 ± 1.0 (n=3) | – | 42.0 ± 2.0 (n=3) |" in block
     assert block.index("Where DT-Pro helps, per regime") < block.index(f"| {DATASET} | 3 / 3 |")
     assert "| method |" not in block and "94.0" not in block  # one headline table, not every variant

@@ -1,6 +1,6 @@
 """``dtpro sweep`` on a real local Ray: trials are ``dtpro train`` runs, resumable, failures contained.
 
-Ray is started once for the module (training.sweep.start_ray, what a sweep calls itself; a sweep
+Ray is started once for the module (training.lab.sweep.start_ray, what a sweep calls itself; a sweep
 leaves a Ray it did not start running). Every trial is a smoke-preset run on the tiny generated
 dataset of tests/conftest.py, into a temporary ledger and runs folder.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from dtpro_cli.main import main as cli_main
-from training import ledger
+from training.lab import ledger
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "studies" / "smoke.yaml"
@@ -37,7 +37,7 @@ def sweep(*args: str) -> tuple[int, str]:
 def local_ray():
     import ray
 
-    from training.sweep import start_ray
+    from training.lab.sweep import start_ray
 
     started = start_ray()
     yield
@@ -200,7 +200,7 @@ def test_an_install_without_ray_says_which_extra_to_install(tmp_path):
 
 def test_trials_run_block_by_block_and_seed_by_seed():
     """An interrupted study has each cell of a block at about the same number of seeds."""
-    from training.sweep import load_study, plan_trials
+    from training.lab.sweep import load_study, plan_trials
 
     path = Path(__file__).resolve().parent.parent / "studies" / "budget_medium.yaml"
     trials = plan_trials(load_study(path), path)
@@ -209,11 +209,11 @@ def test_trials_run_block_by_block_and_seed_by_seed():
 
 
 def test_a_trial_trains_at_the_sweeps_priority_not_at_ray_workers_nice_15():
-    from training.trial import _driver_priority
+    from training.lab.trial import _driver_priority
 
     code = "import os, subprocess, sys; os.nice(15); print(subprocess.run([sys.executable, '-c', " \
            "'import os; print(os.nice(0))'], preexec_fn=PRE, capture_output=True, text=True).stdout.strip())"
-    script = ("from training.trial import _driver_priority\nPRE = _driver_priority(0)\n" + code)
+    script = ("from training.lab.trial import _driver_priority\nPRE = _driver_priority(0)\n" + code)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
                          cwd=Path(__file__).resolve().parent.parent)
     assert out.returncode == 0, out.stderr

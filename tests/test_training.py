@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from training import ledger, results
 from training.config import TrainConfig, build_config
 from training.device import native_bf16
-from training.pipeline import train_and_record
-from training.sequence_data import PreparedData, sample_policy_batch
-from training.trainer import encode_all, load_run, train
+from training.lab import ledger, results
+from training.lab.pipeline import train_and_record
+from training.method.sequence_data import PreparedData, sample_policy_batch
+from training.method.trainer import encode_all, load_run, train
 
 DATASET = "maze2d-umaze-dense"
 
@@ -88,7 +88,7 @@ def test_stage2_leaves_the_frozen_encoder_untouched(tiny_dataset, tmp_path):
 
 
 def test_killed_run_resumes_to_identical_weights(tiny_dataset, tmp_path, monkeypatch):
-    import training.loop as loop_mod
+    import training.method.loop as loop_mod
 
     ref = train(smoke_cfg(tiny_dataset, tmp_path / "a", stage2_steps=7), quiet=True)
 
@@ -320,7 +320,7 @@ def test_skip_if_recorded_does_not_train_a_config_twice(tiny_dataset, tmp_path, 
     assert cli_main([*args, "--run-dir", str(tmp_path / "a")]) == 0
     assert len(ledger.load(led)) == 1
     # bf16 "auto" (the presets' default) never asks for emulated bf16, so it never warns
-    from training.trainer import native_bf16
+    from training.method.trainer import native_bf16
     assert "[warn] bf16 autocast is on" not in capsys.readouterr().err
     # same config (another run dir does not change it): skipped, nothing trained
     assert cli_main([*args, "--run-dir", str(tmp_path / "b")]) == 0
@@ -394,7 +394,7 @@ def test_rollout_figure_draws_one_panel_per_run_with_its_own_score(tiny_dataset,
                           cwd=root, capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
     assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"\x89PNG"
-    from training.evaluate import evaluate_run
+    from training.method.evaluate import evaluate_run
 
     ev = evaluate_run(art.policy, art.coder, art.normalizer, art.dataset, art.cfg.__class__(
         **{**art.cfg.to_dict(), "eval_episodes": 2}), art.target_return, art.plan_stats)
@@ -402,7 +402,7 @@ def test_rollout_figure_draws_one_panel_per_run_with_its_own_score(tiny_dataset,
 
 
 def test_attention_and_residual_dropout_have_their_own_keys_and_old_configs_keep_their_hash():
-    from training.trainer import build_policy
+    from training.method.trainer import build_policy
 
     base = build_config(dataset=DATASET, preset="cpu")
     off = build_config(dataset=DATASET, preset="cpu", overrides=["attn_dropout=0", "resid_dropout=0.0"])

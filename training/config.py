@@ -26,21 +26,28 @@ from pydantic.dataclasses import dataclass
 
 from dtpro_core.manifest import PlanQuery
 from dtpro_core.observation import check_keys
+from training.config_choices import (
+    DEFAULT_ATTN_IMPL,
+    AttnImpl,
+    DecoderQueries,
+    PlanEmbed,
+    PlanTokenLayout,
+)
 from training.config_hash import (
-    NOT_HASHED,  # noqa: F401 (re-exported: training/sweep.py reads it from here)
+    NOT_HASHED,  # noqa: F401 (re-exported: training/lab/sweep.py reads it from here)
     config_hash,
     critic_numerics_matter,
     with_legacy_defaults,
 )
 from training.errors import ConfigError, RunNotFoundError  # noqa: F401 (re-exported: callers import both from here)
-from training.models.choices import DEFAULT_ATTN_IMPL, AttnImpl, DecoderQueries, PlanEmbed, PlanTokenLayout
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
-# The run-level choice fields (the model's own choices are training/models/choices.py's).
-Method = Literal["dtpro", "dt", "dt-transformers"]  # the last: transformers' DT (training/models/peer_dt.py)
+# The run-level choice fields (the model's own choices are training/config_choices.py's).
+Method = Literal["dtpro", "dt", "dt-transformers"]  # the last: transformers' DT (training/method/models/peer_dt.py)
 SubgoalMethod = Literal["rtg", "random", "fixed"]
 RtgSource = Literal["dataset", "critic", "uniform"]
+RtgTokens = Literal["data", "critic"]
 CriticNumerics = Literal["run", "bf16"]
 Bf16Setting = bool | Literal["auto"]
 
@@ -91,11 +98,16 @@ class TrainConfig:
     n_subgoals: Positive = 5  # n in Alg. 1; the paper uses 5–10
     fixed_interval: int = 0  # steps between subgoals for "fixed"; 0 = spread over the rest of the episode
     subgoal_noise_share: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0  # robustness study (App. D.3): share of subgoal labels given noise
-    subgoal_noise_std: Annotated[float, Field(ge=0.0)] = 1.0  # that noise's std in dataset state stds (training/subgoal_noise.py)
+    subgoal_noise_std: Annotated[float, Field(ge=0.0)] = 1.0  # that noise's std in dataset state stds (training/method/subgoal_noise.py)
 
     # ---- sparse rewards (paper §4.4; docs/design.md, "Sparse and delayed rewards"): which returns-to-go plan search runs on
     rtg_source: RtgSource = "dataset"  # "dataset" (the data's own), "critic" (a return-predicting DT relabels
     #                               them: delayed/sparse rewards) or "uniform" (G spread evenly; ablation)
+    # which returns-to-go the policy's RTG tokens and the plan encoder's input are: "data" the dataset's own
+    # (with delayed rewards a constant G until the last step; no critic at run time), or "critic" the
+    # critic's R̃ (Alg. 2 in full, rtg_source "critic" only), and at run time R̂_t = target − Σ_{i<t} r̂_i
+    # with r̂ the critic's causal share of each step (docs/decisions.md, "Algorithm 2 in full")
+    rtg_tokens: RtgTokens = "data"
     critic_steps: int = 2_000  # optimiser steps of the return-decomposition critic
     critic_batch_episodes: int = 16  # whole episodes per critic step
     critic_embed: int = 64  # critic width (2 layers, 4 heads, K = context_length)
@@ -124,7 +136,7 @@ class TrainConfig:
     stage1_weight_decay: float = 1e-4
     stage1_warmup_steps: int = 1_000  # linear LR warm-up
 
-    # ---- the run-time plan query (training/models/plan_query.py; docs/decisions.md, "The plan query")
+    # ---- the run-time plan query (training/method/models/plan_query.py; docs/decisions.md, "The plan query")
     plan_query: PlanQuery = "paper"  # what the encoder is asked with at run time: "paper" R̂_t = target − Σr
     #                    (§4.3), "value" V_τ(S_t, t), "min_value" min(R̂_t, V_τ(S_t, t)); training z is
     #                    always the data's own (hindsight) R_t
@@ -180,6 +192,9 @@ class TrainConfig:
                 raise ValueError(f"{width}={getattr(self, width)} must be divisible by {heads}={getattr(self, heads)}")
         if self.plan_query != "paper" and self.method != "dtpro":
             raise ValueError(f"plan_query={self.plan_query!r} needs method='dtpro' (plain DT has no plan encoder)")
+        if self.rtg_tokens == "critic" and (self.method != "dtpro" or self.rtg_source != "critic"):
+            raise ValueError(f"rtg_tokens='critic' needs method='dtpro' and rtg_source='critic' (got method="
+                             f"{self.method!r}, rtg_source={self.rtg_source!r}): the tokens are the critic's R̃")
         return self
 
     # ------------------------------------------------------------------ helpers

@@ -1,10 +1,10 @@
 """The ledger's name for a config: its hash and variant, and what a saved config means by keys it lacks.
 
-The ledger (training/ledger.py) groups runs by ``config_hash`` and, without the seed, by ``variant``,
+The ledger (training/lab/ledger.py) groups runs by ``config_hash`` and, without the seed, by ``variant``,
 and a committed row never changes. So every key added to :class:`training.config.TrainConfig` after
 rows were recorded needs a rule here that leaves those rows' hashes as they were; tests/test_config.py
 recomputes the hash of every committed row from its stored ``config`` with :func:`config_hash`.
-(What a DT-Pro row meant by a *design* switch it lacks is :data:`training.ledger.LEGACY_DESIGN`.)
+(What a DT-Pro row meant by a *design* switch it lacks is :data:`training.lab.ledger.LEGACY_DESIGN`.)
 """
 
 from __future__ import annotations
@@ -25,9 +25,10 @@ HASH_NEUTRAL: dict[str, Any] = {
     "attn_dropout": -1.0, "resid_dropout": -1.0,
     "env": None,  # the evaluation env taken from the data: rows before it keep their hash
     "obs_keys": None,  # a Minari dict observation read as its "observation" key alone, as before the key
-    # the run-time plan query (training/models/plan_query.py): "paper" trains no value net
+    # the run-time plan query (training/method/models/plan_query.py): "paper" trains no value net
     "plan_query": "paper", "value_expectile": 0.9, "value_steps": 3_000, "value_hidden": 256, "value_lr": 1e-3,
     "value_batch_size": 1_024,
+    "rtg_tokens": "data",  # the dataset's RTG in the tokens, as every run before the key (Alg. 2 in part)
 }
 
 # What a saved config (config.json, a ledger row) meant by a key it does not hold: the default of the

@@ -17,3 +17,7 @@ class RunNotFoundError(UserError, FileNotFoundError):
 
 class BundleNameError(UserError, ValueError):
     """A bundle name that is not one folder name (it names the folder and the model in the API)."""
+
+
+class UnsupportedExportError(UserError, ValueError):
+    """A run that a bundle cannot yet reproduce (what it needs at run time has no ONNX form yet)."""

@@ -25,7 +25,7 @@ def _torch_models(bundle_dir: Path, run_dir: Path | None) -> tuple[Any, Any, str
     import torch
 
     from training.config import TrainConfig
-    from training.trainer import build_plan_coder, build_policy
+    from training.method.trainer import build_plan_coder, build_policy
 
     m = read_manifest(bundle_dir)
     run_dir = run_dir or (Path(m.training_config["run_dir"]) if m.training_config.get("run_dir") else None)
@@ -53,7 +53,7 @@ def naive_app(bundle_dir: Path, run_dir: Path | None) -> Any:
 
     from fastapi import FastAPI, HTTPException
 
-    from training.torch_actor import TorchActor
+    from training.method.torch_actor import TorchActor
 
     m = read_manifest(bundle_dir)
     import torch

@@ -17,7 +17,7 @@ found and how to name the env. :func:`check_against_env` then compares the data 
 Data read with ``--obs-keys`` (a dict observation's keys, concatenated: its metadata's
 ``observation_layout``) is evaluated on the same env observing those keys, flat: the env id becomes
 ``<env id>[<key>,...]`` (dtpro_core/observation.py), which :func:`~dtpro_core.envs.registry.make_eval_env`
-builds, so evaluation (training/evaluate.py, which is handed only the id) shows the policy what the
+builds, so evaluation (training/method/evaluate.py, which is handed only the id) shows the policy what the
 data showed it. The references stay the env's own: the keys change what is observed, not the task.
 """
 

@@ -1,0 +1,1 @@
+"""Export: ONNX bundles and their int8 graphs (serving reads what these write)."""

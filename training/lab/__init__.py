@@ -1,0 +1,1 @@
+"""The lab: studies, sweeps, the results ledger, statistics, figures and diagnostics."""

@@ -1,0 +1,1 @@
+"""The method: plan search, the sequence data, the models and the trainer (DT and DT-Pro)."""
