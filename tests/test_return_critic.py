@@ -118,3 +118,36 @@ def test_tables_tell_the_old_bf16_critic_apart_only_where_it_differs():
     old, ref = saved("hopper-medium-delayed", "bf16=false")  # fp32 DT-Pro with the critic: it is not
     assert "critic_numerics" in config_diff(old, ref)
     assert "critic_numerics" not in config_diff(ref, ref)
+
+
+def test_a_killed_critic_resumes_to_identical_weights(tmp_path, monkeypatch):
+    """The critic runs the stages' loop: checkpointed, and a killed fit started again ends bit-identical."""
+    import training.method.loop as loop_mod
+
+    states, actions, starts, ends, returns, _ = _delayed_problem(n_eps=20)
+    cfg = CriticConfig(context_length=8, critic_embed=16, critic_layers=1, critic_heads=2, critic_dropout=0.1,
+                       max_timestep=64, critic_steps=6, critic_batch_episodes=8)
+
+    def fit(path):
+        return train_critic(states, actions, starts, ends, returns, rtg_scale=10.0, cfg=cfg, seed=0,
+                            log=lambda _: None, bf16=False, ckpt_path=path, checkpoint_every=2)
+
+    ref = fit(tmp_path / "a.pt")
+    real_save = loop_mod.save_checkpoint
+
+    def save_then_die(path, model, optimizer, rng, step, done):
+        real_save(path, model, optimizer, rng, step, done)
+        if step == 4:
+            raise KeyboardInterrupt  # as if killed right after a checkpoint
+
+    monkeypatch.setattr(loop_mod, "save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        fit(tmp_path / "b.pt")
+    monkeypatch.setattr(loop_mod, "save_checkpoint", real_save)
+    assert torch.load(tmp_path / "b.pt", weights_only=False)["done"] is False
+    lines: list[str] = []
+    resumed = train_critic(states, actions, starts, ends, returns, rtg_scale=10.0, cfg=cfg, seed=0,
+                           log=lines.append, log_every=1, bf16=False, ckpt_path=tmp_path / "b.pt", checkpoint_every=2)
+    assert lines[0] == "[critic] resuming from step 4/6" and lines[-1].startswith("[critic] step 6/6 loss ")
+    for (k, v), w in zip(ref.state_dict().items(), resumed.state_dict().values()):
+        torch.testing.assert_close(w, v, rtol=0, atol=0, msg=k)

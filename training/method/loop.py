@@ -1,4 +1,4 @@
-"""The resumable optimisation loop every training stage runs (plan coding, the policy), and its log.
+"""The resumable optimisation loop every training stage runs (the critic, plan coding, the policy), and its log.
 
 A stage is a step function and a checkpoint path: :func:`optimize` saves the model, the optimiser
 and both RNG streams every ``checkpoint_every`` steps, and a killed run started again continues from
@@ -11,31 +11,54 @@ import json
 import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
 from training.device import autocast, rng_state, set_rng_state
 
-if TYPE_CHECKING:
-    from training.config import TrainConfig
+
+class LoopSettings(Protocol):
+    """What the loop reads of a run's config (a :class:`training.config.TrainConfig` is one)."""
+
+    bf16: Any  # resolved: a bool
+    log_every: int
+    checkpoint_every: int
+
+
+@dataclass
+class Settings:
+    """A :class:`LoopSettings` of its own, for a stage whose numerics are not the run's (the critic)."""
+
+    bf16: bool
+    log_every: int
+    checkpoint_every: int
 
 
 class Logger:
-    """Progress lines with rate and ETA to stdout, and every record to metrics.jsonl."""
+    """Progress lines with rate and ETA to stdout (or ``write``), and every record to metrics.jsonl
+    (none without a ``run_dir``: a model fitted outside a run, as in the tests and benchmarks)."""
 
-    def __init__(self, run_dir: Path, quiet: bool = False):
-        self.path = run_dir / "metrics.jsonl"
+    def __init__(self, run_dir: Path | None, quiet: bool = False, write: Callable[[str], None] | None = None):
+        self.path = run_dir / "metrics.jsonl" if run_dir is not None else None
         self.quiet = quiet
+        self.write = write
 
     def record(self, rec: dict[str, Any]) -> None:
+        if self.path is None:
+            return
         with self.path.open("a") as f:
             f.write(json.dumps(rec) + "\n")
 
     def line(self, text: str) -> None:
-        if not self.quiet:
+        if self.quiet:
+            return
+        if self.write is not None:
+            self.write(text)
+        else:
             print(text, flush=True)
 
 
@@ -59,13 +82,14 @@ def optimize(
     warmup_steps: int,
     grad_clip: float,
     step_fn: Callable[[np.random.Generator], dict[str, torch.Tensor]],
-    ckpt_path: Path,
+    ckpt_path: Path | None,
     rng: np.random.Generator,
     log: Logger,
-    cfg: TrainConfig,
+    cfg: LoopSettings,
     on_checkpoint: Callable[[int], None] | None = None,
 ) -> list[float]:
-    """Run ``n_steps`` of ``step_fn`` (returns a dict with "loss") with checkpoint/resume.
+    """Run ``n_steps`` of ``step_fn`` (returns a dict with "loss") with checkpoint/resume (none when
+    ``ckpt_path`` is None). ``warmup_steps``: the linear LR warm-up; ``grad_clip`` 0: no clipping.
 
     Losses stay on the device between progress lines and are read back in one transfer per line,
     so a GPU step never waits for the host; on the CPU this changes nothing.
@@ -73,7 +97,8 @@ def optimize(
     device = next(model.parameters()).device
     base_lrs = [g["lr"] for g in optimizer.param_groups]
     start = 0
-    if ckpt_path.is_file():
+    saving = ckpt_path is not None and cfg.checkpoint_every > 0
+    if ckpt_path is not None and ckpt_path.is_file():
         # on the CPU: the RNG states must be CPU tensors; load_state_dict moves weights and moments to the device
         ck = torch.load(ckpt_path, weights_only=False, map_location="cpu")
         model.load_state_dict(ck["model"])
@@ -100,7 +125,8 @@ def optimize(
         optimizer.step()
         pending.append(out["loss"].detach())
         done = step + 1
-        if done % cfg.log_every == 0 or done == n_steps or done % cfg.checkpoint_every == 0:
+        at_checkpoint = saving and done % cfg.checkpoint_every == 0
+        if done % cfg.log_every == 0 or done == n_steps or at_checkpoint:
             losses.extend(torch.stack(pending).float().cpu().tolist())
             pending.clear()
         loss = losses[-1] if losses else float("nan")
@@ -115,7 +141,7 @@ def optimize(
                 f"{rate:.1f} steps/s ETA {_fmt_eta((n_steps - done) / max(rate, 1e-9))}"
             )
             last_t, last_step = now, done
-        if done % cfg.checkpoint_every == 0 or done == n_steps:
+        if ckpt_path is not None and (at_checkpoint or done == n_steps):
             save_checkpoint(ckpt_path, model, optimizer, rng, done, done == n_steps)
             if on_checkpoint is not None:
                 on_checkpoint(done)

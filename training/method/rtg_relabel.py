@@ -34,14 +34,19 @@ def _base_dataset_rtg(cfg: TrainConfig, ds: OfflineDataset) -> np.ndarray | None
 
 def load_critic(cfg: TrainConfig, run_dir: Path, obs_dim: int, act_dim: int,
                 device: torch.device | str | None = None):
-    """The run's saved critic (``critic.pt``), in eval mode; None when it has none."""
+    """The run's trained critic (``critic.pt``), in eval mode; None when it has none or its training
+    stopped part way (the checkpoint says ``done``; one from before the critic's checkpoints is a
+    finished critic's weights alone)."""
     from training.method.models.return_critic import CriticConfig, ReturnDecompositionDT
 
     path = Path(run_dir) / "critic.pt"
     if not path.is_file():
         return None
+    ck = torch.load(path, weights_only=False, map_location=device or "cpu")
+    if not ck.get("done", True):
+        return None
     model = ReturnDecompositionDT(obs_dim, act_dim, CriticConfig.from_train_config(cfg)).to(device or "cpu")
-    model.load_state_dict(torch.load(path, weights_only=False, map_location=device or "cpu")["model"])
+    model.load_state_dict(ck["model"])
     return model.eval()
 
 
@@ -65,11 +70,9 @@ def relabel_rtg(cfg: TrainConfig, ds: OfflineDataset, data: PreparedData, run_di
             # the critic is part of stage 1 (plan search runs on its RTG): it takes stage 1's seed
             s1 = cfg.seed if cfg.stage1_seed < 0 else cfg.stage1_seed
             model = train_critic(data.states, data.actions, starts, ends, returns, cfg.rtg_scale,
-                                 CriticConfig.from_train_config(cfg), s1, log=log.line, log_every=cfg.log_every,
-                                 device=device, bf16=cfg.critic_bf16(bool(cfg.bf16)))
-            tmp = path.with_name(path.name + ".partial")
-            torch.save({"model": model.state_dict()}, tmp)
-            tmp.replace(path)
+                                 CriticConfig.from_train_config(cfg), s1, log=log, log_every=cfg.log_every,
+                                 device=device, bf16=cfg.critic_bf16(bool(cfg.bf16)), ckpt_path=path,
+                                 checkpoint_every=cfg.checkpoint_every).eval()
         out = predict_rtg(model, data.states, data.actions, starts, ends, returns, cfg.rtg_scale)
     diag: dict[str, Any] = {"rtg_source": cfg.rtg_source}
     truth = _base_dataset_rtg(cfg, ds)

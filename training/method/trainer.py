@@ -8,7 +8,7 @@ with the same run directory continues from the last checkpoint with the same RNG
 resumed run ends with the same weights as an uninterrupted one. The run directory holds:
 
   config.json      the resolved TrainConfig (and its hash)
-  critic.pt        the return-decomposition critic (rtg_source "critic" only)
+  critic.pt        the return-decomposition critic + optimiser + RNG state (rtg_source "critic" only); "done" when finished
   stage1.pt        plan coder (encoder + decoder) + optimiser + RNG state; "done" when finished
   plans.npy        z for every dataset step from the frozen encoder (computed once, raw)
   plan_stats.json  the dataset's z mean/std (the policy sees standardized z) and the per-subgoal

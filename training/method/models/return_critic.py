@@ -24,13 +24,15 @@ needs the critic: :class:`CriticRewardEstimate` gives R̂_t = target − Σ_{i<t
 from __future__ import annotations
 
 import math
-import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 
+from training.method.loop import Logger, Settings, optimize
 from training.method.models.config_copy import FromTrainConfig
 from training.method.models.decision_transformer import Block, BlockConfig
 
@@ -122,12 +124,16 @@ def _episode_sums(shares: torch.Tensor, mask: torch.Tensor, owner: torch.Tensor,
 
 def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, ends: np.ndarray,
                  returns: np.ndarray, rtg_scale: float, cfg: CriticConfig, seed: int,
-                 log=print, log_every: int = 200, device: torch.device | None = None,
-                 bf16: bool = True) -> ReturnDecompositionDT:
+                 log: Logger | Callable[[str], None] = print, log_every: int = 200,
+                 device: torch.device | None = None, bf16: bool = True, ckpt_path: Path | None = None,
+                 checkpoint_every: int = 0) -> ReturnDecompositionDT:
     """Fit the critic on normalised ``states``, ``actions`` and the episodes' ``returns`` (reward units).
 
     On ``device`` (default CPU); under bf16 autocast when ``bf16`` (the run's ``critic_numerics`` decides:
-    before that key the critic was trained in bf16 on every device), in fp32 otherwise."""
+    before that key the critic was trained in bf16 on every device), in fp32 otherwise. The stages' own
+    loop (:func:`training.method.loop.optimize`): AdamW, a linear warm-up over the first 10% of the
+    steps, gradients clipped at 1.0; with a ``ckpt_path`` it checkpoints every ``checkpoint_every`` steps
+    (and at the end) and resumes from there."""
     device = device or torch.device("cpu")
     torch.manual_seed(seed)
     rng = np.random.default_rng([seed, 3])
@@ -138,27 +144,18 @@ def train_critic(states: np.ndarray, actions: np.ndarray, starts: np.ndarray, en
     g = torch.from_numpy((returns / rtg_scale).astype(np.float32)).to(device)
     lengths = torch.from_numpy((ends - starts).astype(np.float32)).to(device)
     n_eps = len(starts)
-    t0 = time.perf_counter()
-    model.train()
-    for step in range(cfg.critic_steps):
-        for grp in opt.param_groups:  # linear warm-up over the first 10%
-            grp["lr"] = cfg.critic_lr * min(1.0, (step + 1) / max(1, cfg.critic_steps // 10))
+
+    def step(rng: np.random.Generator) -> dict[str, torch.Tensor]:
         eps = rng.integers(0, n_eps, size=min(cfg.critic_batch_episodes, n_eps))
         s, a, ts, m, owner = (x.to(device) for x in tiles.batch(eps))
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            shares = model(s, a, ts)
+        shares = model(s, a, ts)  # the loop's autocast covers the network; the sums below are fp32
         sums = _episode_sums(shares.float(), m.float(), owner, len(eps))
         e = torch.from_numpy(eps).to(device)
-        loss = ((sums - g[e]) ** 2 / lengths[e]).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        if (step + 1) % log_every == 0 or step + 1 == cfg.critic_steps:
-            rate = (step + 1) / (time.perf_counter() - t0)
-            log(f"[critic] step {step + 1}/{cfg.critic_steps} loss {float(loss.detach()):.3e} {rate:.1f} steps/s "
-                f"ETA {(cfg.critic_steps - step - 1) / rate:.0f}s")
-    model.eval()
+        return {"loss": ((sums - g[e]) ** 2 / lengths[e]).mean()}
+
+    logger = log if isinstance(log, Logger) else Logger(None, write=log)
+    optimize("critic", model, opt, cfg.critic_steps, cfg.critic_steps // 10, 1.0, step, ckpt_path, rng, logger,
+             Settings(bf16=bf16, log_every=log_every, checkpoint_every=checkpoint_every))
     return model
 
 
