@@ -139,7 +139,8 @@ def main() -> int:
         else:
             actor = ReplacedPlans(base, {"zeros": "zeroed"}.get(mode, mode), pool, seed=art.cfg.seed)
         t = time.perf_counter()
-        ev, res = evaluate_actor(actor, art.normalizer, env_id, args.episodes, art.cfg.eval_seed, target, refs)
+        ev, res = evaluate_actor(actor, art.normalizer, env_id, args.episodes, art.cfg.eval_seed, target, refs,
+                                 reward_model=art.reward_model())
         if mode == "real":
             lengths = res.lengths
         rows[mode] = {"normalized_score_mean": ev.get("normalized_score_mean"), "normalized_score_std": ev.get("normalized_score_std"),

@@ -68,7 +68,7 @@ def main() -> int:
         refs = reference_scores(art.dataset)
         out, res = evaluate_actor(rec, art.normalizer, env_id, args.episodes or art.cfg.eval_episodes,
                                   art.cfg.eval_seed if args.eval_seed is None else args.eval_seed,
-                                  art.target_return, refs)
+                                  art.target_return, refs, reward_model=art.reward_model())
         xy = (np.stack(rec.states) * art.normalizer.state_std + art.normalizer.state_mean)[..., :2]  # T, E, 2
         scores = np.asarray(normalized_score(res.returns, *refs)) if refs else np.zeros(len(res.returns))
         draw_maze(ax, env_id)

@@ -52,7 +52,7 @@ def main() -> int:
         for target in args.targets or [art.target_return]:
             out, _ = evaluate_actor(actor, art.normalizer, env_id_of(art.dataset, art.cfg),
                                     args.episodes or art.cfg.eval_episodes, eval_seed, target,
-                                    reference_scores(art.dataset))
+                                    reference_scores(art.dataset), reward_model=art.reward_model())
             records.append({"run_dir": str(run), "method": art.cfg.method, "seed": art.cfg.seed,
                             "variant": art.cfg.hash(include_seed=False), "target_return": target,
                             "eval_seed": eval_seed, "normalized_score": out.get("normalized_score_mean"),
