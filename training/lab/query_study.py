@@ -150,6 +150,16 @@ def render(v: dict[str, Any], decides_default: bool = True) -> str:
                 for d, x in v["datasets"].items() if x["complete"] for c in CANDIDATES]
         verdict_line = ("**The study's rule:** " + ("; ".join(wins) if wins else "not applied yet: the study is incomplete")
                         + ". It changes no default by itself (its study file).")
+        # the study file: a winner is reported against DT's rows, named as what it is
+        against_dt = [f"DT-Pro with the {c} query {x[c]['mean']:.1f} ± {x[c]['std']:.1f} against DT "
+                      f"{x['dt']['mean']:.1f} ± {x['dt']['std']:.1f} on {d}: {x[c]['vs_dt']['difference']:+.1f} "
+                      f"[{x[c]['vs_dt']['difference_ci'][0]:+.1f}, {x[c]['vs_dt']['difference_ci'][1]:+.1f}], Welch p "
+                      f"{x[c]['vs_dt']['welch_p']:.3f}, P(DT-Pro > DT) {x[c]['vs_dt']['p_improvement']:.2f}"
+                      for d, x in v["datasets"].items() if x["complete"] for c in CANDIDATES
+                      if x[c]["wins"] and "vs_dt" in x[c]]
+        if against_dt:
+            verdict_line += (" Against DT (a query chosen after seeing that the default's queries are off the "
+                             "data's support here, so not a held-out choice): " + "; ".join(against_dt) + ".")
     elif v["default"] is None:
         verdict_line = "**Verdict:** not yet: the study is incomplete (the rule needs every seed of every dataset)."
     elif v["settled_early"]:
