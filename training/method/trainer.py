@@ -21,6 +21,7 @@ resumed run ends with the same weights as an uninterrupted one. The run director
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -258,7 +259,7 @@ def _plan_coding_stage(tr: _Training, rtg: np.ndarray) -> _Plans:
         plan_rtg, diagnostics, critic = relabel_rtg(cfg, ds, data, tr.run_dir, log, device)
         tr.wall["critic_s"] = time.perf_counter() - t
     if cfg.rtg_tokens == "critic":  # Alg. 2 in full: R̃ in the tokens and the encoder's input too
-        tr.data = data = PreparedData.build(ds, norm, plan_rtg, cfg.max_timestep)
+        tr.data = data = dataclasses.replace(data, rtg=norm.rtg(plan_rtg))  # only the RTG column changes
         log.line("[critic] RTG tokens and plan-encoder input: the critic's R̃ (rtg_tokens=critic)")
     s1 = cfg.seed if cfg.stage1_seed < 0 else cfg.stage1_seed
     t = time.perf_counter()
